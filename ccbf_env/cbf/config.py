@@ -1,0 +1,84 @@
+"""Shield configuration: every paper-versus-code discrepancy is a documented switch.
+
+Defaults follow ccbf-math §8 (what was measured to work end to end); the paper-literal preset
+reproduces the seed's printed choices where they are executable (literal LP, 1/tau scaling).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from ccbf_env.errors import ConfigError
+
+SOLVERS = ("daqp", "quadprog", "piqp")
+
+
+@dataclass(frozen=True)
+class ShieldConfig:
+    """Switches of the CCBF shield (ccbf-math §7.2 and §8).
+
+    Attributes
+    ----------
+    neighbor_accel_scaling : ``"kinematic_tau"`` (A_ij = tau * a_ij, §8.5, default) or
+        ``"paper_inverse_tau"`` (A_ij = a_ij / tau, the seed's eq. for U^a).
+    capability_lp : ``"recommended"`` (gamma <= B u + q, §5, default) or ``"paper_literal"``
+        (gamma <= B u, as printed).
+    deficit : ``"whole"`` (send the whole deficit vector, as the authors' code) or
+        ``"negative_part"`` (send min(delta, 0) only, so neighbours never spend the slack).
+    box : ``"additive"`` (|additive command| <= u_max, authors' code, default) or ``"total"``
+        (|formation + command| <= u_max, the seed's U_i^s).
+    inter_agent_rows : robots within the sensing radius are obstacles too (§4.4), default on.
+    own_rows_in_base_set : U_i^s = box ∩ own first-order rows for the capability LP, the
+        acceptance test and the compromise (§8.3 P2), default on.
+    retain_share_row : add B_i u + q_i >= sum_j c_bar_ij to the final QP (§3.3 optional).
+    safety_margin : added to every safety distance inside the shield only [m] (§8.6), so the
+        semi-implicit Euler physics stays above r - 1e-3.
+    max_rounds : negotiation round cap R_max (authors' code: 12).
+    solver : qpsolvers backend for every QP and LP.
+    """
+
+    neighbor_accel_scaling: Literal["kinematic_tau", "paper_inverse_tau"] = "kinematic_tau"
+    capability_lp: Literal["recommended", "paper_literal"] = "recommended"
+    deficit: Literal["whole", "negative_part"] = "whole"
+    box: Literal["additive", "total"] = "additive"
+    inter_agent_rows: bool = True
+    own_rows_in_base_set: bool = True
+    retain_share_row: bool = False
+    safety_margin: float = 0.005
+    max_rounds: int = 12
+    solver: str = "daqp"
+
+    def __post_init__(self) -> None:
+        choices = {
+            "neighbor_accel_scaling": ("kinematic_tau", "paper_inverse_tau"),
+            "capability_lp": ("recommended", "paper_literal"),
+            "deficit": ("whole", "negative_part"),
+            "box": ("additive", "total"),
+            "solver": SOLVERS,
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ConfigError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if not (self.safety_margin >= 0):
+            raise ConfigError(f"safety_margin must be >= 0, got {self.safety_margin!r}")
+        if not isinstance(self.max_rounds, int) or self.max_rounds < 1:
+            raise ConfigError(f"max_rounds must be an integer >= 1, got {self.max_rounds!r}")
+
+    @classmethod
+    def paper_literal(cls, **changes: Any) -> ShieldConfig:
+        """The seed's printed choices: literal capability LP and the 1/tau neighbour scaling."""
+        return cls(capability_lp="paper_literal", neighbor_accel_scaling="paper_inverse_tau",
+                   **changes)
+
+    def replace(self, **changes: Any) -> ShieldConfig:
+        """A validated copy with ``changes`` applied."""
+        names = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(changes) - names)
+        if unknown:
+            raise ConfigError(f"unknown shield option(s) {unknown}; valid: {sorted(names)}")
+        return dataclasses.replace(self, **changes)
+
+
+PRESETS = {"default": ShieldConfig, "paper_literal": ShieldConfig.paper_literal}

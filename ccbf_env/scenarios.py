@@ -1,0 +1,492 @@
+"""Scenarios: the formation, its virtual springs, the obstacle field and the barrier gains.
+
+Units: metres, seconds, kilograms, newtons. Commands (``u_max``, ``leader_command``, the env's
+scaled actions) are *forces* added on top of the formation force, as in the authors' code
+(ccbf-math §2.2): the acceleration bound of the paper demo is ``u_max / mass = 30 m/s^2``.
+
+Named scenarios (``make_scenario(name, **overrides)``):
+
+=============  ===========================================================================
+``paper``      the seed's 3-agent demo (ccbf-math §2.2): 24 obstacles, leader pull (14, 1) N, 13 s
+``random``     seeded field of ``n_agents`` robots and ``n_obstacles`` obstacles, fixed density
+``corridor``   a formation squeezing between two walls of posts
+``dense_field`` the random generator with twice the obstacle density
+``tow_help``   S-TOW-HELP of ccbf-math §8.9: collaboration is needed and suffices
+``tow_limit``  S-TOW-LIMIT: only the centralized filter is safe
+``gate``       S-GATE: a gap narrower than the formation; nothing is a fix
+=============  ===========================================================================
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ccbf_env.errors import ConfigError
+
+FloatArray = NDArray[np.float64]
+
+# ccbf-math §2.2: the paper demo's obstacle grid (6 rows x 4 columns, row-major).
+_PAPER_OBSTACLE_COLUMNS = (-6.0, -2.0, 2.0, 6.0)
+
+
+def paper_obstacles(safety_distance: float = 1.0) -> FloatArray:
+    """The 24 point obstacles of the seed demo as an (24, 3) array of x, y, r_io."""
+    rows = []
+    for row in range(6):
+        for col, x in enumerate(_PAPER_OBSTACLE_COLUMNS):
+            y = -10.1 + 4.0 * row + (2.0 if col % 2 == 0 else 0.0)
+            rows.append((x, y, safety_distance))
+    return np.asarray(rows, dtype=np.float64)
+
+
+def _as_edge_matrix(value: float | NDArray, n: int, name: str) -> FloatArray:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim == 0:
+        return np.full((n, n), float(arr))
+    if arr.shape != (n, n):
+        raise ConfigError(f"{name} must be a scalar or an ({n}, {n}) matrix, got shape {arr.shape}")
+    if not np.allclose(arr, arr.T):
+        raise ConfigError(f"{name} must be symmetric")
+    return arr.copy()
+
+
+@dataclass(frozen=True, eq=False)
+class Scenario:
+    """A formation problem: robots, virtual springs, obstacles, limits and barrier gains.
+
+    Defaults are the seed paper's 3-agent demo (ccbf-math §2.2). Per-edge quantities
+    (``spring_constant``, ``rest_length``, ``damping``) accept a scalar or an (N, N) matrix.
+
+    Attributes
+    ----------
+    initial_positions : (N, 2) robot centres [m]; agent 0 is the leader.
+    initial_velocities : (N, 2) [m/s]; ``None`` means at rest.
+    obstacles : (M, 3) static obstacles: x, y and the safety distance r_io [m] measured between
+        robot centre and obstacle centre, as in the paper's h = ||p_i - p_o||^2 - r_io^2.
+    mass : robot mass [kg], scalar or (N,).
+    spring_constant, rest_length, damping : virtual spring k_ij [N/m], R_ij [m], b_ij [N s/m].
+    damping_convention : ``"edge_sum"`` (authors' code: b_i = sum_j b_ij) or ``"single"``
+        (b_i = mean_j b_ij), ccbf-math §4.1.
+    graph : (N, N) boolean adjacency of the formation (communication = spring graph);
+        ``None`` means fully connected.
+    u_max : bound on each component of a robot's additive command force [N].
+    leader_command : the leader's constant nominal force [N] (the paper's pull).
+    dt : control period [s]; commands are held over it (zero-order hold).
+    physics_substeps : Pymunk steps per control period.
+    max_cycles : episode length in control periods.
+    alpha0, alpha1, alpha2 : linear class-K gains of the high-order CBF chain [1/s].
+    tau : look-ahead of the neighbour velocity-to-acceleration conversion [s] (ccbf-math §8.5).
+    sensing_radius : robots use obstacles and robots within this distance [m]; ``None`` = all.
+    agent_safety_distance : required centre-to-centre distance between two robots [m].
+    robot_radius : physical (Pymunk) radius of a robot [m]. Obstacle bodies get radius
+        r_io - robot_radius - contact_clearance, so any contact implies a safety violation.
+    goal : (2,) target of the formation centroid [m]; ``None`` = no goal.
+    goal_radius : the episode terminates when the centroid is within this distance of the goal.
+    """
+
+    name: str = "paper"
+    initial_positions: FloatArray = field(
+        default_factory=lambda: np.array([[-12.0, 0.0], [-15.0, 2.0], [-15.0, -2.0]])
+    )
+    initial_velocities: FloatArray | None = None
+    obstacles: FloatArray = field(default_factory=paper_obstacles)
+    mass: float | FloatArray = 0.5
+    spring_constant: float | FloatArray = 3.0
+    rest_length: float | FloatArray = 3.0
+    damping: float | FloatArray = 1.0
+    damping_convention: Literal["edge_sum", "single"] = "edge_sum"
+    graph: NDArray[np.bool_] | None = None
+    u_max: float = 15.0
+    leader_command: FloatArray = field(default_factory=lambda: np.array([14.0, 1.0]))
+    dt: float = 0.01
+    physics_substeps: int = 1
+    max_cycles: int = 1300
+    alpha0: float = 10.0
+    alpha1: float = 10.0
+    alpha2: float = 10.0
+    tau: float = 0.01
+    sensing_radius: float | None = None
+    agent_safety_distance: float = 1.0
+    robot_radius: float = 0.4
+    contact_clearance: float = 0.01
+    goal: FloatArray | None = field(default_factory=lambda: np.array([20.0, 1.0]))
+    goal_radius: float = 1.0
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        pos = self._finite_array("initial_positions", self.initial_positions)
+        if pos.ndim != 2 or pos.shape[1] != 2 or pos.shape[0] < 1:
+            raise ConfigError(f"initial_positions must have shape (N, 2) with N >= 1, got {pos.shape}")
+        n = pos.shape[0]
+        set_(self, "initial_positions", pos)
+        vel = np.zeros((n, 2)) if self.initial_velocities is None else self._finite_array(
+            "initial_velocities", self.initial_velocities
+        )
+        if vel.shape != (n, 2):
+            raise ConfigError(f"initial_velocities must have shape ({n}, 2), got {vel.shape}")
+        set_(self, "initial_velocities", vel)
+        obs = self._finite_array("obstacles", self.obstacles)
+        if obs.size == 0:
+            obs = np.zeros((0, 3))
+        if obs.ndim != 2 or obs.shape[1] != 3:
+            raise ConfigError(f"obstacles must have shape (M, 3) (x, y, r_io), got {obs.shape}")
+        set_(self, "obstacles", obs)
+        mass = self._finite_array("mass", self.mass)
+        mass = np.full(n, float(mass)) if mass.ndim == 0 else mass
+        if mass.shape != (n,) or np.any(mass <= 0):
+            raise ConfigError(f"mass must be > 0, scalar or ({n},), got {self.mass!r}")
+        set_(self, "mass", mass)
+        for name in ("spring_constant", "rest_length", "damping"):
+            mat = _as_edge_matrix(self._finite_array(name, getattr(self, name)), n, name)
+            if np.any(mat < 0):
+                raise ConfigError(f"{name} must be >= 0, got a negative entry")
+            set_(self, name, mat)
+        graph = np.ones((n, n), dtype=bool) if self.graph is None else np.asarray(self.graph)
+        if graph.shape != (n, n):
+            raise ConfigError(f"graph must be an ({n}, {n}) adjacency matrix, got {graph.shape}")
+        graph = graph.astype(bool) & ~np.eye(n, dtype=bool)
+        if not np.array_equal(graph, graph.T):
+            raise ConfigError("graph must be symmetric (springs and links are two-way)")
+        set_(self, "graph", graph)
+        lead = self._finite_array("leader_command", self.leader_command)
+        if lead.shape != (2,):
+            raise ConfigError(f"leader_command must have shape (2,), got {lead.shape}")
+        set_(self, "leader_command", lead)
+        if self.goal is not None:
+            goal = self._finite_array("goal", self.goal)
+            if goal.shape != (2,):
+                raise ConfigError(f"goal must have shape (2,) or be None, got {goal.shape}")
+            set_(self, "goal", goal)
+        if self.damping_convention not in ("edge_sum", "single"):
+            raise ConfigError(
+                f"damping_convention must be 'edge_sum' or 'single', got {self.damping_convention!r}"
+            )
+        self._check_scalars()
+        self._check_geometry()
+
+    # -- validation -------------------------------------------------------------------------
+    @staticmethod
+    def _finite_array(name: str, value: Any) -> FloatArray:
+        try:
+            arr = np.array(value, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"{name} must be numeric, got {value!r}") from exc
+        if not np.all(np.isfinite(arr)):
+            raise ConfigError(f"{name} contains NaN or inf")
+        return arr
+
+    def _check_scalars(self) -> None:
+        positive = {
+            "u_max": self.u_max, "dt": self.dt, "alpha0": self.alpha0, "alpha1": self.alpha1,
+            "alpha2": self.alpha2, "tau": self.tau, "agent_safety_distance":
+            self.agent_safety_distance, "robot_radius": self.robot_radius,
+            "goal_radius": self.goal_radius,
+        }
+        for name, value in positive.items():
+            if not (isinstance(value, (int, float, np.floating, np.integer)) and np.isfinite(value)
+                    and value > 0):
+                raise ConfigError(f"{name} must be a finite number > 0, got {value!r}")
+        for name in ("physics_substeps", "max_cycles"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, np.integer)) or value < 1:
+                raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
+        if not (0 <= self.contact_clearance < self.robot_radius):
+            raise ConfigError(
+                f"contact_clearance must be in [0, robot_radius), got {self.contact_clearance!r}"
+            )
+        if self.sensing_radius is not None:
+            if not np.isfinite(self.sensing_radius) or self.sensing_radius <= 0:
+                raise ConfigError(f"sensing_radius must be > 0 or None, got {self.sensing_radius}")
+            if self.sensing_radius <= self.agent_safety_distance or (
+                self.n_obstacles and self.sensing_radius <= self.obstacles[:, 2].max()
+            ):
+                raise ConfigError(
+                    "sensing_radius must exceed every safety distance (robots could not see "
+                    f"what they must avoid), got {self.sensing_radius}"
+                )
+        if 2 * self.robot_radius > self.agent_safety_distance - self.contact_clearance:
+            raise ConfigError(
+                f"robot_radius {self.robot_radius} is too large: two robots would touch before "
+                f"violating agent_safety_distance {self.agent_safety_distance}"
+            )
+
+    def _check_geometry(self) -> None:
+        pos, obs = self.initial_positions, self.obstacles
+        if obs.size:
+            if np.any(obs[:, 2] <= 0):
+                k = int(np.argmax(obs[:, 2] <= 0))
+                raise ConfigError(f"obstacles[{k}] has safety distance {obs[k, 2]}; must be > 0")
+            small = obs[:, 2] - self.robot_radius - self.contact_clearance <= 0
+            if np.any(small):
+                k = int(np.argmax(small))
+                raise ConfigError(
+                    f"obstacles[{k}] safety distance {obs[k, 2]} must exceed robot_radius + "
+                    f"contact_clearance = {self.robot_radius + self.contact_clearance}"
+                )
+            dist = np.linalg.norm(pos[:, None, :] - obs[None, :, :2], axis=-1)
+            bad = np.argwhere(dist < obs[None, :, 2])
+            if bad.size:
+                i, o = bad[0]
+                raise ConfigError(
+                    f"initial_positions: agent_{i} starts {dist[i, o]:.3f} m from obstacle {o}, "
+                    f"inside its safety distance {obs[o, 2]}"
+                )
+        if self.n_agents > 1:
+            dist = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+            dist[np.diag_indices(self.n_agents)] = np.inf
+            if dist.min() < self.agent_safety_distance:
+                i, j = np.unravel_index(np.argmin(dist), dist.shape)
+                raise ConfigError(
+                    f"initial_positions: agent_{i} and agent_{j} start {dist[i, j]:.3f} m apart, "
+                    f"closer than agent_safety_distance {self.agent_safety_distance}"
+                )
+
+    # -- derived quantities (properties so overrides never leave them stale) ---------------
+    @property
+    def n_agents(self) -> int:
+        return int(self.initial_positions.shape[0])
+
+    @property
+    def n_obstacles(self) -> int:
+        return int(self.obstacles.shape[0])
+
+    @cached_property
+    def stiffness(self) -> FloatArray:
+        """(N, N) k_ij on formation edges, 0 elsewhere."""
+        return np.where(self.graph, self.spring_constant, 0.0)
+
+    @cached_property
+    def rest_lengths(self) -> FloatArray:
+        """(N, N) R_ij on formation edges, 0 elsewhere."""
+        return np.where(self.graph, self.rest_length, 0.0)
+
+    @cached_property
+    def agent_damping(self) -> FloatArray:
+        """(N,) damping coefficient b_i of each robot [N s/m] (ccbf-math §4.1)."""
+        edges = np.where(self.graph, self.damping, 0.0)
+        total = edges.sum(axis=1)
+        if self.damping_convention == "edge_sum":
+            return total
+        degree = np.maximum(self.graph.sum(axis=1), 1)
+        return total / degree
+
+    @property
+    def obstacle_body_radii(self) -> FloatArray:
+        """(M,) physical radii of the static obstacle circles [m]."""
+        return self.obstacles[:, 2] - self.robot_radius - self.contact_clearance
+
+    @property
+    def duration(self) -> float:
+        """Episode length [s]."""
+        return self.max_cycles * self.dt
+
+    def replace(self, **changes: Any) -> Scenario:
+        """A copy with ``changes`` applied and validated (unknown names raise ConfigError)."""
+        names = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(changes) - names)
+        if unknown:
+            raise ConfigError(f"unknown scenario field(s) {unknown}; valid: {sorted(names)}")
+        return dataclasses.replace(self, **changes)
+
+
+# -- named scenarios -------------------------------------------------------------------------
+
+def paper(**overrides: Any) -> Scenario:
+    """The seed's 3-agent demo with every parameter of ccbf-math §2.2."""
+    return Scenario(name="paper").replace(**overrides)
+
+
+def _pairwise(points: FloatArray) -> FloatArray:
+    return np.linalg.norm(points[:, None] - points[None], axis=-1)
+
+
+def _knn_connected_graph(points: FloatArray, k: int) -> NDArray[np.bool_]:
+    """Symmetric k-nearest-neighbour graph, plus a minimum spanning tree so it is connected."""
+    n = points.shape[0]
+    dist = _pairwise(points)
+    np.fill_diagonal(dist, np.inf)
+    graph = np.zeros((n, n), dtype=bool)
+    if n <= 1:
+        return graph
+    nearest = np.argsort(dist, axis=1)[:, : min(k, n - 1)]
+    graph[np.repeat(np.arange(n), nearest.shape[1]), nearest.ravel()] = True
+    in_tree = np.zeros(n, dtype=bool)
+    in_tree[0] = True
+    best = dist[0].copy()
+    parent = np.zeros(n, dtype=int)
+    for _ in range(n - 1):  # Prim's algorithm
+        cand = np.where(in_tree, np.inf, best)
+        j = int(np.argmin(cand))
+        graph[j, parent[j]] = True
+        in_tree[j] = True
+        closer = dist[j] < best
+        best = np.where(closer, dist[j], best)
+        parent = np.where(closer, j, parent)
+    return graph | graph.T
+
+
+def random_field(
+    n_agents: int = 5,
+    n_obstacles: int | None = None,
+    seed: int = 0,
+    obstacle_density: float = 0.04,
+    spacing: float = 2.0,
+    neighbors: int = 4,
+    **overrides: Any,
+) -> Scenario:
+    """Seeded random field at fixed obstacle density.
+
+    Robots start on a jittered grid (``spacing`` apart) left of the field, at rest, with rest
+    lengths equal to their initial distances (the formation starts in equilibrium). The graph
+    is fully connected up to 6 robots and a connected ``neighbors``-nearest graph above. The
+    field's area grows with N so that ``obstacle_density`` (obstacles per m^2) is fixed; the
+    leader pulls toward the goal on the far side.
+    """
+    if n_agents < 1:
+        raise ConfigError(f"n_agents must be >= 1, got {n_agents}")
+    rng = np.random.default_rng(seed)
+    cols = int(np.ceil(np.sqrt(n_agents)))
+    grid = np.array([(-(i // cols) * spacing, (i % cols - (cols - 1) / 2) * spacing)
+                     for i in range(n_agents)])
+    starts = grid + rng.uniform(-0.2, 0.2, size=grid.shape) * spacing
+    height = max(cols * spacing * 2.5, 12.0)
+    length = max(2.0 * height, 16.0)
+    if n_obstacles is None:
+        n_obstacles = int(round(obstacle_density * length * height))
+    r_io = 1.0
+    start_x = starts[:, 0].max() + 4.0
+    obstacles = []
+    attempts = 0
+    while len(obstacles) < n_obstacles:
+        attempts += 1
+        if attempts > 200 * (n_obstacles + 1):
+            raise ConfigError(
+                f"random_field: could not place {n_obstacles} obstacles with the safety distances "
+                f"satisfied in a {length:.0f} x {height:.0f} m field; lower n_obstacles"
+            )
+        p = np.array([rng.uniform(start_x, start_x + length), rng.uniform(-height / 2, height / 2)])
+        if obstacles and np.min(np.linalg.norm(np.asarray(obstacles)[:, :2] - p, axis=1)) < 2.5 * r_io:
+            continue
+        if np.min(np.linalg.norm(starts - p, axis=1)) < 2.0 * r_io:
+            continue
+        obstacles.append((p[0], p[1], r_io))
+    graph = None if n_agents <= 6 else _knn_connected_graph(starts, neighbors)
+    goal = np.array([start_x + length + 4.0, 0.0])
+    direction = (goal - starts[0]) / np.linalg.norm(goal - starts[0])
+    defaults: dict[str, Any] = dict(
+        name=f"random:N={n_agents}",
+        initial_positions=starts,
+        obstacles=np.asarray(obstacles).reshape(-1, 3),
+        rest_length=_pairwise(starts),
+        graph=graph,
+        leader_command=0.6 * 15.0 * direction,
+        goal=goal,
+        goal_radius=2.0,
+        max_cycles=2000,
+        sensing_radius=6.0,
+    )
+    defaults.update(overrides)
+    return Scenario(**defaults)
+
+
+def dense_field(n_agents: int = 5, seed: int = 0, **overrides: Any) -> Scenario:
+    """The random generator at twice the default obstacle density."""
+    scen = random_field(n_agents=n_agents, seed=seed, obstacle_density=0.08, **overrides)
+    return scen.replace(name=f"dense_field:N={n_agents}")
+
+
+def corridor(n_agents: int = 3, gap: float = 5.0, **overrides: Any) -> Scenario:
+    """A formation led through a straight corridor of posts, ``gap`` metres between wall centres."""
+    xs = np.arange(0.0, 24.0, 1.6)
+    walls = [(x, y, 1.0) for x in xs for y in (gap / 2 + 1.0, -gap / 2 - 1.0)]
+    starts = np.array([(-6.0 - 2.0 * i, 0.0) for i in range(n_agents)])
+    defaults: dict[str, Any] = dict(
+        name="corridor",
+        initial_positions=starts,
+        obstacles=np.asarray(walls),
+        rest_length=_pairwise(starts),
+        leader_command=np.array([8.0, 0.0]),
+        goal=np.array([30.0, 0.0]),
+        goal_radius=2.0,
+        max_cycles=1500,
+    )
+    defaults.update(overrides)
+    return Scenario(**defaults)
+
+
+def _tow(u_max_accel: float, obstacles: list[tuple[float, float]], name: str,
+         **overrides: Any) -> Scenario:
+    """Common set-up of the §8.9 stress scenarios (accelerations converted to forces, m = 0.5)."""
+    mass = 0.5
+    starts = np.array([[0.0, 0.0], [-2.6, 1.5], [-2.6, -1.5]])
+    defaults: dict[str, Any] = dict(
+        name=name,
+        initial_positions=starts,
+        initial_velocities=np.tile([2.0, 0.0], (3, 1)),
+        obstacles=np.array([(x, y, 1.0) for x, y in obstacles]),
+        mass=mass,
+        spring_constant=30.0,
+        rest_length=_pairwise(starts),
+        damping=0.1,
+        u_max=u_max_accel * mass,
+        leader_command=np.array([u_max_accel * mass, 0.0]),
+        alpha0=5.0,
+        alpha1=5.0,
+        alpha2=5.0,
+        max_cycles=800,
+        goal=np.array([14.0, 0.0]),
+        goal_radius=1.0,
+    )
+    defaults.update(overrides)
+    return Scenario(**defaults)
+
+
+def tow_help(**overrides: Any) -> Scenario:
+    """S-TOW-HELP (ccbf-math §8.9): one obstacle on a follower's path; collaboration suffices."""
+    return _tow(10.0, [(6.0, -1.5)], "tow_help", **overrides)
+
+
+def tow_limit(**overrides: Any) -> Scenario:
+    """S-TOW-LIMIT: as S-TOW-HELP with u_max = 6 m/s^2; only the centralized filter is safe."""
+    return _tow(6.0, [(6.0, -1.5)], "tow_limit", **overrides)
+
+
+def gate(**overrides: Any) -> Scenario:
+    """S-GATE: posts at (6, +-2.3), a gap narrower than the formation; no filter passes safely."""
+    return _tow(10.0, [(6.0, 2.3), (6.0, -2.3)], "gate", **overrides)
+
+
+SCENARIOS: dict[str, Callable[..., Scenario]] = {
+    "paper": paper,
+    "random": random_field,
+    "dense_field": dense_field,
+    "corridor": corridor,
+    "tow_help": tow_help,
+    "tow_limit": tow_limit,
+    "gate": gate,
+}
+
+
+def make_scenario(scenario: str | Scenario = "paper", **overrides: Any) -> Scenario:
+    """Build a named scenario, or apply ``overrides`` to a given :class:`Scenario`.
+
+    >>> make_scenario("paper").n_agents
+    3
+    >>> make_scenario("random", n_agents=8, seed=1).n_agents
+    8
+    """
+    if isinstance(scenario, Scenario):
+        return scenario.replace(**overrides) if overrides else scenario
+    if scenario not in SCENARIOS:
+        raise ConfigError(f"unknown scenario {scenario!r}; choose from {sorted(SCENARIOS)}")
+    try:
+        return SCENARIOS[scenario](**overrides)
+    except TypeError as exc:  # an unknown keyword: name it instead of a traceback
+        raise ConfigError(f"scenario {scenario!r}: {exc}") from exc

@@ -1,0 +1,153 @@
+"""The safety shield: nominal commands in, certified commands out, usable with any simulator.
+
+>>> import numpy as np
+>>> from ccbf_env import SafetyShield, make_scenario
+>>> scen = make_scenario("paper")
+>>> shield = SafetyShield(scen, mode="collaborative")
+>>> u_nom = np.zeros((3, 2)); u_nom[0] = scen.leader_command
+>>> out = shield.filter(scen.initial_positions, scen.initial_velocities, u_nom)
+>>> out.u_applied.shape, out.certificates[0].certified
+((3, 2), True)
+
+Units: positions [m], velocities [m/s], commands and corrections [N] (forces added on top of
+the formation's spring-damper force). ``u_applied = u_nominal - correction``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ccbf_env.cbf.config import PRESETS, ShieldConfig
+from ccbf_env.errors import ConfigError
+from ccbf_env.scenarios import Scenario
+
+ShieldMode = Literal["none", "independent", "centralized", "collaborative"]
+SHIELD_MODES: tuple[str, ...] = ("none", "independent", "centralized", "collaborative")
+
+
+@dataclass
+class Certificate:
+    """What the shield guarantees for one agent at one step.
+
+    Attributes
+    ----------
+    mode : the shield mode that produced it.
+    certified : converged, and the final QP was feasible with every constraint (no fallback).
+    converged : the negotiation terminated before the round cap (always True without one).
+    feasible : the final QP with every constraint had a solution.
+    rounds : negotiation rounds in which messages were exchanged (§8.3 P5).
+    rounds_checked : rounds evaluated, including the final check round.
+    gamma : capability gamma* of the max-min LP (None when no LP was needed or no rows).
+    min_h : smallest barrier value h = d^2 - r^2 over the sensed obstacles and robots (None if none).
+    correction : (2,) safety correction [N]; applied = nominal - correction.
+    fallback : None, ``"drop_neighbor_constraints"``, ``"drop_second_order"`` or ``"box_only"``.
+    messages : messages this agent sent and received this step.
+    n_constraints : first-order rows the agent enforced (sensed obstacles and robots).
+    """
+
+    mode: str
+    certified: bool = True
+    converged: bool = True
+    feasible: bool = True
+    rounds: int = 0
+    rounds_checked: int = 0
+    gamma: float | None = None
+    min_h: float | None = None
+    correction: NDArray[np.float64] = field(default_factory=lambda: np.zeros(2))
+    fallback: str | None = None
+    messages: int = 0
+    requests_sent: int = 0
+    requests_received: int = 0
+    compromises: int = 0
+    n_constraints: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-Python form for infos and JSON (the correction as a float64 array)."""
+        return {
+            "mode": self.mode, "certified": bool(self.certified),
+            "converged": bool(self.converged), "feasible": bool(self.feasible),
+            "rounds": int(self.rounds), "rounds_checked": int(self.rounds_checked),
+            "gamma": None if self.gamma is None else float(self.gamma),
+            "min_h": None if self.min_h is None else float(self.min_h),
+            "correction": np.asarray(self.correction, dtype=np.float64).copy(),
+            "fallback": self.fallback, "messages": int(self.messages),
+            "requests_sent": int(self.requests_sent),
+            "requests_received": int(self.requests_received),
+            "compromises": int(self.compromises), "n_constraints": int(self.n_constraints),
+        }
+
+
+@dataclass
+class ShieldOutput:
+    """Result of one :meth:`SafetyShield.filter` call.
+
+    Attributes
+    ----------
+    u_applied : (N, 2) commands to apply [N].
+    corrections : (N, 2) u_nominal - u_applied [N].
+    certificates : one :class:`Certificate` per agent.
+    """
+
+    u_applied: NDArray[np.float64]
+    corrections: NDArray[np.float64]
+    certificates: list[Certificate]
+
+    @property
+    def certified(self) -> bool:
+        """Every agent is certified."""
+        return all(c.certified for c in self.certificates)
+
+
+def resolve_config(config: ShieldConfig | str | None) -> ShieldConfig:
+    """A ShieldConfig from an instance, a preset name (``"default"``, ``"paper_literal"``) or None."""
+    if config is None:
+        return ShieldConfig()
+    if isinstance(config, ShieldConfig):
+        return config
+    if isinstance(config, str) and config in PRESETS:
+        return PRESETS[config]()
+    raise ConfigError(f"shield config must be a ShieldConfig or one of {sorted(PRESETS)}, "
+                      f"got {config!r}")
+
+
+class SafetyShield:
+    """Certify nominal commands for a formation (ccbf-math §3.3, §6).
+
+    Parameters
+    ----------
+    scenario : the formation model, limits and barrier gains.
+    mode : ``"collaborative"`` (the paper's algorithm), ``"independent"`` (per-robot CBF-QP, no
+        communication), ``"centralized"`` (one QP over every robot) or ``"none"``.
+    config : a :class:`ShieldConfig` or a preset name; default ``ShieldConfig()``.
+    """
+
+    def __init__(self, scenario: Scenario, mode: str = "collaborative",
+                 config: ShieldConfig | str | None = None) -> None:
+        if mode not in SHIELD_MODES:
+            raise ConfigError(f"unknown shield {mode!r}; choose from {list(SHIELD_MODES)}")
+        self.scenario = scenario
+        self.mode = mode
+        self.config = resolve_config(config)
+
+    def reset(self) -> None:
+        """Forget per-episode state (the shield itself is stateless between steps)."""
+
+    def filter(self, positions: NDArray, velocities: NDArray, u_nominal: NDArray) -> ShieldOutput:
+        """Return certified commands for nominal forces ``u_nominal`` (N, 2) at the given state."""
+        n = self.scenario.n_agents
+        positions = np.asarray(positions, dtype=np.float64)
+        velocities = np.asarray(velocities, dtype=np.float64)
+        u_nominal = np.asarray(u_nominal, dtype=np.float64)
+        for name, arr in (("positions", positions), ("velocities", velocities),
+                          ("u_nominal", u_nominal)):
+            if arr.shape != (n, 2):
+                raise ConfigError(f"{name} must have shape ({n}, 2), got {arr.shape}")
+        if self.mode == "none":
+            certs = [Certificate(mode="none", certified=False, converged=False, feasible=False)
+                     for _ in range(n)]
+            return ShieldOutput(u_nominal.copy(), np.zeros((n, 2)), certs)
+        raise NotImplementedError(f"shield mode {self.mode!r} is being implemented")
