@@ -1,0 +1,139 @@
+"""High-order CBF rows per (agent, obstacle) pair (ccbf-math §4.3, §4.4).
+
+Every function broadcasts over a leading axis of rows: one row per (agent i, sensed obstacle o)
+pair. Inputs are already gathered per row (``d = p_i - p_o`` etc.).
+
+=========  ===========  =======  ==========================================================
+symbol     code         shape    meaning
+=========  ===========  =======  ==========================================================
+h          h            (R,)     ||d||^2 - r^2, safe set h >= 0
+phi^1      phi1         (R,)     2 d.v_i + alpha0 h (first barrier of the chain)
+psi        psi          (R,)     L_f phi1 (with the factor 2 restored, §4.1)
+L_g phi1   -2 d         (R, 2)   under g_bar = -g, sign corrected (§4.1)
+1st row    G1, h1       (R,2),R  G1 u_i^s <= h1  <=>  phi^2 = psi - 2 d.u^s + alpha1 phi1 >= 0
+B_{i,o}    B            (R, 2)   coefficient of u_i^s in Phi (§4.3)
+q_{i,o}    q            (R,)     remaining terms of Phi
+a_{ij,o}   a            (R,2)    velocity-level effect of neighbour j: -dpsi/dp_j (§4.3)
+=========  ===========  =======  ==========================================================
+
+Phi = phi1'' + beta phi1' + alpha1 alpha2 phi1 = B u_i^s + q + sum_j A_ij u_j^s with
+beta = alpha1 + alpha2 and A_ij = scale * a_ij (scale tau or 1/tau, §8.5).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Linear class-K gains alpha0, alpha1, alpha2 of the barrier chain [1/s]."""
+
+    alpha0: float
+    alpha1: float
+    alpha2: float
+
+    @property
+    def beta(self) -> float:
+        """beta = alpha1 + alpha2 (ccbf-math §4.2)."""
+        return self.alpha1 + self.alpha2
+
+
+@dataclass
+class RowTerms:
+    """Barrier values and constraint rows for a batch of R (agent, obstacle) pairs."""
+
+    h: FloatArray
+    phi1: FloatArray
+    psi: FloatArray
+    G1: FloatArray
+    h1: FloatArray
+    B: FloatArray
+    q: FloatArray
+
+
+def _dot(x: FloatArray, y: FloatArray) -> FloatArray:
+    return np.einsum("rk,rk->r", x, y)
+
+
+def obstacle_rows(d: FloatArray, v: FloatArray, a_bar: FloatArray, SV: FloatArray,
+                  b_over_m: FloatArray, inv_m: FloatArray, r: FloatArray, g: Gains) -> RowTerms:
+    """Rows of agent i against a static obstacle (ccbf-math §4.3).
+
+    Parameters
+    ----------
+    d : (R, 2) p_i - p_o.
+    v : (R, 2) v_i.
+    a_bar : (R, 2) drift acceleration of agent i (formation + nominal).
+    SV : (R, 2) sum_j S_ij (v_j - v_i) of agent i.
+    b_over_m, inv_m : (R,) b_i / m_i and 1 / m_i.
+    r : (R,) safety distance (plus the shield's margin).
+
+    Notes
+    -----
+    h = |d|^2 - r^2;  phi1 = 2 d.v + alpha0 h;  psi = 2|v|^2 + 2 alpha0 d.v + 2 d.a_bar.
+    First-order row: 2 d.u^s <= psi + alpha1 phi1.
+    B = -[6 v + 2 (alpha0 + beta - b_i/m_i) d].
+    q = 2 alpha0 |v|^2 + 6 v.a_bar + (2/m_i) d.SV + 2 (alpha0 - b_i/m_i) d.a_bar
+        + beta psi + alpha1 alpha2 phi1.
+    """
+    a0, beta = g.alpha0, g.beta
+    vv, dv, da = _dot(v, v), _dot(d, v), _dot(d, a_bar)
+    h = _dot(d, d) - r * r
+    phi1 = 2.0 * dv + a0 * h
+    psi = 2.0 * vv + 2.0 * a0 * dv + 2.0 * da
+    B = -(6.0 * v + (2.0 * (a0 + beta - b_over_m))[:, None] * d)
+    q = (2.0 * a0 * vv + 6.0 * _dot(v, a_bar) + 2.0 * inv_m * _dot(d, SV)
+         + 2.0 * (a0 - b_over_m) * da + beta * psi + g.alpha1 * g.alpha2 * phi1)
+    return RowTerms(h, phi1, psi, 2.0 * d, psi + g.alpha1 * phi1, B, q)
+
+
+def agent_rows(d: FloatArray, v_i: FloatArray, v_k: FloatArray, a_bar_i: FloatArray,
+               a_bar_k: FloatArray, SV: FloatArray, b_over_m: FloatArray, inv_m: FloatArray,
+               r: FloatArray, g: Gains) -> tuple[RowTerms, FloatArray]:
+    """Reciprocal-share rows of agent i against another robot k (ccbf-math §4.4).
+
+    Agent i carries phi1_ik = 2 d.v_i + alpha0 h with d = p_i - p_k; robot k carries the mirror
+    share, and the two sum to h' + 2 alpha0 h, so h >= 0 holds when both filters hold.
+    ``a_bar_k`` is k's drift (communicated by a neighbour, estimated 0 for a non-neighbour).
+
+    Returns
+    -------
+    terms : the rows; first-order row 2 d.u_i^s <= psi + alpha1 phi1 with
+        psi = 2 w.v_i + 2 d.a_bar_i + 2 alpha0 d.w, w = v_i - v_k.
+    exact_k : (R, 2) exact acceleration-level coefficient of u_k^s in Phi: 2 v_i + 2 alpha0 d.
+    """
+    a0, beta = g.alpha0, g.beta
+    w = v_i - v_k
+    dw = _dot(d, w)
+    h = _dot(d, d) - r * r
+    phi1 = 2.0 * _dot(d, v_i) + a0 * h
+    psi = 2.0 * _dot(w, v_i) + 2.0 * _dot(d, a_bar_i) + 2.0 * a0 * dw
+    B = -(2.0 * v_i + 4.0 * w + (2.0 * (a0 + beta - b_over_m))[:, None] * d)
+    a_rel = a_bar_i - a_bar_k
+    q = (2.0 * _dot(a_rel, v_i) + 4.0 * _dot(w, a_bar_i)
+         + 2.0 * _dot(d, inv_m[:, None] * SV - b_over_m[:, None] * a_bar_i)
+         + 2.0 * a0 * _dot(w, w) + 2.0 * a0 * _dot(d, a_rel) + beta * psi
+         + g.alpha1 * g.alpha2 * phi1)
+    exact_k = 2.0 * v_i + 2.0 * a0 * d
+    return RowTerms(h, phi1, psi, 2.0 * d, psi + g.alpha1 * phi1, B, q), exact_k
+
+
+def neighbor_effect(S_ij: FloatArray, d: FloatArray, inv_m_i: float) -> FloatArray:
+    """Velocity-level neighbour coefficients a_ij,o = -(2/m_i) (S_ij d)^T (ccbf-math §4.3).
+
+    Parameters
+    ----------
+    S_ij : (n, 2, 2) stiffness blocks of agent i towards its n neighbours.
+    d : (K, 2) the agent's row vectors d = p_i - p_o.
+
+    Returns
+    -------
+    (K, n, 2): row o, neighbour j. Sum over all j equals 2 d^T J_i (§4.3 sanity property).
+    """
+    return -2.0 * inv_m_i * np.einsum("jab,kb->kja", S_ij, d)
