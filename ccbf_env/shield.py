@@ -21,7 +21,10 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from ccbf_env.cbf.centralized import centralized_commands
 from ccbf_env.cbf.config import PRESETS, ShieldConfig
+from ccbf_env.cbf.constraints import LocalProblem, build_local_problems
+from ccbf_env.cbf.negotiation import FinalCommand, negotiate, solve_with_fallback
 from ccbf_env.errors import ConfigError
 from ccbf_env.scenarios import Scenario
 
@@ -44,7 +47,8 @@ class Certificate:
     gamma : capability gamma* of the max-min LP (None when no LP was needed or no rows).
     min_h : smallest barrier value h = d^2 - r^2 over the sensed obstacles and robots (None if none).
     correction : (2,) safety correction [N]; applied = nominal - correction.
-    fallback : None, ``"drop_neighbor_constraints"``, ``"drop_second_order"`` or ``"box_only"``.
+    fallback : None, ``"drop_neighbor_constraints"``, ``"drop_second_order"`` (centralized),
+        ``"box_only"`` or ``"least_violation"`` (see :class:`ShieldConfig`).
     messages : messages this agent sent and received this step.
     n_constraints : first-order rows the agent enforced (sensed obstacles and robots).
     """
@@ -137,17 +141,69 @@ class SafetyShield:
         """Forget per-episode state (the shield itself is stateless between steps)."""
 
     def filter(self, positions: NDArray, velocities: NDArray, u_nominal: NDArray) -> ShieldOutput:
-        """Return certified commands for nominal forces ``u_nominal`` (N, 2) at the given state."""
+        """Certified commands for nominal forces ``u_nominal`` [N] at the given state.
+
+        Parameters
+        ----------
+        positions : (N, 2) [m]; velocities : (N, 2) [m/s]; u_nominal : (N, 2) [N].
+
+        Raises
+        ------
+        ConfigError
+            If an array has the wrong shape or a non-finite entry (the agent is named).
+        """
         n = self.scenario.n_agents
-        positions = np.asarray(positions, dtype=np.float64)
-        velocities = np.asarray(velocities, dtype=np.float64)
-        u_nominal = np.asarray(u_nominal, dtype=np.float64)
-        for name, arr in (("positions", positions), ("velocities", velocities),
-                          ("u_nominal", u_nominal)):
+        arrays = {}
+        for name, value in (("positions", positions), ("velocities", velocities),
+                            ("u_nominal", u_nominal)):
+            arr = np.asarray(value, dtype=np.float64)
             if arr.shape != (n, 2):
                 raise ConfigError(f"{name} must have shape ({n}, 2), got {arr.shape}")
+            bad = ~np.all(np.isfinite(arr), axis=1)
+            if bad.any():
+                raise ConfigError(f"{name} of agent_{int(np.argmax(bad))} is not finite: "
+                                  f"{arr[int(np.argmax(bad))]}")
+            arrays[name] = arr
+        P, V, W = arrays["positions"], arrays["velocities"], arrays["u_nominal"]
         if self.mode == "none":
             certs = [Certificate(mode="none", certified=False, converged=False, feasible=False)
                      for _ in range(n)]
-            return ShieldOutput(u_nominal.copy(), np.zeros((n, 2)), certs)
-        raise NotImplementedError(f"shield mode {self.mode!r} is being implemented")
+            return ShieldOutput(W.copy(), np.zeros((n, 2)), certs)
+        problems = build_local_problems(P, V, W, self.scenario, self.config)
+        if self.mode == "independent":
+            commands = [solve_with_fallback(p.G1, p.h1, p.G1, p.h1, p.lb, p.ub, self.config)
+                        for p in problems]
+            certs = [self._certificate(p, c) for p, c in zip(problems, commands)]
+        elif self.mode == "centralized":
+            commands = centralized_commands(problems, self.config)
+            certs = [self._certificate(p, c) for p, c in zip(problems, commands)]
+        else:
+            result = negotiate(problems, self.config)
+            commands = [a.final_command() for a in result.agents]
+            certs = []
+            for p, c, agent in zip(problems, commands, result.agents):
+                cert = self._certificate(p, c, converged=result.converged)
+                cert.rounds, cert.rounds_checked = result.rounds, result.rounds_checked
+                cert.gamma = agent.gamma
+                cert.messages = int(result.bus.sent[p.agent] + result.bus.received[p.agent])
+                cert.requests_sent = agent.requests_sent
+                cert.requests_received = agent.requests_received
+                cert.compromises = agent.compromises
+                certs.append(cert)
+        m = self.scenario.mass[:, None]
+        corrections = m * np.array([c.u for c in commands])
+        for cert, corr in zip(certs, corrections):
+            cert.correction = corr
+        return ShieldOutput(W - corrections, corrections, certs)
+
+    def _certificate(self, problem: LocalProblem, command: FinalCommand,
+                     converged: bool = True) -> Certificate:
+        return Certificate(
+            mode=self.mode,
+            certified=bool(converged and command.feasible and command.fallback is None),
+            converged=converged,
+            feasible=command.feasible,
+            min_h=float(problem.h.min()) if problem.n_rows else None,
+            fallback=command.fallback,
+            n_constraints=problem.n_rows,
+        )

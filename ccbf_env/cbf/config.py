@@ -36,6 +36,10 @@ class ShieldConfig:
     safety_margin : added to every safety distance inside the shield only [m] (§8.6), so the
         semi-implicit Euler physics stays above r - 1e-3.
     max_rounds : negotiation round cap R_max (authors' code: 12).
+    final_fallback : last stage of the fallback chain when even the box and own rows are
+        infeasible: ``"box_only"`` (§6: min ||u^s|| over the box, i.e. the clipped nominal) or
+        ``"least_violation"`` (the point in the box that violates the own first-order rows
+        least; safer, not in the paper).
     solver : qpsolvers backend for every QP and LP.
     """
 
@@ -48,6 +52,7 @@ class ShieldConfig:
     retain_share_row: bool = False
     safety_margin: float = 0.005
     max_rounds: int = 12
+    final_fallback: Literal["box_only", "least_violation"] = "box_only"
     solver: str = "daqp"
 
     def __post_init__(self) -> None:
@@ -56,6 +61,7 @@ class ShieldConfig:
             "capability_lp": ("recommended", "paper_literal"),
             "deficit": ("whole", "negative_part"),
             "box": ("additive", "total"),
+            "final_fallback": ("box_only", "least_violation"),
             "solver": SOLVERS,
         }
         for name, allowed in choices.items():

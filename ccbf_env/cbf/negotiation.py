@@ -1,0 +1,319 @@
+"""The collaborative safety algorithm: agents exchanging requests and adjustments (ccbf-math §3.3).
+
+Each :class:`NegotiatingAgent` sees only its :class:`LocalProblem` (own state, sensed obstacles
+and robots, its neighbours' influence) and the messages delivered to it. A round is
+
+    capability LP -> deficit -> S: send requests -> P: process (accept or compromise)
+    -> R: send adjustments -> U: update committed shares and constraint sets,
+
+and the negotiation stops after the first round in which no agent has a deficit (§3.3 step 7),
+or at the round cap. Fixes of §8.3 are built in: a point is never applied if it violates the
+agent's own first-order rows (P1); the base set is box ∩ own first-order rows (P2, switchable);
+both round counters are reported and a singleton responder tests new requests against its point
+before re-running the compromise with its earlier commitments hard (P5).
+
+=========  ===============  =========  ====================================================
+symbol     code             shape      meaning
+=========  ===============  =========  ====================================================
+c_bar_i    c_bar            (K_i,)     capability vector B_i u_i* + q_i
+c_bar_ij   shares[j]        (K_i,)     share committed by neighbour j (stored at requester i)
+delta_i    deficit          (K_i,)     c_bar_i - sum_j c_bar_ij
+s_ij       Request.s_ij     (K_i,)     proposed new share; j must keep A_ij u_j + s_ij >= 0
+e_ij       Adjustment.e_ij  (K_i,)     unmet part of the request (0 if accepted)
+Nc_i       constrained      set        neighbours that adjusted; later requests avoid them
+U_bar_j    constraint_rows  -          base set ∩ {A_ij u + c_bar_ij >= 0 for accepted i}
+=========  ===============  =========  ====================================================
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ccbf_env.cbf.config import ShieldConfig
+from ccbf_env.cbf.constraints import LocalProblem
+from ccbf_env.cbf.qp import least_violation_lp, max_min_lp, min_norm_point
+
+FloatArray = NDArray[np.float64]
+# A deficit entry below -DEFICIT_TOL * (1 + |c_bar|) triggers a request.
+DEFICIT_TOL = 1e-9
+# Slack [same units as the rows] within which a point counts as satisfying a row.
+ROW_TOL = 1e-7
+
+
+@dataclass(frozen=True, slots=True)
+class Request:
+    """Share proposed by requester i to neighbour j (§3.3 step S)."""
+
+    sender: int
+    receiver: int
+    s_ij: FloatArray  # (K_i,) proposed committed share
+    A_ij: FloatArray  # (K_i, 2) influence of u_j on i's rows
+
+
+@dataclass(frozen=True, slots=True)
+class Adjustment:
+    """Responder j's answer to requester i (§3.3 step R)."""
+
+    sender: int
+    receiver: int
+    e_ij: FloatArray  # (K_i,) unmet part, 0 when the request was accepted in full
+    committed: FloatArray  # (K_i,) share j now guarantees: A_ij u_j + committed >= 0
+
+
+class MessageBus:
+    """Delivers messages between formation neighbours and counts them per agent."""
+
+    def __init__(self, n_agents: int) -> None:
+        self._queue: list[Request | Adjustment] = []
+        self.sent = np.zeros(n_agents, dtype=np.int64)
+        self.received = np.zeros(n_agents, dtype=np.int64)
+
+    def send(self, message: Request | Adjustment) -> None:
+        self._queue.append(message)
+        self.sent[message.sender] += 1
+
+    def deliver(self) -> dict[int, list]:
+        """Hand every queued message to its receiver; the queue is emptied."""
+        inbox: dict[int, list] = {}
+        for msg in self._queue:
+            inbox.setdefault(msg.receiver, []).append(msg)
+            self.received[msg.receiver] += 1
+        self._queue = []
+        return inbox
+
+    @property
+    def total(self) -> int:
+        return int(self.sent.sum())
+
+
+def _satisfies(G: FloatArray, h: FloatArray, lb: FloatArray, ub: FloatArray, u: FloatArray) -> bool:
+    return bool(np.all(G @ u <= h + ROW_TOL * (1.0 + np.abs(h)))
+                and np.all(u >= lb - ROW_TOL) and np.all(u <= ub + ROW_TOL))
+
+
+@dataclass
+class FinalCommand:
+    """An agent's applied correction and how it was obtained."""
+
+    u: FloatArray
+    feasible: bool
+    fallback: str | None
+    solver_message: str = ""
+
+
+def solve_with_fallback(G: FloatArray, h: FloatArray, own_G: FloatArray, own_h: FloatArray,
+                        lb: FloatArray, ub: FloatArray, config: ShieldConfig) -> FinalCommand:
+    """Final per-agent QP (§6) with the documented fallback chain.
+
+    1. min ||u||^2 over the box, the own first-order rows and every extra row in (G, h);
+    2. ``"drop_neighbor_constraints"``: the box and own rows only (skipped if there are none);
+    3. ``config.final_fallback``: ``"box_only"``, min ||u||^2 over the box alone (the clipped
+       nominal), or ``"least_violation"``, the point in the box that violates the own rows
+       least. The box alone is always feasible, so a command always exists and is finite.
+    """
+    zero = np.zeros(lb.shape[0])
+    if _satisfies(G, h, lb, ub, zero):
+        return FinalCommand(zero, True, None)
+    res = min_norm_point(G, h, lb, ub, config.solver)
+    if res.found:
+        assert res.x is not None
+        return FinalCommand(res.x, True, None)
+    message = res.message
+    if G.shape[0] > own_G.shape[0]:
+        res = min_norm_point(own_G, own_h, lb, ub, config.solver)
+        if res.found:
+            assert res.x is not None
+            return FinalCommand(res.x, False, "drop_neighbor_constraints", message)
+    if config.final_fallback == "least_violation":
+        res, _ = least_violation_lp(-own_G, own_h, np.zeros((0, lb.shape[0])), np.zeros(0), lb,
+                                    ub, config.solver)
+        if res.found and res.x is not None:
+            return FinalCommand(res.x, False, "least_violation", message)
+    return FinalCommand(np.clip(zero, lb, ub), False, "box_only", message)
+
+
+@dataclass
+class NegotiatingAgent:
+    """One robot in the negotiation: its local problem and what it has agreed to."""
+
+    problem: LocalProblem
+    config: ShieldConfig
+    shares: dict[int, FloatArray] = field(default_factory=dict)
+    constrained: set[int] = field(default_factory=set)
+    commitments: dict[int, tuple[FloatArray, FloatArray]] = field(default_factory=dict)
+    singleton: FloatArray | None = None
+    gamma: float | None = None
+    requests_sent: int = 0
+    requests_received: int = 0
+    compromises: int = 0
+    capability_failed: bool = False
+
+    # -- the sets ------------------------------------------------------------------------
+    def base_rows(self) -> tuple[FloatArray, FloatArray]:
+        """U_i^s as rows: the own first-order rows when own_rows_in_base_set (§8.3 P2)."""
+        p = self.problem
+        if self.config.own_rows_in_base_set:
+            return p.G1, p.h1
+        return np.zeros((0, 2)), np.zeros(0)
+
+    def constraint_rows(self, exclude: frozenset[int] = frozenset()) -> tuple[FloatArray, FloatArray]:
+        """U_bar_i^s: base rows plus -A_ki u <= s_ki for every accepted requester k."""
+        G, h = self.base_rows()
+        extra = [(A, s) for k, (A, s) in self.commitments.items() if k not in exclude]
+        if not extra:
+            return G, h
+        return (np.vstack([G, *(-A for A, _ in extra)]),
+                np.concatenate([h, *(s for _, s in extra)]))
+
+    # -- step 1-3: capability, deficit, requests -----------------------------------------
+    def capability(self) -> FloatArray | None:
+        """c_bar_i = B_i u_i* + q_i from the max-min LP over U_bar_i (§5); None: no deficit."""
+        p, cfg = self.problem, self.config
+        if p.n_rows == 0:
+            return None
+        G, h = self.constraint_rows()
+        zero = np.zeros(2)
+        if self.singleton is not None:
+            u_star = self.singleton
+            c_bar = p.B @ u_star + p.q
+            self.gamma = float(c_bar.min())
+            return c_bar
+        # Shortcut (§8.8): with the recommended LP, gamma* >= min q when u = 0 is admissible.
+        if (cfg.capability_lp == "recommended" and not self.shares and p.q.min() >= 0.0
+                and _satisfies(G, h, p.lb, p.ub, zero)):
+            return None
+        q_lp = p.q if cfg.capability_lp == "recommended" else np.zeros_like(p.q)
+        res, gamma = max_min_lp(p.B, q_lp, G, h, p.lb, p.ub, cfg.solver)
+        if not res.found:
+            # The agent cannot meet its own set: it sends nothing and its final QP falls back.
+            self.capability_failed = True
+            return None
+        assert res.x is not None
+        c_bar = p.B @ res.x + p.q
+        self.gamma = gamma
+        return c_bar
+
+    def make_requests(self, c_bar: FloatArray | None) -> list[Request]:
+        """Step S: split a deficit over the unconstrained neighbours by influence weight."""
+        p = self.problem
+        if c_bar is None or p.neighbors.size == 0:
+            return []
+        committed = sum(self.shares.values(), np.zeros_like(c_bar))
+        deficit = c_bar - committed
+        if deficit.min() >= -DEFICIT_TOL * (1.0 + np.abs(c_bar).max()):
+            return []
+        if self.config.deficit == "negative_part":
+            deficit = np.minimum(deficit, 0.0)
+        targets = [int(j) for j in p.neighbors if int(j) not in self.constrained]
+        if not targets:
+            self.constrained.clear()
+            targets = [int(j) for j in p.neighbors]
+        blocks = {j: p.A_block(j) for j in targets}
+        weights = np.array([np.abs(blocks[j]).sum(axis=1).mean() for j in targets])
+        if weights.sum() <= 1e-12:
+            weights = np.ones(len(targets))
+        weights = weights / weights.sum()
+        out = []
+        for j, w in zip(targets, weights):
+            base = self.shares.get(j, np.zeros_like(c_bar))
+            out.append(Request(p.agent, j, base + w * deficit, blocks[j]))
+        self.requests_sent += len(out)
+        return out
+
+    # -- step 4: process -----------------------------------------------------------------
+    def process(self, requests: list[Request]) -> list[Adjustment]:
+        """Step P: accept the requests jointly if feasible, else one least-violation compromise."""
+        p, cfg = self.problem, self.config
+        self.requests_received += len(requests)
+        senders = frozenset(r.sender for r in requests)
+        kept_G, kept_h = self.constraint_rows(exclude=senders)
+        new_G = np.vstack([-r.A_ij for r in requests])
+        new_h = np.concatenate([r.s_ij for r in requests])
+        all_G, all_h = np.vstack([kept_G, new_G]), np.concatenate([kept_h, new_h])
+        if self.singleton is not None:
+            accept = _satisfies(new_G, new_h, p.lb, p.ub, self.singleton)
+        else:
+            accept = min_norm_point(all_G, all_h, p.lb, p.ub, cfg.solver).found
+        if accept:
+            for r in requests:
+                self.commitments[r.sender] = (r.A_ij, r.s_ij)
+            return [Adjustment(p.agent, r.sender, np.zeros_like(r.s_ij), r.s_ij)
+                    for r in requests]
+        u_c = self._compromise(new_G, new_h, kept_G, kept_h)
+        self.singleton = u_c
+        self.compromises += 1
+        out = []
+        for r in requests:
+            slack = r.A_ij @ u_c + r.s_ij
+            unmet = np.maximum(-slack, 0.0)
+            committed = r.s_ij + unmet
+            self.commitments[r.sender] = (r.A_ij, committed)
+            out.append(Adjustment(p.agent, r.sender, unmet, committed))
+        return out
+
+    def _compromise(self, new_G: FloatArray, new_h: FloatArray, kept_G: FloatArray,
+                    kept_h: FloatArray) -> FloatArray:
+        p, solver = self.problem, self.config.solver
+        base_G, base_h = self.base_rows()
+        for G, h in ((kept_G, kept_h), (base_G, base_h), (np.zeros((0, 2)), np.zeros(0))):
+            res, _ = least_violation_lp(-new_G, new_h, G, h, p.lb, p.ub, solver)
+            if res.found:
+                assert res.x is not None
+                return res.x
+        return np.clip(np.zeros(2), p.lb, p.ub)
+
+    # -- step 5: receive -----------------------------------------------------------------
+    def receive(self, adjustments: list[Adjustment]) -> None:
+        """Step R/U at the requester: record committed shares, mark neighbours that adjusted."""
+        for adj in adjustments:
+            self.shares[adj.sender] = adj.committed
+            if adj.e_ij.max() > ROW_TOL:
+                self.constrained.add(adj.sender)
+
+    # -- final control -------------------------------------------------------------------
+    def final_command(self) -> FinalCommand:
+        """Final QP (§6) over U_bar_i ∩ own rows; a singleton is applied only if safe (P1)."""
+        p, cfg = self.problem, self.config
+        G, h = self.constraint_rows()
+        if not cfg.own_rows_in_base_set:
+            G, h = np.vstack([p.G1, G]), np.concatenate([p.h1, h])
+        if cfg.retain_share_row and self.shares:
+            committed = sum(self.shares.values())
+            G, h = np.vstack([G, -p.B]), np.concatenate([h, p.q - committed])
+        if self.singleton is not None and _satisfies(p.G1, p.h1, p.lb, p.ub, self.singleton):
+            return FinalCommand(self.singleton, True, None)
+        return solve_with_fallback(G, h, p.G1, p.h1, p.lb, p.ub, cfg)
+
+
+@dataclass
+class NegotiationResult:
+    """What the rounds produced, before the final QPs."""
+
+    agents: list[NegotiatingAgent]
+    converged: bool
+    rounds: int
+    rounds_checked: int
+    bus: MessageBus
+
+
+def negotiate(problems: list[LocalProblem], config: ShieldConfig) -> NegotiationResult:
+    """Run Algorithm 1 with SPRU rounds (§3.3) until no deficit remains or the round cap."""
+    agents = [NegotiatingAgent(p, config) for p in problems]
+    bus = MessageBus(len(problems))
+    rounds = 0
+    for r in range(1, config.max_rounds + 1):
+        requests = [req for a in agents for req in a.make_requests(a.capability())]
+        if not requests:
+            return NegotiationResult(agents, True, rounds, r, bus)
+        rounds = r
+        for req in requests:
+            bus.send(req)
+        for j, inbox in bus.deliver().items():
+            for adj in agents[j].process(inbox):
+                bus.send(adj)
+        for i, inbox in bus.deliver().items():
+            agents[i].receive(inbox)
+    return NegotiationResult(agents, False, rounds, config.max_rounds, bus)
