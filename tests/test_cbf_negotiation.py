@@ -1,0 +1,127 @@
+"""SPRU toy cases of ccbf-math §7.4 on hand-built local problems."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ccbf_env.cbf.config import ShieldConfig
+from ccbf_env.cbf.constraints import LocalProblem
+from ccbf_env.cbf.negotiation import MessageBus, Request, negotiate
+
+BOX = (np.array([-1.0, -1.0]), np.array([1.0, 1.0]))
+
+
+def toy(agent, neighbors, B=None, q=None, A=None):
+    """A local problem with capability rows (B, q), neighbour blocks A and no first-order rows
+    that bind (h1 large), so only the negotiation is exercised."""
+    B = np.zeros((0, 2)) if B is None else np.asarray(B, float)
+    K = B.shape[0]
+    q = np.zeros(K) if q is None else np.asarray(q, float)
+    nb = np.asarray(neighbors, dtype=np.int64)
+    prob = LocalProblem(
+        agent=agent, lb=BOX[0].copy(), ub=BOX[1].copy(), G1=np.zeros((K, 2)),
+        h1=np.full(K, 1e3), B=B, q=q, h=np.ones(K), labels=np.arange(K, dtype=np.int64),
+        neighbors=nb, _d=np.zeros((K, 2)), _S=np.zeros((nb.size, 2, 2)), _inv_m=1.0,
+        _scale=1.0, _exact=np.zeros((K, 2)),
+    )
+    prob._A = np.zeros((K, nb.size, 2)) if A is None else np.asarray(A, float)
+    return prob
+
+
+def test_no_deficit_sends_nothing_and_counts_one_checked_round():
+    probs = [toy(0, [1], B=[[1.0, 0.0]], q=[5.0], A=[[[0.0, 1.0]]]), toy(1, [0])]
+    res = negotiate(probs, ShieldConfig())
+    assert res.converged and res.rounds == 0 and res.rounds_checked == 1 and res.bus.total == 0
+
+
+def test_feasible_request_is_accepted_and_closes_the_deficit():
+    # Agent 0 alone reaches gamma* = 1 - 5 = -4; agent 1 can raise the row by 10 u_1y.
+    probs = [toy(0, [1], B=[[1.0, 0.0]], q=[-5.0], A=[[[0.0, 10.0]]]), toy(1, [0])]
+    res = negotiate(probs, ShieldConfig())
+    a0, a1 = res.agents
+    assert res.converged and res.rounds == 1 and res.rounds_checked == 2  # §8.3 P5
+    assert a0.gamma is not None and np.isclose(a0.gamma, -4.0)
+    np.testing.assert_allclose(a0.shares[1], [-4.0])  # the whole deficit committed by j
+    assert a1.commitments.keys() == {0} and a1.singleton is None
+    assert a0.requests_sent == 1 and a1.requests_received == 1 and a1.compromises == 0
+    # Deficit next round: c_bar - sum_j c_bar_ij = -4 - (-4) = 0.
+    c_bar = a0.capability()
+    np.testing.assert_allclose(c_bar - a0.shares[1], [0.0], atol=1e-9)
+    # Agent 1's final QP honours the commitment: 10 u_y - 4 >= 0 at minimal norm.
+    cmd = a1.final_command()
+    assert cmd.feasible and cmd.fallback is None
+    np.testing.assert_allclose(cmd.u, [0.0, 0.4], atol=1e-7)
+    # Phi_0 >= 0 holds at agent 0's capability point u_0* = (1, .) ...
+    np.testing.assert_allclose(c_bar + probs[0].A[:, 0] @ cmd.u, [0.0], atol=1e-7)
+    # ... but its minimal-norm QP picks u_0 = 0, where Phi_0 = -1 (§3.3: default off) ...
+    u0 = a0.final_command().u
+    np.testing.assert_allclose(probs[0].B @ u0 + probs[0].q + probs[0].A[:, 0] @ cmd.u, [-1.0],
+                               atol=1e-7)
+
+
+def test_retained_share_row_certifies_phi_at_the_applied_commands():
+    probs = [toy(0, [1], B=[[1.0, 0.0]], q=[-5.0], A=[[[0.0, 10.0]]]), toy(1, [0])]
+    res = negotiate(probs, ShieldConfig(retain_share_row=True))
+    u0, u1 = (a.final_command().u for a in res.agents)
+    assert (probs[0].B @ u0 + probs[0].q + probs[0].A[:, 0] @ u1)[0] >= -1e-7
+
+
+def test_conflicting_requests_give_adjustment_and_mark_constrained():
+    # Agents 0 and 2 pull agent 1's u_y in opposite directions, beyond what it can give both.
+    probs = [
+        toy(0, [1], B=[[1.0, 0.0]], q=[-5.0], A=[[[0.0, 10.0]]]),
+        toy(1, [0, 2]),
+        toy(2, [1], B=[[1.0, 0.0]], q=[-5.0], A=[[[0.0, -10.0]]]),
+    ]
+    res = negotiate(probs, ShieldConfig(max_rounds=5))
+    a0, a1, a2 = res.agents
+    assert a1.compromises >= 1 and a1.singleton is not None
+    np.testing.assert_allclose(a1.singleton[1], 0.0, atol=1e-9)  # equidistant compromise
+    assert 1 in a0.constrained or 1 in a2.constrained or res.rounds == 5
+    # Unmet requests repeat; the cap ends the negotiation and it is reported as such.
+    assert not res.converged and res.rounds == 5 and res.rounds_checked == 5
+
+
+def test_adjustment_marks_requester_constrained_in_first_round():
+    probs = [
+        toy(0, [1], B=[[1.0, 0.0]], q=[-5.0], A=[[[0.0, 10.0]]]),
+        toy(1, [0, 2]),
+        toy(2, [1], B=[[1.0, 0.0]], q=[-5.0], A=[[[0.0, -10.0]]]),
+    ]
+    res = negotiate(probs, ShieldConfig(max_rounds=1))
+    a0, a1, a2 = res.agents
+    assert 1 in a0.constrained and 1 in a2.constrained
+    # The committed share is what the compromise point delivers: A u_c + committed = 0 here.
+    np.testing.assert_allclose(a0.shares[1], [0.0], atol=1e-9)
+
+
+def test_requests_split_by_influence_weight():
+    # Neighbour 1 has 3x the influence of neighbour 2: it is asked for 3/4 of the deficit.
+    probs = [toy(0, [1, 2], B=[[1.0, 0.0]], q=[-5.0], A=[[[0.0, 30.0], [0.0, 10.0]]]),
+             toy(1, [0]), toy(2, [0])]
+    res = negotiate(probs, ShieldConfig())
+    a0 = res.agents[0]
+    assert res.converged
+    np.testing.assert_allclose(a0.shares[1], [-3.0])
+    np.testing.assert_allclose(a0.shares[2], [-1.0])
+
+
+def test_negative_part_deficit_never_spends_slack():
+    # Row 0 has a deficit, row 1 slack; "negative_part" asks only for row 0.
+    A = [[[0.0, 10.0]], [[0.0, 10.0]]]
+    probs = [toy(0, [1], B=[[1.0, 0.0], [0.0, 0.0]], q=[-5.0, 3.0], A=A), toy(1, [0])]
+    whole = negotiate(probs, ShieldConfig()).agents[0].shares[1]
+    probs = [toy(0, [1], B=[[1.0, 0.0], [0.0, 0.0]], q=[-5.0, 3.0], A=A), toy(1, [0])]
+    neg = negotiate(probs, ShieldConfig(deficit="negative_part")).agents[0].shares[1]
+    np.testing.assert_allclose(whole, [-4.0, 3.0])
+    np.testing.assert_allclose(neg, [-4.0, 0.0])
+
+
+def test_message_bus_counts_and_delivers():
+    bus = MessageBus(3)
+    bus.send(Request(0, 1, np.zeros(1), np.zeros((1, 2))))
+    bus.send(Request(2, 1, np.zeros(1), np.zeros((1, 2))))
+    inbox = bus.deliver()
+    assert list(inbox) == [1] and len(inbox[1]) == 2
+    assert bus.total == 2 and bus.received.tolist() == [0, 2, 0]
+    assert bus.deliver() == {}

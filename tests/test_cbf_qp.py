@@ -1,0 +1,106 @@
+"""QP/LP layer against independent solvers: scipy's linprog, a brute-force grid, quadprog."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import qpsolvers
+from scipy.optimize import linprog
+
+from ccbf_env.cbf.qp import least_violation_lp, max_min_lp, min_norm_point
+
+BOX_LB, BOX_UB = np.array([-15.0, -15.0]), np.array([15.0, 15.0])
+
+
+def random_rows(rng, k):
+    return rng.normal(size=(k, 2)) * rng.uniform(1, 50), rng.normal(size=k) * 100
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_max_min_lp_matches_linprog_and_grid(seed):
+    rng = np.random.default_rng(seed)
+    B, q = random_rows(rng, int(rng.integers(1, 8)))
+    G, h = random_rows(rng, 2)
+    h = np.abs(h) + 1.0  # the origin is admissible, so the set is non-empty
+    res, gamma = max_min_lp(B, q, G, h, BOX_LB, BOX_UB)
+    assert res.found
+    # linprog oracle with free bounds on gamma (its default x >= 0 is the authors' bug).
+    K = B.shape[0]
+    ref = linprog(np.array([-1.0, 0, 0]),
+                  A_ub=np.block([[np.ones((K, 1)), -B], [np.zeros((2, 1)), G]]),
+                  b_ub=np.concatenate([q, h]),
+                  bounds=[(None, None), (-15, 15), (-15, 15)], method="highs")
+    assert ref.status == 0
+    np.testing.assert_allclose(gamma, -ref.fun, rtol=1e-7, atol=1e-6)
+    u = res.x
+    np.testing.assert_allclose((B @ u + q).min(), gamma, rtol=1e-7, atol=1e-6)
+    # Brute force: no admissible grid point does better than gamma*.
+    xs = np.linspace(-15, 15, 121)
+    grid = np.stack(np.meshgrid(xs, xs), axis=-1).reshape(-1, 2)
+    admissible = np.all(grid @ G.T <= h, axis=1)
+    best_grid = (grid[admissible] @ B.T + q).min(axis=1).max()
+    assert best_grid <= gamma + 1e-6
+    lipschitz = np.abs(B).sum(axis=1).max()
+    assert gamma - best_grid <= lipschitz * (xs[1] - xs[0])
+
+
+def test_paper_literal_lp_is_nonnegative_when_origin_admissible():
+    # gamma <= B u alone: u = 0 gives gamma = 0, so gamma* >= 0 (why §5 recommends + q).
+    rng = np.random.default_rng(3)
+    B, _ = random_rows(rng, 5)
+    _, gamma = max_min_lp(B, np.zeros(5), np.zeros((0, 2)), np.zeros(0), BOX_LB, BOX_UB)
+    assert gamma >= -1e-9
+
+
+def test_max_min_lp_reports_infeasible_set():
+    G = np.array([[1.0, 0.0], [-1.0, 0.0]])
+    h = np.array([-1.0, -1.0])  # u_x <= -1 and u_x >= 1
+    res, gamma = max_min_lp(np.eye(2), np.zeros(2), G, h, BOX_LB, BOX_UB)
+    assert res.status == "infeasible" and res.x is None and np.isnan(gamma)
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_min_norm_point_daqp_agrees_with_quadprog(seed):
+    rng = np.random.default_rng(100 + seed)
+    G, h = random_rows(rng, int(rng.integers(1, 10)))
+    x0 = rng.uniform(-10, 10, size=2)
+    h = G @ x0 + np.abs(h) * 0.01  # x0 is feasible
+    a = min_norm_point(G, h, BOX_LB, BOX_UB, "daqp")
+    b = min_norm_point(G, h, BOX_LB, BOX_UB, "quadprog")
+    assert a.found and b.found
+    np.testing.assert_allclose(a.x, b.x, atol=1e-6)
+    assert np.linalg.norm(a.x) <= np.linalg.norm(x0) + 1e-9
+
+
+@pytest.mark.parametrize("solver", ["daqp", "quadprog"])
+def test_min_norm_point_infeasible_is_a_status(solver):
+    G = np.array([[1.0, 0.0]])
+    res = min_norm_point(G, np.array([-20.0]), BOX_LB, BOX_UB, solver)  # u_x <= -20 outside box
+    assert res.status == "infeasible" and not res.found
+
+
+def test_least_violation_lp_is_equidistant_for_conflicting_rows():
+    # u_y >= 0.4 and u_y <= -0.4 cannot both hold: the compromise splits the violation.
+    A = np.array([[0.0, 10.0], [0.0, -10.0]])
+    s = np.array([-4.0, -4.0])
+    res, t = least_violation_lp(A, s, np.zeros((0, 2)), np.zeros(0), BOX_LB, BOX_UB)
+    assert res.found
+    np.testing.assert_allclose(res.x[1], 0.0, atol=1e-9)
+    np.testing.assert_allclose(t, -0.4, atol=1e-9)
+
+
+def test_backend_exception_becomes_error_status(monkeypatch):
+    def broken(*_a, **_k):
+        raise RuntimeError("segfault-ish")
+
+    monkeypatch.setattr(qpsolvers, "solve_qp", broken)
+    res = min_norm_point(np.array([[1.0, 0.0]]), np.array([-1.0]), BOX_LB, BOX_UB)
+    assert res.status == "error" and "segfault-ish" in res.message
+
+
+def test_backend_garbage_becomes_error_status(monkeypatch):
+    monkeypatch.setattr(qpsolvers, "solve_qp", lambda *_a, **_k: np.array([np.nan, 0.0]))
+    assert min_norm_point(np.array([[1.0, 0.0]]), np.array([-1.0]), BOX_LB, BOX_UB).status == "error"
+    # A finite point that violates the rows is garbage too.
+    monkeypatch.setattr(qpsolvers, "solve_qp", lambda *_a, **_k: np.array([5.0, 0.0]))
+    assert min_norm_point(np.array([[1.0, 0.0]]), np.array([-1.0]), BOX_LB, BOX_UB).status == "error"
