@@ -1,0 +1,167 @@
+"""SafetyShield as a standalone filter: certificates, properties on random states, faults."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import qpsolvers
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from ccbf_env import ConfigError, SafetyShield, Scenario, ShieldConfig, make_scenario
+from ccbf_env.cbf.centralized import joint_rows
+from ccbf_env.cbf.constraints import build_local_problems
+
+MODES = ("independent", "centralized", "collaborative")
+
+
+def random_state(seed: int, n_agents: int | None = None):
+    """A valid random scenario with robots close to obstacles and each other, moving fast."""
+    rng = np.random.default_rng(seed)
+    n = n_agents or int(rng.integers(3, 7))
+    while True:
+        pos = rng.uniform(-4, 4, size=(n, 2))
+        obs = np.column_stack([rng.uniform(-5, 5, size=(6, 2)), np.ones(6)])
+        d_ag = np.linalg.norm(pos[:, None] - pos[None], axis=-1) + 10 * np.eye(n)
+        d_ob = np.linalg.norm(pos[:, None] - obs[None, :, :2], axis=-1)
+        if d_ag.min() > 1.1 and d_ob.min() > 1.1:
+            break
+    scen = Scenario(
+        initial_positions=pos, initial_velocities=rng.normal(size=(n, 2)) * 3.0,
+        obstacles=obs, rest_length=np.linalg.norm(pos[:, None] - pos[None], axis=-1) * 0.8,
+        spring_constant=rng.uniform(1, 30), alpha0=5.0, alpha1=5.0, alpha2=5.0, goal=None,
+    )
+    u_nom = rng.uniform(-1, 1, size=(n, 2)) * scen.u_max
+    return scen, u_nom
+
+
+def corrections_in_accel(scen, out):
+    return out.corrections / scen.mass[:, None]
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 10**6), mode=st.sampled_from(MODES))
+def test_certified_commands_satisfy_every_first_order_row_and_the_box(seed, mode):
+    scen, u_nom = random_state(seed)
+    shield = SafetyShield(scen, mode=mode)
+    out = shield.filter(scen.initial_positions, scen.initial_velocities, u_nom)
+    assert np.all(np.isfinite(out.u_applied))
+    np.testing.assert_allclose(out.u_applied, u_nom - out.corrections)
+    problems = build_local_problems(scen.initial_positions, scen.initial_velocities, u_nom, scen,
+                                    shield.config)
+    u_s = corrections_in_accel(scen, out)
+    for p, cert in zip(problems, out.certificates):
+        assert cert.certified == (cert.converged and cert.feasible and cert.fallback is None)
+        # The box always holds, certified or not.
+        assert np.all(u_s[p.agent] >= p.lb - 1e-6) and np.all(u_s[p.agent] <= p.ub + 1e-6)
+        if cert.certified:
+            assert np.all(p.G1 @ u_s[p.agent] <= p.h1 + 1e-6 * (1 + np.abs(p.h1)))
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10**6))
+def test_centralized_optimum_is_never_worse_than_collaborative(seed):
+    scen, u_nom = random_state(seed)
+    P, V = scen.initial_positions, scen.initial_velocities
+    collab = SafetyShield(scen, mode="collaborative").filter(P, V, u_nom)
+    central = SafetyShield(scen, mode="centralized").filter(P, V, u_nom)
+    problems = build_local_problems(P, V, u_nom, scen, ShieldConfig())
+    G, h, lb, ub = joint_rows(problems)
+    x_collab = corrections_in_accel(scen, collab).ravel()
+    collab_admissible = np.all(G @ x_collab <= h + 1e-6 * (1 + np.abs(h)))
+    if central.certified and collab_admissible:
+        cost = lambda out: float(np.sum(corrections_in_accel(scen, out) ** 2))  # noqa: E731
+        assert cost(central) <= cost(collab) + 1e-6
+
+
+def test_paper_start_needs_no_correction_in_any_mode():
+    scen = make_scenario("paper")
+    u_nom = np.zeros((3, 2))
+    u_nom[0] = scen.leader_command
+    for mode in MODES:
+        out = SafetyShield(scen, mode=mode).filter(scen.initial_positions,
+                                                   scen.initial_velocities, u_nom)
+        assert out.certified
+        np.testing.assert_array_equal(out.u_applied, u_nom)
+        assert out.certificates[0].n_constraints == 24 + 2
+
+
+def test_robot_heading_into_obstacle_is_braked_and_certified():
+    scen = Scenario(initial_positions=[[0.0, 0.0]], initial_velocities=[[5.0, 0.0]],
+                    obstacles=[[2.0, 0.0, 1.0]], goal=None)
+    out = SafetyShield(scen, mode="independent").filter(
+        scen.initial_positions, scen.initial_velocities, [[15.0, 0.0]])
+    cert = out.certificates[0]
+    assert cert.certified and out.u_applied[0, 0] < 15.0
+    assert cert.correction[0] > 0 and cert.min_h == pytest.approx(2.0**2 - 1.005**2)
+
+
+def dragged_into_obstacle() -> Scenario:
+    """A resting robot 0.1 m outside an obstacle's safety circle, its stiff spring to robot 1
+    pulling it in at ~29 m/s^2 while it has 1 m/s^2 of authority: no safe command exists."""
+    return Scenario(initial_positions=[[0.0, 0.0], [5.0, 0.0]], obstacles=[[1.1, 0.0, 1.0]],
+                    rest_length=0.2, u_max=0.5, goal=None)
+
+
+def test_boxed_in_robot_gets_fallback_not_exception():
+    scen = dragged_into_obstacle()
+    for mode in MODES:
+        for final in ("box_only", "least_violation"):
+            shield = SafetyShield(scen, mode=mode, config=ShieldConfig(final_fallback=final))
+            out = shield.filter(scen.initial_positions, scen.initial_velocities, np.zeros((2, 2)))
+            cert = out.certificates[0]
+            assert not cert.certified and not cert.feasible and cert.fallback == final
+            assert np.all(np.isfinite(out.u_applied))
+            assert np.all(np.abs(out.u_applied) <= scen.u_max + 1e-9)
+
+
+def test_least_violation_fallback_brakes_harder_than_box_only():
+    scen = dragged_into_obstacle()
+    apply = {
+        final: SafetyShield(scen, "independent", ShieldConfig(final_fallback=final)).filter(
+            scen.initial_positions, scen.initial_velocities, np.zeros((2, 2))).u_applied[0, 0]
+        for final in ("box_only", "least_violation")
+    }
+    # box_only applies the clipped nominal (0 N); least_violation pushes away at full authority.
+    assert apply["box_only"] == 0.0 and apply["least_violation"] == pytest.approx(-0.5)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_solver_that_raises_is_caught_and_reported(monkeypatch, mode):
+    scen, u_nom = random_state(11)
+
+    def broken(*_a, **_k):
+        raise ValueError("injected solver fault")
+
+    monkeypatch.setattr(qpsolvers, "solve_qp", broken)
+    out = SafetyShield(scen, mode=mode).filter(scen.initial_positions, scen.initial_velocities,
+                                               u_nom)
+    assert np.all(np.isfinite(out.u_applied))
+    needed = [c for c in out.certificates if np.any(c.correction != 0) or c.fallback]
+    assert needed, "the random state should need the solver"
+    assert all(not c.certified and c.fallback is not None for c in needed)
+
+
+def test_bad_input_names_the_agent():
+    scen = make_scenario("paper")
+    shield = SafetyShield(scen, mode="collaborative")
+    P = scen.initial_positions.copy()
+    P[2, 1] = np.nan
+    with pytest.raises(ConfigError, match="positions of agent_2"):
+        shield.filter(P, scen.initial_velocities, np.zeros((3, 2)))
+    with pytest.raises(ConfigError, match=r"u_nominal must have shape \(3, 2\)"):
+        shield.filter(scen.initial_positions, scen.initial_velocities, np.zeros((2, 2)))
+    with pytest.raises(ConfigError, match="unknown shield"):
+        SafetyShield(scen, mode="magic")
+    with pytest.raises(ConfigError, match="unknown shield option"):
+        ShieldConfig().replace(alpha=3)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_coincident_robots_give_finite_commands(mode):
+    scen = make_scenario("paper")
+    P = scen.initial_positions.copy()
+    P[2] = P[1]
+    out = SafetyShield(scen, mode=mode).filter(P, np.zeros((3, 2)), np.zeros((3, 2)))
+    assert np.all(np.isfinite(out.u_applied))
+    assert out.certificates[1].min_h is not None and out.certificates[1].min_h < 0
