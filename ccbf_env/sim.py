@@ -1,0 +1,226 @@
+"""Pymunk world of a formation: robots, static obstacles, virtual springs and contact counting.
+
+No PettingZoo and no CBF here: :class:`FormationWorld` integrates the robots under the
+formation's spring-damper force plus a command force, and counts contacts.
+
+Physics (units: m, s, kg, N)
+----------------------------
+- Space with no gravity and no global damping (``damping = 1.0``).
+- Robots are dynamic circles of radius ``scenario.robot_radius`` and mass ``scenario.mass[i]``;
+  obstacles are static circles of radius ``scenario.obstacle_body_radii`` (the safety distance
+  minus the robot radius minus a clearance), so any contact implies a safety violation.
+  Contacts are inelastic and frictionless.
+- Each control period ``scenario.dt`` is split into ``scenario.physics_substeps`` Pymunk steps
+  of length h. Before every substep the force on robot i is re-applied (Pymunk zeroes
+  ``body.force`` after each step), the command ``u_i`` held over the period (zero-order hold)::
+
+      F_i = m_i a_i^f(p + h v, v) + u_i
+
+- Why ``p + h v``: a Pymunk step first moves positions with the current velocities, then
+  updates velocities with the forces (p' = p + h v, v' = v + h F / m). Springs evaluated at p
+  would make the coupled system explicit Euler, which is unstable for stiff, lightly damped
+  formations (``tow_help``: edge error 0.34 m growing to 3.2 m in 800 steps). Evaluated at the
+  positions Pymunk is about to move to (exact without contacts), the scheme is semi-implicit
+  (symplectic) Euler, v' = v + h a^f(p', v), and the same error decays to 0.07 m.
+- Positions, velocities and forces move between Pymunk and numpy through ``pymunk.batch`` (one
+  call per direction per substep; measured 5.5 us vs 9 us for a Python pass over 3 bodies,
+  6 us vs 53 us over 20).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pymunk
+import pymunk.batch
+from numpy.typing import NDArray
+
+from ccbf_env.scenarios import Scenario
+
+FloatArray = NDArray[np.float64]
+
+ROBOT_COLLISION_TYPE = 1
+OBSTACLE_COLLISION_TYPE = 2
+
+_STATE_FIELDS = pymunk.batch.BodyFields.POSITION | pymunk.batch.BodyFields.VELOCITY
+_FORCE_FIELDS = pymunk.batch.BodyFields.FORCE
+
+
+def formation_acceleration(positions: FloatArray, velocities: FloatArray,
+                           scenario: Scenario) -> FloatArray:
+    """Acceleration of each robot due to the virtual spring-damper formation.
+
+    .. math::
+
+        a_i^f = \\frac{1}{m_i}\\Big[\\sum_j k_{ij}\\big(1 - R_{ij}/L_{ij}\\big)(p_j - p_i)
+                 - b_i v_i\\Big], \\qquad L_{ij} = \\lVert p_j - p_i \\rVert
+
+    Parameters
+    ----------
+    positions : (N, 2) robot centres [m].
+    velocities : (N, 2) robot velocities [m/s].
+    scenario : gives ``stiffness`` k_ij [N/m], ``rest_lengths`` R_ij [m] (both zero off the
+        formation graph), ``agent_damping`` b_i [N s/m] and ``mass`` m_i [kg].
+
+    Returns
+    -------
+    (N, 2) accelerations [m/s^2].
+
+    Notes
+    -----
+    ccbf-math §4.2. Two robots at the same point (L_ij = 0) exert no spring force on each other:
+    the direction is undefined, and the result is never NaN.
+    """
+    offsets = positions[None, :, :] - positions[:, None, :]  # offsets[i, j] = p_j - p_i
+    lengths = np.linalg.norm(offsets, axis=-1)
+    rest_over_length = np.divide(scenario.rest_lengths, lengths,
+                                 out=np.zeros_like(lengths), where=lengths > 0)
+    coefficients = scenario.stiffness * (1.0 - rest_over_length)  # times a zero offset if L = 0
+    spring = np.einsum("ij,ijk->ik", coefficients, offsets)
+    damping = scenario.agent_damping[:, None] * velocities
+    return (spring - damping) / scenario.mass[:, None]
+
+
+def obstacle_distances(positions: FloatArray, obstacles: FloatArray) -> FloatArray:
+    """(N, M) centre-to-centre distances [m] from robots (N, 2) to obstacles (M, 3)."""
+    return np.linalg.norm(positions[:, None, :] - obstacles[None, :, :2], axis=-1)
+
+
+def robot_distances(positions: FloatArray) -> FloatArray:
+    """(N, N) centre-to-centre distances [m] between robots, ``inf`` on the diagonal."""
+    distances = np.linalg.norm(positions[:, None, :] - positions[None, :, :], axis=-1)
+    np.fill_diagonal(distances, np.inf)
+    return distances
+
+
+class FormationWorld:
+    """The Pymunk space of one formation episode.
+
+    Parameters
+    ----------
+    scenario : robots, obstacles, springs and time step.
+    positions : (N, 2) initial robot centres [m]; default ``scenario.initial_positions``.
+    velocities : (N, 2) initial velocities [m/s]; default ``scenario.initial_velocities``.
+
+    Attributes
+    ----------
+    space : the ``pymunk.Space``.
+    contacts_this_step : (N,) int, contacts that began during the last :meth:`step`, per robot
+        (a robot-robot contact counts for both robots).
+    contact_events_this_step : int, contacts (robot-obstacle or robot-robot pairs, each once)
+        that began during the last :meth:`step`.
+    obstacle_contacts_total, robot_contacts_total : int, robot-obstacle and robot-robot contacts
+        that began since the world was built.
+    """
+
+    def __init__(self, scenario: Scenario, positions: FloatArray | None = None,
+                 velocities: FloatArray | None = None) -> None:
+        n = scenario.n_agents
+        self.scenario = scenario
+        start_positions = scenario.initial_positions if positions is None else positions
+        start_velocities = scenario.initial_velocities if velocities is None else velocities
+        self.space = pymunk.Space()
+        self.space.gravity = (0.0, 0.0)
+        self.space.damping = 1.0
+        self._robot_of_shape: dict[pymunk.Shape, int] = {}
+        self._robot_bodies: list[pymunk.Body] = []
+        for i in range(n):
+            mass = float(scenario.mass[i])
+            body = pymunk.Body(mass, pymunk.moment_for_circle(mass, 0.0, scenario.robot_radius))
+            body.position = tuple(start_positions[i])
+            body.velocity = tuple(start_velocities[i])
+            shape = pymunk.Circle(body, scenario.robot_radius)
+            shape.collision_type = ROBOT_COLLISION_TYPE
+            shape.elasticity = 0.0
+            shape.friction = 0.0
+            self.space.add(body, shape)
+            self._robot_of_shape[shape] = i
+            self._robot_bodies.append(body)
+        for (x, y, _), radius in zip(scenario.obstacles, scenario.obstacle_body_radii,
+                                     strict=True):
+            shape = pymunk.Circle(self.space.static_body, float(radius), (float(x), float(y)))
+            shape.collision_type = OBSTACLE_COLLISION_TYPE
+            shape.elasticity = 0.0
+            shape.friction = 0.0
+            self.space.add(shape)
+        self.space.on_collision(ROBOT_COLLISION_TYPE, OBSTACLE_COLLISION_TYPE,
+                                begin=self._on_robot_obstacle_begin)
+        self.space.on_collision(ROBOT_COLLISION_TYPE, ROBOT_COLLISION_TYPE,
+                                begin=self._on_robot_robot_begin)
+
+        self._state_layout = pymunk.batch.get_body_layout(_STATE_FIELDS)
+        self._state_buffer = pymunk.batch.Buffer()
+        self._force_records = np.zeros((n, 2), dtype=np.float64)
+        self._force_buffer = pymunk.batch.Buffer()
+        self._force_buffer.set_float_buf(self._force_records.reshape(-1))
+        self._check_batch_order()
+
+        self.contacts_this_step = np.zeros(n, dtype=np.int64)
+        self.contact_events_this_step = 0
+        self.obstacle_contacts_total = 0
+        self.robot_contacts_total = 0
+        self._positions, self._velocities = self._read_state()
+
+    # -- state ----------------------------------------------------------------------------------
+    @property
+    def positions(self) -> FloatArray:
+        """(N, 2) robot centres [m] (a copy)."""
+        return self._positions.copy()
+
+    @property
+    def velocities(self) -> FloatArray:
+        """(N, 2) robot velocities [m/s] (a copy)."""
+        return self._velocities.copy()
+
+    def step(self, command_forces: FloatArray) -> None:
+        """Advance one control period ``scenario.dt`` with ``command_forces`` (N, 2) [N] held.
+
+        The formation force is recomputed before every substep, at the upcoming positions.
+        """
+        scenario = self.scenario
+        substep = scenario.dt / scenario.physics_substeps
+        mass = scenario.mass[:, None]
+        self.contacts_this_step = np.zeros(scenario.n_agents, dtype=np.int64)
+        self.contact_events_this_step = 0
+        for _ in range(scenario.physics_substeps):
+            upcoming = self._positions + substep * self._velocities  # where Pymunk moves them
+            formation = mass * formation_acceleration(upcoming, self._velocities, scenario)
+            self._force_records[:] = formation + command_forces
+            pymunk.batch.set_space_bodies(self.space, _FORCE_FIELDS, self._force_buffer)
+            self.space.step(substep)
+            self._positions, self._velocities = self._read_state()
+
+    # -- internals ------------------------------------------------------------------------------
+    def _read_state(self) -> tuple[FloatArray, FloatArray]:
+        self._state_buffer.clear()
+        pymunk.batch.get_space_bodies(self.space, _STATE_FIELDS, self._state_buffer)
+        layout = self._state_layout
+        records = np.frombuffer(self._state_buffer.float_buf(), dtype=np.float64)
+        records = records.reshape(-1, layout.float_stride)[: self.scenario.n_agents]
+        pos_offset, _ = layout[pymunk.batch.BodyFields.POSITION]
+        vel_offset, _ = layout[pymunk.batch.BodyFields.VELOCITY]
+        return (records[:, pos_offset:pos_offset + 2].copy(),
+                records[:, vel_offset:vel_offset + 2].copy())
+
+    def _check_batch_order(self) -> None:
+        """The batch records must start with the robots in insertion order (Pymunk 7.4)."""
+        ids = pymunk.batch.Buffer()
+        pymunk.batch.get_space_bodies(self.space, pymunk.batch.BodyFields.BODY_ID, ids)
+        record_ids = list(memoryview(ids.int_buf()).cast("P"))[: self.scenario.n_agents]
+        if record_ids != [body.id for body in self._robot_bodies]:
+            raise RuntimeError("pymunk.batch no longer lists dynamic bodies first in insertion "
+                               f"order (pymunk {pymunk.version}); FormationWorld needs updating")
+
+    def _on_robot_obstacle_begin(self, arbiter: pymunk.Arbiter, space: pymunk.Space,
+                                 data: object) -> None:
+        robot_shape, _ = arbiter.shapes
+        self.contacts_this_step[self._robot_of_shape[robot_shape]] += 1
+        self.contact_events_this_step += 1
+        self.obstacle_contacts_total += 1
+
+    def _on_robot_robot_begin(self, arbiter: pymunk.Arbiter, space: pymunk.Space,
+                              data: object) -> None:
+        shape_a, shape_b = arbiter.shapes
+        self.contacts_this_step[self._robot_of_shape[shape_a]] += 1
+        self.contacts_this_step[self._robot_of_shape[shape_b]] += 1
+        self.contact_events_this_step += 1
+        self.robot_contacts_total += 1

@@ -1,0 +1,10 @@
+"""Shared test set-up: headless pygame, small scenario helpers."""
+
+from __future__ import annotations
+
+import os
+
+# Headless pygame for the "human" render mode; set before anything imports pygame.
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
+os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
