@@ -1,8 +1,19 @@
-"""ccbf-env: robot formations under Pymunk physics with a collaborative CBF safety shield."""
+"""ccbf-env: robot formations under Pymunk physics with a collaborative CBF safety shield.
+
+Importing the package registers the environments (it never imports torch):
+
+- PettingZoo: ``pettingzoo.make("parallel" | "aec", "ccbf_env/formation-v0", **kw)``;
+- Gymnasium: ``gymnasium.make("ccbf_env/LeaderFormation-v0", **kw)`` and
+  ``gymnasium.make("ccbf_env/CentralFormation-v0", **kw)``.
+"""
 
 from __future__ import annotations
 
+import gymnasium
+import pettingzoo
+
 from ccbf_env.cbf.config import ShieldConfig
+from ccbf_env.env import FormationEnv
 from ccbf_env.errors import ActionError, CCBFError, ConfigError, DependencyNotInstalled, SolverError
 from ccbf_env.scenarios import SCENARIOS, Scenario, make_scenario
 from ccbf_env.shield import SHIELD_MODES, Certificate, SafetyShield, ShieldOutput
@@ -11,6 +22,27 @@ __version__ = "0.1.0"
 
 __all__ = [
     "SCENARIOS", "SHIELD_MODES", "ActionError", "CCBFError", "Certificate", "ConfigError",
-    "DependencyNotInstalled", "SafetyShield", "Scenario", "ShieldConfig", "ShieldOutput",
-    "SolverError", "__version__", "make_scenario",
+    "DependencyNotInstalled", "FormationEnv", "SafetyShield", "Scenario", "ShieldConfig",
+    "ShieldOutput", "SolverError", "__version__", "make_scenario",
 ]
+
+PETTINGZOO_ID = "ccbf_env/formation-v0"
+GYMNASIUM_IDS = {
+    "ccbf_env/LeaderFormation-v0": "ccbf_env.gym_envs:LeaderFormationEnv",
+    "ccbf_env/CentralFormation-v0": "ccbf_env.gym_envs:CentralFormationEnv",
+}
+
+
+def _register_environments() -> None:
+    """Add the environments to PettingZoo's and Gymnasium's registries (once per process)."""
+    if PETTINGZOO_ID not in pettingzoo.parallel_registry:
+        pettingzoo.register("parallel", PETTINGZOO_ID,
+                            entry_point="ccbf_env.formation_v0:parallel_env")
+    if PETTINGZOO_ID not in pettingzoo.aec_registry:
+        pettingzoo.register("aec", PETTINGZOO_ID, entry_point="ccbf_env.formation_v0:env")
+    for env_id, entry_point in GYMNASIUM_IDS.items():
+        if env_id not in gymnasium.registry:
+            gymnasium.register(id=env_id, entry_point=entry_point)
+
+
+_register_environments()
