@@ -1,0 +1,147 @@
+"""``ccbf demo``: files, metrics schema, determinism and the paper demo's safety claim."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from ccbf_env.demo import DEMO_RUNS, SAFETY_TOLERANCE, _Progress, run_demo, run_metrics, run_one
+from ccbf_env.errors import ConfigError, DependencyNotInstalled
+from ccbf_env.scenarios import make_scenario
+
+pytest.importorskip("matplotlib")
+pytest.importorskip("imageio")
+pytest.importorskip("pygame")
+
+SHORT_STEPS = 150
+FILES = ("trajectories.png", "control.png", "barriers.png", "demo.gif", "metrics.json",
+         "summary.md")
+RUN_KEYS: dict[str, type | tuple[type, ...]] = {
+    "min_obstacle_distance": float, "min_agent_distance": float, "contacts": int,
+    "steps": int, "certified_fraction": float, "rounds_max": int, "rounds_mean": float,
+    "requests": int, "compromises": int, "fallbacks": int, "final_positions": list,
+    "shield_ms_per_step_median": float, "wall_s": float, "min_obstacle_clearance": float,
+    "violation_steps": int, "followers_swapped": bool, "shield": str,
+    "shield_config": (str, type(None)),
+}
+TIMINGS = ("shield_ms_per_step_median", "wall_s")
+
+
+@pytest.fixture(scope="module")
+def short_demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
+    """Every run for SHORT_STEPS steps, with the GIF."""
+    out = tmp_path_factory.mktemp("demo")
+    return out, run_demo(out, max_cycles=SHORT_STEPS, progress=False)
+
+
+def test_short_demo_writes_every_file(short_demo: tuple[Path, dict[str, Any]]) -> None:
+    out, _ = short_demo
+    for name in FILES:
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    assert (out / "trajectories.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / "demo.gif").read_bytes()[:6] == b"GIF89a"
+
+
+def test_metrics_schema(short_demo: tuple[Path, dict[str, Any]]) -> None:
+    out, returned = short_demo
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics == returned
+    assert set(metrics) == {"scenario", "runs"}
+    assert metrics["scenario"] == "paper"
+    assert list(metrics["runs"]) == list(DEMO_RUNS)
+    for name, run in metrics["runs"].items():
+        for key, kind in RUN_KEYS.items():
+            assert isinstance(run[key], kind), (name, key, run[key])
+            assert not (kind is int and isinstance(run[key], bool)), (name, key)
+        assert run["steps"] == SHORT_STEPS
+        assert np.asarray(run["final_positions"]).shape == (3, 2)
+        assert 0.0 <= run["certified_fraction"] <= 1.0
+    assert metrics["runs"]["none"]["certified_fraction"] == 0.0
+    assert metrics["runs"]["collaborative"]["shield_config"] is None
+    assert metrics["runs"]["collaborative_paper_literal"]["shield_config"] == "paper_literal"
+
+
+def test_summary_is_self_contained(short_demo: tuple[Path, dict[str, Any]]) -> None:
+    text = (short_demo[0] / "summary.md").read_text()
+    for name in DEMO_RUNS:
+        assert f"`{name}`" in text
+    assert "## Parameters" in text and "(14, 1) N" in text
+    assert "safety_margin = 0.005 m" in text
+    assert "--steps 150" in text
+
+
+def test_demo_is_deterministic_apart_from_timings(
+        short_demo: tuple[Path, dict[str, Any]], tmp_path: Path) -> None:
+    again = run_demo(tmp_path, shields=["collaborative_paper_literal", "none"], gif=False,
+                     max_cycles=SHORT_STEPS, progress=False)
+    for name, run in again["runs"].items():
+        first = short_demo[1]["runs"][name]
+        assert {k: v for k, v in run.items() if k not in TIMINGS} == \
+            {k: v for k, v in first.items() if k not in TIMINGS}
+
+
+def test_subset_and_no_gif(tmp_path: Path) -> None:
+    metrics = run_demo(tmp_path, shields=["centralized"], gif=False, max_cycles=20,
+                       progress=False)
+    assert list(metrics["runs"]) == ["centralized"]
+    assert not (tmp_path / "demo.gif").exists()
+    assert (tmp_path / "trajectories.png").is_file()
+
+
+def test_bad_arguments_raise_config_error(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="demo runs"):
+        run_demo(tmp_path, shields=["collaborative", "cooperative"], progress=False)
+    with pytest.raises(ConfigError, match="demo runs"):
+        run_demo(tmp_path, shields=[], progress=False)
+    with pytest.raises(ConfigError, match="max_cycles"):
+        run_demo(tmp_path, max_cycles=0, progress=False)
+
+
+def test_missing_matplotlib_names_the_render_extra(tmp_path: Path,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "matplotlib.figure", None)
+    with pytest.raises(DependencyNotInstalled, match=r"ccbf-env\[render\]"):
+        run_demo(tmp_path, max_cycles=5, progress=False)
+    assert not (tmp_path / "metrics.json").exists()
+
+
+def test_progress_without_tqdm_prints_percentages(monkeypatch: pytest.MonkeyPatch,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setitem(sys.modules, "tqdm", None)
+    bar = _Progress(total=20, enabled=True)
+    bar.label("collaborative")
+    for _ in range(20):
+        bar.update()
+    bar.close()
+    lines = capsys.readouterr().err.splitlines()
+    assert lines[0] == "ccbf demo:   5% (collaborative)"
+    assert lines[-1] == "ccbf demo: 100% (collaborative)"
+    assert len(lines) == 11
+
+
+def test_paper_demo_safety_claims() -> None:
+    """The issue's acceptance on the real 1,300-step runs (ccbf-math §8.1, §8.2).
+
+    Collaborative and centralized keep every robot >= r - 1e-3 from every obstacle with zero
+    contacts; with the recommended LP no request is sent, so collaborative == independent;
+    the paper-literal preset does exchange requests and stays safe too.
+    """
+    scenario = make_scenario("paper")
+    records = {name: run_one(name) for name in
+               ("collaborative", "centralized", "independent", "collaborative_paper_literal")}
+    metrics = {name: run_metrics(record, scenario) for name, record in records.items()}
+    for name in ("collaborative", "centralized", "collaborative_paper_literal"):
+        m = metrics[name]
+        assert m["steps"] == 1300, name
+        assert m["min_obstacle_distance"] >= 1.0 - SAFETY_TOLERANCE, (name, m)
+        assert m["violation_steps"] == 0 and m["contacts"] == 0, (name, m)
+    assert metrics["collaborative"]["requests"] == 0
+    assert metrics["collaborative"]["certified_fraction"] == 1.0
+    np.testing.assert_array_equal(records["collaborative"].positions,
+                                  records["independent"].positions)
+    assert metrics["collaborative_paper_literal"]["requests"] > 0
