@@ -27,6 +27,10 @@ class ShieldConfig:
         (gamma <= B u, as printed).
     deficit : ``"whole"`` (send the whole deficit vector, as the authors' code) or
         ``"negative_part"`` (send min(delta, 0) only, so neighbours never spend the slack).
+    deficit_split : how a deficit is shared among the neighbours asked: ``"mean"`` (one weight
+        per neighbour, w_ij = mean_o ||A_ij,o||_1, the authors' code, default) or ``"per_row"``
+        (each row's deficit split by that row's influence ||A_ij,o||_1, so a neighbour is never
+        asked for a row it cannot change).
     box : ``"additive"`` (|additive command| <= u_max, authors' code, default) or ``"total"``
         (|formation + command| <= u_max, the seed's U_i^s).
     inter_agent_rows : robots within the sensing radius are obstacles too (§4.4), default on.
@@ -46,6 +50,7 @@ class ShieldConfig:
     neighbor_accel_scaling: Literal["kinematic_tau", "paper_inverse_tau"] = "kinematic_tau"
     capability_lp: Literal["recommended", "paper_literal"] = "recommended"
     deficit: Literal["whole", "negative_part"] = "whole"
+    deficit_split: Literal["mean", "per_row"] = "mean"
     box: Literal["additive", "total"] = "additive"
     inter_agent_rows: bool = True
     own_rows_in_base_set: bool = True
@@ -60,6 +65,7 @@ class ShieldConfig:
             "neighbor_accel_scaling": ("kinematic_tau", "paper_inverse_tau"),
             "capability_lp": ("recommended", "paper_literal"),
             "deficit": ("whole", "negative_part"),
+            "deficit_split": ("mean", "per_row"),
             "box": ("additive", "total"),
             "final_fallback": ("box_only", "least_violation"),
             "solver": SOLVERS,

@@ -212,10 +212,13 @@ class NegotiatingAgent:
             self.constrained.clear()
             targets = [int(j) for j in p.neighbors]
         blocks = {j: p.A_block(j) for j in targets}
-        weights = np.array([np.abs(blocks[j]).sum(axis=1).mean() for j in targets])
-        if weights.sum() <= 1e-12:
-            weights = np.ones(len(targets))
-        weights = weights / weights.sum()
+        influence = np.array([np.abs(blocks[j]).sum(axis=1) for j in targets])  # (|J|, K_i)
+        if self.config.deficit_split == "mean":
+            influence = np.repeat(influence.mean(axis=1, keepdims=True), c_bar.size, axis=1)
+        total = influence.sum(axis=0)
+        # Rows no asked neighbour can influence are split equally (nobody can help there).
+        weights = np.where(total > 1e-12, influence / np.where(total > 1e-12, total, 1.0),
+                           1.0 / len(targets))
         out = []
         for j, w in zip(targets, weights):
             base = self.shares.get(j, np.zeros_like(c_bar))
