@@ -1,0 +1,93 @@
+"""Safety claims tested as claims: whole Pymunk rollouts through the env, every shield mode.
+
+The paper demo's 1,300-step acceptance (collaborative and centralized safe, zero requests with
+the recommended LP, requests with the paper-literal preset) lives in ``test_demo.py``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from ccbf_env import formation_v0
+from ccbf_env.sim import obstacle_distances, robot_distances
+
+SAFETY_TOLERANCE = 1e-3
+
+
+@dataclass
+class Rollout:
+    min_margin: float  # smallest (distance - safety distance) to any obstacle or robot [m]
+    violation_steps: int
+    contacts: int
+    fallback_steps: int
+    requests: int
+    capped_steps: int
+    steps: int
+    final_positions: np.ndarray
+
+
+def rollout(scenario, shield, shield_config=None, **overrides) -> Rollout:
+    env = formation_v0.parallel_env(scenario=scenario, shield=shield,
+                                    shield_config=shield_config, **overrides)
+    env.reset(seed=0)
+    scen = env.unwrapped.scenario
+    lead = scen.leader_command / scen.u_max
+    actions = {a: np.zeros(2, np.float32) for a in env.possible_agents}
+    actions["agent_0"] = lead.astype(np.float32)
+    margins, violation_steps, fallback_steps, requests, capped = [], 0, 0, 0, 0
+    steps = 0
+    while env.agents:
+        _, _, _, _, infos = env.step(actions)
+        steps += 1
+        pos = np.array([infos[a]["position"] for a in env.possible_agents])
+        margin = np.inf
+        if scen.n_obstacles:
+            margin = (obstacle_distances(pos, scen.obstacles) - scen.obstacles[:, 2]).min()
+        if scen.n_agents > 1:
+            margin = min(margin, robot_distances(pos).min() - scen.agent_safety_distance)
+        margins.append(margin)
+        violation_steps += margin < -SAFETY_TOLERANCE
+        certs = [infos[a]["certificate"] for a in env.possible_agents]
+        fallback_steps += any(c["fallback"] for c in certs)
+        requests += sum(c["requests_sent"] for c in certs)
+        capped += not certs[0]["converged"] and shield == "collaborative"
+    return Rollout(float(min(margins)), violation_steps, env.unwrapped.contacts_total,
+                   fallback_steps, requests, capped, steps, pos)
+
+
+def test_paper_unfiltered_run_is_unsafe():
+    # Robots hit the obstacle bodies (radius r_io - robot_radius - clearance) and bounce off,
+    # so the violation is shallow in distance but real: contacts and steps inside r - 1e-3.
+    r = rollout("paper", "none", max_cycles=700)
+    assert r.contacts > 0 and r.violation_steps > 100 and r.min_margin < -SAFETY_TOLERANCE
+
+
+@pytest.mark.parametrize("shield", ["independent", "centralized", "collaborative"])
+def test_paper_every_shield_keeps_robots_safe(shield):
+    r = rollout("paper", shield, max_cycles=700)  # the densest part of the field
+    assert r.min_margin >= -SAFETY_TOLERANCE and r.contacts == 0 and r.fallback_steps == 0
+
+
+def test_tow_help_collaboration_is_needed_and_suffices():
+    """S-TOW-HELP (ccbf-math §8.9): the acceptance test of the negotiation."""
+    collab = rollout("tow_help", "collaborative")
+    assert collab.fallback_steps == 0 and collab.min_margin >= -SAFETY_TOLERANCE
+    assert collab.contacts == 0 and collab.requests > 0 and collab.capped_steps <= 2
+    assert np.all(collab.final_positions[:, 0] > 8.0)  # every robot got past the obstacle
+    independent = rollout("tow_help", "independent")
+    assert independent.fallback_steps > 0 and independent.violation_steps > 0
+    # The paper's 1/tau makes neighbour help look free and useless: like independent.
+    inverse = rollout("tow_help", "collaborative", shield_config="paper_literal")
+    assert inverse.fallback_steps > 0 and inverse.violation_steps > 0
+    central = rollout("tow_help", "centralized")
+    assert central.fallback_steps == 0 and central.min_margin >= -SAFETY_TOLERANCE
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_random_fields_zero_contacts_with_collaborative_shield(seed):
+    n_agents = (3, 5, 8)[seed]
+    r = rollout("random", "collaborative", n_agents=n_agents, seed=seed, max_cycles=600)
+    assert r.contacts == 0 and r.min_margin >= -SAFETY_TOLERANCE
