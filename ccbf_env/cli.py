@@ -3,6 +3,7 @@
 ``ccbf rollout`` runs the paper's nominal policy (constant leader pull, followers idle) through
 the shield and prints a summary; ``--out DIR`` saves ``summary.json`` (with the resolved
 configuration, the version and the seed) and ``--gif`` a rendered ``rollout.gif`` there.
+``ccbf demo`` reproduces the paper's demo under every shield (:mod:`ccbf_env.demo`).
 
 Exit codes: 0 success, 2 usage or configuration error (one line on stderr).
 """
@@ -19,6 +20,7 @@ from typing import Any, NoReturn
 import numpy as np
 
 from ccbf_env import __version__
+from ccbf_env.demo import add_demo_parser, demo_command
 from ccbf_env.errors import ConfigError, DependencyNotInstalled
 from ccbf_env.scenarios import SCENARIOS
 from ccbf_env.shield import SHIELD_MODES
@@ -57,6 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
                          help=f"output directory for summary.json and rollout.gif "
                               f"(default with --gif: {DEFAULT_OUT})")
     rollout.add_argument("--gif", action="store_true", help="render and write rollout.gif")
+    add_demo_parser(commands)
     return parser
 
 
@@ -71,6 +74,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return 2
     try:
+        if args.command == "demo":
+            return demo_command(args)
         summary = rollout(scenario=args.scenario, shield=args.shield, steps=args.steps,
                           seed=args.seed, out=args.out, gif=args.gif)
     except (ConfigError, DependencyNotInstalled) as exc:

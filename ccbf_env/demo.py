@@ -747,7 +747,8 @@ def _cli_arguments(out: Path, names: Iterable[str], gif: bool,
 
 
 def add_demo_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Register ``ccbf demo`` on an ``argparse`` subparsers object; sets ``func``."""
+    """Register ``ccbf demo`` on an ``argparse`` subparsers object (run it with
+    :func:`demo_command`)."""
     parser = subparsers.add_parser(
         "demo", help="reproduce the paper's 3-agent demo under every shield",
         description="Run the seed paper's 3-agent demo (13 s, Pymunk physics) with each shield "
@@ -762,7 +763,6 @@ def add_demo_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--steps", type=int, default=None, metavar="N",
                         help="steps per run (default: the scenario's 1300)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.set_defaults(func=demo_command)
     return parser
 
 

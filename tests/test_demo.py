@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from ccbf_env.cli import main
 from ccbf_env.demo import DEMO_RUNS, SAFETY_TOLERANCE, _Progress, run_demo, run_metrics, run_one
 from ccbf_env.errors import ConfigError, DependencyNotInstalled
 from ccbf_env.scenarios import make_scenario
@@ -91,6 +92,27 @@ def test_subset_and_no_gif(tmp_path: Path) -> None:
     assert list(metrics["runs"]) == ["centralized"]
     assert not (tmp_path / "demo.gif").exists()
     assert (tmp_path / "trajectories.png").is_file()
+
+
+def test_cli_demo(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "cli"
+    code = main(["demo", "--out", str(out), "--shield", "collaborative", "none", "--no-gif",
+                 "--steps", "30", "--no-progress"])
+    assert code == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert list(metrics["runs"]) == ["none", "collaborative"]
+    assert metrics["runs"]["collaborative"]["steps"] == 30
+    assert "| `collaborative` |" in capsys.readouterr().out
+    assert "`ccbf demo --out " in (out / "summary.md").read_text()
+
+
+@pytest.mark.parametrize("argv", [["demo", "--shield", "cooperative"], ["demo", "--steps", "0"],
+                                  ["demo", "--steps", "many"]])
+def test_cli_demo_usage_errors_exit_2(argv: list[str], tmp_path: Path,
+                                      capsys: pytest.CaptureFixture[str]) -> None:
+    assert main([*argv, "--out", str(tmp_path), "--no-progress"]) == 2
+    assert "error" in capsys.readouterr().err
+    assert not (tmp_path / "metrics.json").exists()
 
 
 def test_bad_arguments_raise_config_error(tmp_path: Path) -> None:
