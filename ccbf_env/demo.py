@@ -25,8 +25,8 @@ and :func:`run_demo` writes to its output folder
 - ``summary.md``: the table of runs, the parameters and how the run differs from the paper.
 
 The numbers are deterministic (the same command gives the same numbers), except the timings
-``shield_ms_per_step_median`` and ``wall_s``. matplotlib, imageio and pygame come with the
-``render`` extra: ``pip install "ccbf-env[render]"``.
+``shield_ms_per_step_median`` and ``wall_s``. matplotlib, pygame and pillow (a dependency of
+imageio) come with the ``render`` extra: ``pip install "ccbf-env[render]"``.
 """
 
 from __future__ import annotations
@@ -66,8 +66,10 @@ MAIN_RUN = "collaborative"  # the large panel of Figure 1, Figure 2 and the GIF
 COMPARISON_RUN = "none"  # shown beside the main run in the GIF
 SAFETY_TOLERANCE = 1e-3  # m: acceptance is distance >= safety distance - SAFETY_TOLERANCE
 GIF_EVERY = 10  # control periods per GIF frame (0.1 s of simulated time)
+GIF_COLOURS = 64  # palette size of the GIF
+GIF_PALETTE_SAMPLES = 8  # frames sampled to build the GIF's palette
 GIF_SEPARATOR = 3  # px of grey between the stacked GIF panels
-GIF_BAND_MARGIN = 2.5  # m of the field kept above and below the robots' paths in the GIF
+GIF_BAND_MARGIN = 4.0  # m of the field kept above and below the robots' start in the GIF
 DEFAULT_OUT = "ccbf-demo"
 RENDER_INSTALL = 'pip install "ccbf-env[render]"'
 
@@ -91,7 +93,8 @@ class RunRecord:
     contacts : robot-obstacle plus robot-robot contacts of the episode (Pymunk).
     shield_ms : (T,) wall time of each shield call [ms].
     wall_s : wall time of the whole run, rendering included [s].
-    frames : rendered (H, W, 3) uint8 frames, one every :data:`GIF_EVERY` steps (if asked for).
+    frames : rendered (H, W, 3) uint8 frames, one every :data:`GIF_EVERY` steps (if asked for),
+        cropped to :func:`gif_rows`.
     """
 
     name: str
@@ -149,7 +152,8 @@ def run_one(name: str, max_cycles: int | None = None, render: bool = False,
     ----------
     name : a key of :data:`DEMO_RUNS`.
     max_cycles : episode length in control periods; None keeps the scenario's 1,300.
-    render : keep an ``rgb_array`` frame every :data:`GIF_EVERY` steps (needs pygame).
+    render : keep an ``rgb_array`` frame every :data:`GIF_EVERY` steps (needs pygame), cropped
+        to :func:`gif_rows`.
     on_step : called after every step (progress reporting).
 
     Raises
@@ -169,7 +173,12 @@ def run_one(name: str, max_cycles: int | None = None, render: bool = False,
     agents = list(env.possible_agents)
     actions = leader_actions(env.scenario)
     positions = [np.array([infos[a]["position"] for a in agents])]
-    frames = [env.render()] if render else []
+    frames: list[NDArray[np.uint8]] = []
+    rows = slice(None)
+    if render:
+        first = env.render()
+        rows = gif_rows(env.scenario, first.shape[0])
+        frames.append(first[rows].copy())
     per_step: dict[str, list[Any]] = {key: [] for key in (
         "u_nominal", "u_applied", "certified", "converged", "fallback", "rounds", "rounds_checked",
         "requests", "compromises")}
@@ -189,7 +198,7 @@ def run_one(name: str, max_cycles: int | None = None, render: bool = False,
         per_step["compromises"].append(sum(c["compromises"] for c in certificates))
         steps += 1
         if render and steps % GIF_EVERY == 0:
-            frames.append(env.render())
+            frames.append(env.render()[rows].copy())
         if on_step is not None:
             on_step()
     contacts = env.contacts_total
@@ -441,39 +450,48 @@ def plot_barriers(records: dict[str, RunRecord], scenario: Scenario, path: Path)
     fig.savefig(path, dpi=110)
 
 
-def write_gif(records: dict[str, RunRecord], scenario: Scenario, path: Path) -> None:
-    """The main run's frames, above the comparison run's when both were rendered.
+def gif_rows(scenario: Scenario, frame_height: int) -> slice:
+    """Pixel rows of an env frame kept in the GIF: the band of :data:`GIF_BAND_MARGIN` metres
+    above and below the robots' starting y-range (the env's frames show the whole field)."""
+    _, _, y_min, y_max = view_bounds(scenario)
+    pixels_per_metre = frame_height / (y_max - y_min)
+    start_y = scenario.initial_positions[:, 1]
+    top = int((y_max - start_y.max() - GIF_BAND_MARGIN) * pixels_per_metre)
+    bottom = int(np.ceil((y_max - start_y.min() + GIF_BAND_MARGIN) * pixels_per_metre))
+    return slice(max(0, top), min(frame_height, bottom))
 
-    The env's frames show the whole obstacle field; they are cropped to the band the robots
-    travel through (their paths' y-range plus :data:`GIF_BAND_MARGIN`).
-    """
+
+def write_gif(records: dict[str, RunRecord], scenario: Scenario, path: Path) -> None:
+    """The main run's frames, above the comparison run's when both were rendered."""
     try:
-        import imageio.v3 as iio
         from PIL import Image, ImageDraw
     except ImportError as exc:
-        raise DependencyNotInstalled(f"the demo's GIF needs imageio and pillow: "
-                                     f"{RENDER_INSTALL}") from exc
+        raise DependencyNotInstalled(f"the demo's GIF needs pillow: {RENDER_INSTALL}") from exc
     main = MAIN_RUN if MAIN_RUN in records else next(iter(records))
     shown = [main] + [COMPARISON_RUN] * (COMPARISON_RUN in records and COMPARISON_RUN != main)
-    height = records[main].frames[0].shape[0]
-    _, _, y_min, y_max = view_bounds(scenario)
-    pixels_per_metre = height / (y_max - y_min)
-    ys = np.concatenate([records[name].positions[..., 1].ravel() for name in shown])
-    top = max(0, int((y_max - ys.max() - GIF_BAND_MARGIN) * pixels_per_metre))
-    bottom = min(height, int(np.ceil((y_max - ys.min() + GIF_BAND_MARGIN) * pixels_per_metre)))
-    frames = []
-    for k in range(min(len(records[name].frames) for name in shown)):
+    n_frames = min(len(records[name].frames) for name in shown)
+
+    def stacked(k: int) -> NDArray[np.uint8]:
+        """Frame k of the shown runs, labelled, stacked with a grey separator."""
         tiles = []
         for name in shown:
-            image = Image.fromarray(records[name].frames[k][top:bottom])
+            image = Image.fromarray(records[name].frames[k])
             label = "no shield (unfiltered)" if name == "none" else f"{name} shield"
             ImageDraw.Draw(image).text(
                 (6, 4), f"{label}   t = {k * GIF_EVERY * scenario.dt:.1f} s", fill=(0, 0, 0))
             tiles.append(np.asarray(image))
         separator = np.full((GIF_SEPARATOR, tiles[0].shape[1], 3), 120, dtype=np.uint8)
-        frames.append(np.concatenate([part for tile in tiles for part in (separator, tile)][1:]))
-    iio.imwrite(path, np.stack(frames), extension=".gif",
-                duration=round(1e3 * GIF_EVERY * scenario.dt), loop=0)
+        return np.concatenate([part for tile in tiles for part in (separator, tile)][1:])
+
+    # One palette for the whole GIF, from a sample of frames: 15x faster than per-frame
+    # quantisation, and no colour flicker.
+    sample = np.concatenate([stacked(k) for k in
+                             range(0, n_frames, max(1, n_frames // GIF_PALETTE_SAMPLES))])
+    palette = Image.fromarray(sample).quantize(colors=GIF_COLOURS, dither=Image.Dither.NONE)
+    images = [Image.fromarray(stacked(k)).quantize(palette=palette, dither=Image.Dither.NONE)
+              for k in range(n_frames)]
+    images[0].save(path, format="GIF", save_all=True, append_images=images[1:], loop=0,
+                   duration=round(1e3 * GIF_EVERY * scenario.dt))
 
 
 # -- summary ------------------------------------------------------------------------------------
@@ -691,7 +709,7 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, shields: Sequence[str] = tuple(D
     ConfigError
         If a run name is unknown, none is given, or ``max_cycles`` is not a positive integer.
     DependencyNotInstalled
-        If matplotlib (or, with ``gif``, pygame, imageio or pillow) is missing.
+        If matplotlib (or, with ``gif``, pygame or pillow) is missing.
     """
     names = [name for name in DEMO_RUNS if name in set(shields)]
     unknown = sorted(set(shields) - set(DEMO_RUNS))

@@ -16,7 +16,7 @@ from ccbf_env.errors import ConfigError, DependencyNotInstalled
 from ccbf_env.scenarios import make_scenario
 
 pytest.importorskip("matplotlib")
-pytest.importorskip("imageio")
+pytest.importorskip("PIL")
 pytest.importorskip("pygame")
 
 SHORT_STEPS = 150
