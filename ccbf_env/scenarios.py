@@ -123,7 +123,9 @@ class Scenario:
         set_ = object.__setattr__
         pos = self._finite_array("initial_positions", self.initial_positions)
         if pos.ndim != 2 or pos.shape[1] != 2 or pos.shape[0] < 1:
-            raise ConfigError(f"initial_positions must have shape (N, 2) with N >= 1, got {pos.shape}")
+            raise ConfigError(
+                f"initial_positions must have shape (N, 2) with N >= 1, got {pos.shape}"
+            )
         n = pos.shape[0]
         set_(self, "initial_positions", pos)
         vel = np.zeros((n, 2)) if self.initial_velocities is None else self._finite_array(
@@ -166,7 +168,8 @@ class Scenario:
             set_(self, "goal", goal)
         if self.damping_convention not in ("edge_sum", "single"):
             raise ConfigError(
-                f"damping_convention must be 'edge_sum' or 'single', got {self.damping_convention!r}"
+                "damping_convention must be 'edge_sum' or 'single', "
+                f"got {self.damping_convention!r}"
             )
         self._check_scalars()
         self._check_geometry()
@@ -361,6 +364,13 @@ def random_field(
     if n_obstacles is None:
         n_obstacles = int(round(obstacle_density * length * height))
     r_io = 1.0
+    # Centres stay 2.5 r_io apart: more discs than a hexagonal packing holds cannot fit.
+    capacity = 0.9069 * length * height / (np.pi * (1.25 * r_io) ** 2)
+    if n_obstacles > capacity:
+        raise ConfigError(
+            f"random_field: {n_obstacles} obstacles cannot fit 2.5 m apart in a "
+            f"{length:.0f} x {height:.0f} m field (at most ~{int(capacity)}); lower n_obstacles"
+        )
     start_x = starts[:, 0].max() + 4.0
     obstacles = []
     attempts = 0
@@ -372,7 +382,8 @@ def random_field(
                 f"satisfied in a {length:.0f} x {height:.0f} m field; lower n_obstacles"
             )
         p = np.array([rng.uniform(start_x, start_x + length), rng.uniform(-height / 2, height / 2)])
-        if obstacles and np.min(np.linalg.norm(np.asarray(obstacles)[:, :2] - p, axis=1)) < 2.5 * r_io:
+        placed = np.asarray(obstacles).reshape(-1, 3)[:, :2]
+        if obstacles and np.min(np.linalg.norm(placed - p, axis=1)) < 2.5 * r_io:
             continue
         if np.min(np.linalg.norm(starts - p, axis=1)) < 2.0 * r_io:
             continue
@@ -421,16 +432,16 @@ def corridor(n_agents: int = 3, gap: float = 5.0, **overrides: Any) -> Scenario:
     return Scenario(**defaults)
 
 
-def _tow(u_max_accel: float, obstacles: list[tuple[float, float]], name: str,
+def _tow(u_max_accel: float, posts: list[tuple[float, float]], label: str,
          **overrides: Any) -> Scenario:
     """Common set-up of the §8.9 stress scenarios (accelerations converted to forces, m = 0.5)."""
     mass = 0.5
     starts = np.array([[0.0, 0.0], [-2.6, 1.5], [-2.6, -1.5]])
     defaults: dict[str, Any] = dict(
-        name=name,
+        name=label,
         initial_positions=starts,
         initial_velocities=np.tile([2.0, 0.0], (3, 1)),
-        obstacles=np.array([(x, y, 1.0) for x, y in obstacles]),
+        obstacles=np.array([(x, y, 1.0) for x, y in posts]),
         mass=mass,
         spring_constant=30.0,
         rest_length=_pairwise(starts),

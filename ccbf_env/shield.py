@@ -45,7 +45,8 @@ class Certificate:
     rounds : negotiation rounds in which messages were exchanged (§8.3 P5).
     rounds_checked : rounds evaluated, including the final check round.
     gamma : capability gamma* of the max-min LP (None when no LP was needed or no rows).
-    min_h : smallest barrier value h = d^2 - r^2 over the sensed obstacles and robots (None if none).
+    min_h : smallest barrier value h = d^2 - (r + safety_margin)^2 over the sensed obstacles and
+        robots (None if none).
     correction : (2,) safety correction [N]; applied = nominal - correction.
     fallback : None, ``"drop_neighbor_constraints"``, ``"drop_second_order"`` (centralized),
         ``"box_only"`` or ``"least_violation"`` (see :class:`ShieldConfig`).
@@ -107,7 +108,7 @@ class ShieldOutput:
 
 
 def resolve_config(config: ShieldConfig | str | None) -> ShieldConfig:
-    """A ShieldConfig from an instance, a preset name (``"default"``, ``"paper_literal"``) or None."""
+    """A ShieldConfig from an instance, a preset name (``"default"``, ``"paper_literal"``), None."""
     if config is None:
         return ShieldConfig()
     if isinstance(config, ShieldConfig):
@@ -173,15 +174,15 @@ class SafetyShield:
         if self.mode == "independent":
             commands = [solve_with_fallback(p.G1, p.h1, p.G1, p.h1, p.lb, p.ub, self.config)
                         for p in problems]
-            certs = [self._certificate(p, c) for p, c in zip(problems, commands)]
+            certs = [self._certificate(p, c) for p, c in zip(problems, commands, strict=True)]
         elif self.mode == "centralized":
             commands = centralized_commands(problems, self.config)
-            certs = [self._certificate(p, c) for p, c in zip(problems, commands)]
+            certs = [self._certificate(p, c) for p, c in zip(problems, commands, strict=True)]
         else:
             result = negotiate(problems, self.config)
             commands = [a.final_command() for a in result.agents]
             certs = []
-            for p, c, agent in zip(problems, commands, result.agents):
+            for p, c, agent in zip(problems, commands, result.agents, strict=True):
                 cert = self._certificate(p, c, converged=result.converged)
                 cert.rounds, cert.rounds_checked = result.rounds, result.rounds_checked
                 cert.gamma = agent.gamma
@@ -192,7 +193,7 @@ class SafetyShield:
                 certs.append(cert)
         m = self.scenario.mass[:, None]
         corrections = m * np.array([c.u for c in commands])
-        for cert, corr in zip(certs, corrections):
+        for cert, corr in zip(certs, corrections, strict=True):
             cert.correction = corr
         return ShieldOutput(W - corrections, corrections, certs)
 

@@ -34,6 +34,7 @@ import pymunk
 import pymunk.batch
 from numpy.typing import NDArray
 
+from ccbf_env.cbf import model
 from ccbf_env.scenarios import Scenario
 
 FloatArray = NDArray[np.float64]
@@ -47,37 +48,15 @@ _FORCE_FIELDS = pymunk.batch.BodyFields.FORCE
 
 def formation_acceleration(positions: FloatArray, velocities: FloatArray,
                            scenario: Scenario) -> FloatArray:
-    """Acceleration of each robot due to the virtual spring-damper formation.
+    """(N, 2) acceleration [m/s^2] of each robot due to the virtual spring-damper formation.
 
-    .. math::
-
-        a_i^f = \\frac{1}{m_i}\\Big[\\sum_j k_{ij}\\big(1 - R_{ij}/L_{ij}\\big)(p_j - p_i)
-                 - b_i v_i\\Big], \\qquad L_{ij} = \\lVert p_j - p_i \\rVert
-
-    Parameters
-    ----------
-    positions : (N, 2) robot centres [m].
-    velocities : (N, 2) robot velocities [m/s].
-    scenario : gives ``stiffness`` k_ij [N/m], ``rest_lengths`` R_ij [m] (both zero off the
-        formation graph), ``agent_damping`` b_i [N s/m] and ``mass`` m_i [kg].
-
-    Returns
-    -------
-    (N, 2) accelerations [m/s^2].
-
-    Notes
-    -----
-    ccbf-math §4.2. Two robots at the same point (L_ij = 0) exert no spring force on each other:
-    the direction is undefined, and the result is never NaN.
+    :func:`ccbf_env.cbf.model.formation_acceleration` (ccbf-math §4.2) with the scenario's
+    ``stiffness``, ``rest_lengths``, ``agent_damping`` and ``mass``: the physics and the shield
+    share one model. Coincident robots exert no spring force on each other (never NaN).
     """
-    offsets = positions[None, :, :] - positions[:, None, :]  # offsets[i, j] = p_j - p_i
-    lengths = np.linalg.norm(offsets, axis=-1)
-    rest_over_length = np.divide(scenario.rest_lengths, lengths,
-                                 out=np.zeros_like(lengths), where=lengths > 0)
-    coefficients = scenario.stiffness * (1.0 - rest_over_length)  # times a zero offset if L = 0
-    spring = np.einsum("ij,ijk->ik", coefficients, offsets)
-    damping = scenario.agent_damping[:, None] * velocities
-    return (spring - damping) / scenario.mass[:, None]
+    return model.formation_acceleration(positions, velocities, scenario.stiffness,
+                                        scenario.rest_lengths, scenario.agent_damping,
+                                        scenario.mass)
 
 
 def obstacle_distances(positions: FloatArray, obstacles: FloatArray) -> FloatArray:

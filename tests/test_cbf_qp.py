@@ -100,7 +100,9 @@ def test_backend_exception_becomes_error_status(monkeypatch):
 
 def test_backend_garbage_becomes_error_status(monkeypatch):
     monkeypatch.setattr(qpsolvers, "solve_qp", lambda *_a, **_k: np.array([np.nan, 0.0]))
-    assert min_norm_point(np.array([[1.0, 0.0]]), np.array([-1.0]), BOX_LB, BOX_UB).status == "error"
+    res = min_norm_point(np.array([[1.0, 0.0]]), np.array([-1.0]), BOX_LB, BOX_UB)
+    assert res.status == "error"
     # A finite point that violates the rows is garbage too.
     monkeypatch.setattr(qpsolvers, "solve_qp", lambda *_a, **_k: np.array([5.0, 0.0]))
-    assert min_norm_point(np.array([[1.0, 0.0]]), np.array([-1.0]), BOX_LB, BOX_UB).status == "error"
+    res = min_norm_point(np.array([[1.0, 0.0]]), np.array([-1.0]), BOX_LB, BOX_UB)
+    assert res.status == "error"

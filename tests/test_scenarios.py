@@ -72,8 +72,17 @@ def test_random_field_graph_connected() -> None:
 
 
 def test_random_field_impossible_density() -> None:
+    # More obstacles than a packing holds: refused at once.
+    with pytest.raises(ConfigError, match="cannot fit"):
+        make_scenario("random", n_agents=3, n_obstacles=5000)
+    # Packable in principle, but random placement jams first: the sampler gives up clearly.
     with pytest.raises(ConfigError, match="could not place"):
-        make_scenario("random", n_agents=3, n_obstacles=150)
+        make_scenario("random", n_agents=3, n_obstacles=50)
+
+
+def test_stress_scenarios_accept_obstacle_and_name_overrides() -> None:
+    scen = make_scenario("tow_help", obstacles=[[6.0, -1.5, 1.0], [9.0, 1.0, 1.0]], name="two")
+    assert scen.n_obstacles == 2 and scen.name == "two" and scen.spring_constant[0, 1] == 30.0
 
 
 def test_overrides_and_unknown_names() -> None:

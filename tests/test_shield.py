@@ -50,7 +50,7 @@ def test_certified_commands_satisfy_every_first_order_row_and_the_box(seed, mode
     problems = build_local_problems(scen.initial_positions, scen.initial_velocities, u_nom, scen,
                                     shield.config)
     u_s = corrections_in_accel(scen, out)
-    for p, cert in zip(problems, out.certificates):
+    for p, cert in zip(problems, out.certificates, strict=True):
         assert cert.certified == (cert.converged and cert.feasible and cert.fallback is None)
         # The box always holds, certified or not.
         assert np.all(u_s[p.agent] >= p.lb - 1e-6) and np.all(u_s[p.agent] <= p.ub + 1e-6)

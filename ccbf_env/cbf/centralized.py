@@ -22,7 +22,9 @@ from ccbf_env.cbf.qp import min_norm_point
 FloatArray = NDArray[np.float64]
 
 
-def joint_rows(problems: list[LocalProblem]) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+def joint_rows(
+    problems: list[LocalProblem],
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """Stack every agent's rows over x = (u_0^s, ..., u_{N-1}^s): returns G, h, lb, ub."""
     n = len(problems)
     blocks_G, blocks_h = [], []

@@ -108,7 +108,8 @@ def build_local_problems(positions: FloatArray, velocities: FloatArray, u_nomina
     b_over_m = scenario.agent_damping * inv_m
     K, R = scenario.stiffness, scenario.rest_lengths
     gains = Gains(scenario.alpha0, scenario.alpha1, scenario.alpha2)
-    a_bar = formation_acceleration(P, V, K, R, scenario.agent_damping, m) + u_nominal * inv_m[:, None]
+    a_f = formation_acceleration(P, V, K, R, scenario.agent_damping, m)
+    a_bar = a_f + u_nominal * inv_m[:, None]
     S = stiffness_blocks(P, K, R)
     SV = np.einsum("ijab,ijb->ia", S, V[None, :, :] - V[:, None, :])
     lb, ub = correction_box(u_nominal, a_bar, scenario, config.box)

@@ -159,7 +159,9 @@ class NegotiatingAgent:
             return p.G1, p.h1
         return np.zeros((0, 2)), np.zeros(0)
 
-    def constraint_rows(self, exclude: frozenset[int] = frozenset()) -> tuple[FloatArray, FloatArray]:
+    def constraint_rows(
+        self, exclude: frozenset[int] = frozenset(),
+    ) -> tuple[FloatArray, FloatArray]:
         """U_bar_i^s: base rows plus -A_ki u <= s_ki for every accepted requester k."""
         G, h = self.base_rows()
         extra = [(A, s) for k, (A, s) in self.commitments.items() if k not in exclude]
@@ -220,7 +222,7 @@ class NegotiatingAgent:
         weights = np.where(total > 1e-12, influence / np.where(total > 1e-12, total, 1.0),
                            1.0 / len(targets))
         out = []
-        for j, w in zip(targets, weights):
+        for j, w in zip(targets, weights, strict=True):
             base = self.shares.get(j, np.zeros_like(c_bar))
             out.append(Request(p.agent, j, base + w * deficit, blocks[j]))
         self.requests_sent += len(out)

@@ -102,7 +102,8 @@ def max_min_lp(B: FloatArray, q: FloatArray, G: FloatArray, h: FloatArray, lb: F
 
 
 def least_violation_lp(A: FloatArray, s: FloatArray, G: FloatArray, h: FloatArray,
-                       lb: FloatArray, ub: FloatArray, solver: str = "daqp") -> tuple[QpResult, float]:
+                       lb: FloatArray, ub: FloatArray,
+                       solver: str = "daqp") -> tuple[QpResult, float]:
     """Least-violation point (ccbf-math §3.3 step P): max t s.t. (A_o u + s_o)/||A_o|| >= t.
 
     The soft rows A u + s >= 0 are normalised so the violation is a distance; the hard rows
