@@ -223,10 +223,16 @@ def run_one(name: str, max_cycles: int | None = None, render: bool = False,
 
 # -- metrics ------------------------------------------------------------------------------------
 
-def distance_series(record: RunRecord, scenario: Scenario) -> tuple[FloatArray, FloatArray,
-                                                                    FloatArray]:
-    """Distances over time [m]: (T + 1,) closest robot-obstacle centre distance, (T + 1,)
-    closest robot-obstacle clearance d - r_io, and (T + 1,) closest robot-robot distance."""
+def distance_series(record: RunRecord,
+                    scenario: Scenario) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Closest distances at every recorded state of a run.
+
+    Returns
+    -------
+    obstacle : (T + 1,) closest robot-obstacle centre distance [m].
+    clearance : (T + 1,) closest robot-obstacle clearance d - r_io [m] (negative: violated).
+    agent : (T + 1,) closest robot-robot centre distance [m] (inf with one robot).
+    """
     steps = record.positions.shape[0]
     to_obstacles = np.stack([obstacle_distances(p, scenario.obstacles) for p in record.positions])
     obstacle = to_obstacles.reshape(steps, -1).min(axis=1)
@@ -240,7 +246,7 @@ def distance_series(record: RunRecord, scenario: Scenario) -> tuple[FloatArray, 
 
 
 def followers_vertical_order(positions: FloatArray) -> NDArray[np.intp]:
-    """(T + 1, N - 1) ranks of the followers (agents 1..N-1) sorted by y, at every step."""
+    """(T + 1, N - 1) followers (agents 1..N-1, 0-based among them) in order of y, per state."""
     return np.argsort(positions[:, 1:, 1], axis=1, kind="stable")
 
 
@@ -316,7 +322,8 @@ def _new_figure(**kwargs: Any) -> Any:
 
 def _colour(index: int) -> tuple[float, float, float]:
     """Robot ``index``'s colour (the renderer's), as matplotlib RGB in [0, 1]."""
-    return tuple(c / 255.0 for c in robot_colour(index))  # type: ignore[return-value]
+    red, green, blue = robot_colour(index)
+    return red / 255.0, green / 255.0, blue / 255.0
 
 
 def _draw_field(ax: Any, record: RunRecord, scenario: Scenario, title: str,
@@ -327,16 +334,16 @@ def _draw_field(ax: Any, record: RunRecord, scenario: Scenario, title: str,
     for (x, y, r_io), body in zip(scenario.obstacles, scenario.obstacle_body_radii, strict=True):
         ax.add_patch(Circle((x, y), body, color="0.45", zorder=1))
         ax.add_patch(Circle((x, y), r_io, fill=False, color="tab:red", lw=0.8, ls="--",
-                                zorder=1))
+                            zorder=1))
     for i in range(scenario.n_agents):
         path = record.positions[:, i]
         label = "agent 0 (leader)" if i == 0 else f"agent {i}"
         ax.plot(path[:, 0], path[:, 1], color=_colour(i), lw=1.5, label=label, zorder=3)
         ax.plot(*path[0], "o", mfc="white", mec=_colour(i), ms=markersize, mew=1.5, zorder=4)
         ax.plot(*path[-1], "o", color=_colour(i), ms=markersize, zorder=4)
-    for k, marker_alpha in ((0, 0.5), (-1, 1.0)):
+    for k, outline_alpha in ((0, 0.5), (-1, 1.0)):  # formation outline at start and end
         corners = np.vstack([record.positions[k], record.positions[k][:1]])
-        ax.plot(corners[:, 0], corners[:, 1], color="0.3", lw=0.7, alpha=marker_alpha, zorder=2)
+        ax.plot(corners[:, 0], corners[:, 1], color="0.3", lw=0.7, alpha=outline_alpha, zorder=2)
     every = record.positions.reshape(-1, 2)
     x_low, y_low = every.min(axis=0) - (1.0, 2.0)
     x_high, y_high = every.max(axis=0) + (1.0, 2.0)
