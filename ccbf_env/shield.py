@@ -23,10 +23,13 @@ from numpy.typing import NDArray
 
 from ccbf_env.cbf.centralized import centralized_commands
 from ccbf_env.cbf.config import PRESETS, ShieldConfig
-from ccbf_env.cbf.constraints import LocalProblem, build_local_problems
+from ccbf_env.cbf.constraints import ConstraintBuilder
 from ccbf_env.cbf.negotiation import FinalCommand, negotiate, solve_with_fallback
 from ccbf_env.errors import ConfigError
 from ccbf_env.scenarios import Scenario
+
+# The command of an agent whose nominal already satisfies its box and every own row.
+_ZERO = FinalCommand(np.zeros(2), True, None)
 
 ShieldMode = Literal["none", "independent", "centralized", "collaborative"]
 SHIELD_MODES: tuple[str, ...] = ("none", "independent", "centralized", "collaborative")
@@ -137,6 +140,7 @@ class SafetyShield:
         self.scenario = scenario
         self.mode = mode
         self.config = resolve_config(config)
+        self._builder = ConstraintBuilder(scenario, self.config)
 
     def reset(self) -> None:
         """Forget per-episode state (the shield itself is stateless between steps)."""
@@ -170,41 +174,50 @@ class SafetyShield:
             certs = [Certificate(mode="none", certified=False, converged=False, feasible=False)
                      for _ in range(n)]
             return ShieldOutput(W.copy(), np.zeros((n, 2)), certs)
-        problems = build_local_problems(P, V, W, self.scenario, self.config)
+        step = self._builder.build(P, V, W)
+        converged, rounds, rounds_checked = True, 0, 0
+        result = None
         if self.mode == "independent":
-            commands = [solve_with_fallback(p.G1, p.h1, p.G1, p.h1, p.lb, p.ub, self.config)
-                        for p in problems]
-            certs = [self._certificate(p, c) for p, c in zip(problems, commands, strict=True)]
+            commands = []
+            for i in range(n):
+                if step.zero_admissible[i]:
+                    commands.append(_ZERO)
+                    continue
+                p = step.problem(i)
+                commands.append(solve_with_fallback(p.G1, p.h1, p.G1, p.h1, p.lb, p.ub,
+                                                    self.config))
         elif self.mode == "centralized":
-            commands = centralized_commands(problems, self.config)
-            certs = [self._certificate(p, c) for p, c in zip(problems, commands, strict=True)]
+            if np.all(step.zero_admissible & step.q_nonnegative):
+                commands = [_ZERO] * n
+            else:
+                commands = centralized_commands(step.problems(), self.config)
+        elif (self.config.capability_lp == "recommended"
+              and np.all(step.zero_admissible & step.q_nonnegative)):
+            # Nobody can have a deficit in round 1 (gamma* >= min q >= 0 at u = 0): the
+            # negotiation ends after its check round with every nominal command admissible.
+            commands, rounds_checked = [_ZERO] * n, 1
         else:
-            result = negotiate(problems, self.config)
-            commands = [a.final_command() for a in result.agents]
-            certs = []
-            for p, c, agent in zip(problems, commands, result.agents, strict=True):
-                cert = self._certificate(p, c, converged=result.converged)
-                cert.rounds, cert.rounds_checked = result.rounds, result.rounds_checked
+            result = negotiate(step.problems(), self.config)
+            commands = [agent.final_command() for agent in result.agents]
+            converged = result.converged
+            rounds, rounds_checked = result.rounds, result.rounds_checked
+        corrections = self.scenario.mass[:, None] * np.array([c.u for c in commands])
+        certs = []
+        for i, (cmd, corr) in enumerate(zip(commands, corrections, strict=True)):
+            cert = Certificate(
+                mode=self.mode,
+                certified=bool(converged and cmd.feasible and cmd.fallback is None),
+                converged=converged, feasible=cmd.feasible, rounds=rounds,
+                rounds_checked=rounds_checked,
+                min_h=float(step.min_h[i]) if step.n_rows[i] else None,
+                correction=corr, fallback=cmd.fallback, n_constraints=int(step.n_rows[i]),
+            )
+            if result is not None:
+                agent = result.agents[i]
                 cert.gamma = agent.gamma
-                cert.messages = int(result.bus.sent[p.agent] + result.bus.received[p.agent])
+                cert.messages = int(result.bus.sent[i] + result.bus.received[i])
                 cert.requests_sent = agent.requests_sent
                 cert.requests_received = agent.requests_received
                 cert.compromises = agent.compromises
-                certs.append(cert)
-        m = self.scenario.mass[:, None]
-        corrections = m * np.array([c.u for c in commands])
-        for cert, corr in zip(certs, corrections, strict=True):
-            cert.correction = corr
+            certs.append(cert)
         return ShieldOutput(W - corrections, corrections, certs)
-
-    def _certificate(self, problem: LocalProblem, command: FinalCommand,
-                     converged: bool = True) -> Certificate:
-        return Certificate(
-            mode=self.mode,
-            certified=bool(converged and command.feasible and command.fallback is None),
-            converged=converged,
-            feasible=command.feasible,
-            min_h=float(problem.h.min()) if problem.n_rows else None,
-            fallback=command.fallback,
-            n_constraints=problem.n_rows,
-        )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import daqp
 import numpy as np
 import pytest
 import qpsolvers
@@ -89,20 +90,45 @@ def test_least_violation_lp_is_equidistant_for_conflicting_rows():
     np.testing.assert_allclose(t, -0.4, atol=1e-9)
 
 
-def test_backend_exception_becomes_error_status(monkeypatch):
+@pytest.mark.parametrize("solver", ["daqp", "qpsolvers-daqp"])
+def test_backend_exception_becomes_error_status(monkeypatch, solver):
     def broken(*_a, **_k):
         raise RuntimeError("segfault-ish")
 
     monkeypatch.setattr(qpsolvers, "solve_qp", broken)
-    res = min_norm_point(np.array([[1.0, 0.0]]), np.array([-1.0]), BOX_LB, BOX_UB)
+    monkeypatch.setattr(daqp, "solve", broken)
+    res = min_norm_point(np.array([[1.0, 0.0]]), np.array([-1.0]), BOX_LB, BOX_UB, solver)
     assert res.status == "error" and "segfault-ish" in res.message
 
 
-def test_backend_garbage_becomes_error_status(monkeypatch):
-    monkeypatch.setattr(qpsolvers, "solve_qp", lambda *_a, **_k: np.array([np.nan, 0.0]))
-    res = min_norm_point(np.array([[1.0, 0.0]]), np.array([-1.0]), BOX_LB, BOX_UB)
+@pytest.mark.parametrize("solver", ["daqp", "qpsolvers-daqp"])
+def test_backend_garbage_becomes_error_status(monkeypatch, solver):
+    def returning(x):
+        monkeypatch.setattr(qpsolvers, "solve_qp", lambda *_a, **_k: x)
+        monkeypatch.setattr(daqp, "solve", lambda *_a, **_k: (x, 0.0, 1, {}))
+
+    returning(np.array([np.nan, 0.0]))
+    res = min_norm_point(np.array([[1.0, 0.0]]), np.array([-1.0]), BOX_LB, BOX_UB, solver)
     assert res.status == "error"
     # A finite point that violates the rows is garbage too.
-    monkeypatch.setattr(qpsolvers, "solve_qp", lambda *_a, **_k: np.array([5.0, 0.0]))
-    res = min_norm_point(np.array([[1.0, 0.0]]), np.array([-1.0]), BOX_LB, BOX_UB)
+    returning(np.array([5.0, 0.0]))
+    res = min_norm_point(np.array([[1.0, 0.0]]), np.array([-1.0]), BOX_LB, BOX_UB, solver)
     assert res.status == "error"
+
+
+@pytest.mark.parametrize("seed", range(30))
+def test_direct_daqp_path_gives_the_qpsolvers_answers(seed):
+    rng = np.random.default_rng(500 + seed)
+    G, h = random_rows(rng, int(rng.integers(1, 12)))
+    if seed % 3:  # two in three problems feasible, one in three possibly infeasible
+        h = G @ rng.uniform(-10, 10, size=2) + np.abs(h) * 0.01
+    direct = min_norm_point(G, h, BOX_LB, BOX_UB, "daqp")
+    via = min_norm_point(G, h, BOX_LB, BOX_UB, "qpsolvers-daqp")
+    assert direct.status == via.status
+    if direct.found:
+        np.testing.assert_allclose(direct.x, via.x, atol=1e-9)
+    B, q = random_rows(rng, 4)
+    (lp_d, g_d), (lp_v, g_v) = (max_min_lp(B, q, np.zeros((0, 2)), np.zeros(0), BOX_LB, BOX_UB,
+                                           solver) for solver in ("daqp", "qpsolvers-daqp"))
+    assert lp_d.found and lp_v.found
+    np.testing.assert_allclose(g_d, g_v, rtol=1e-9, atol=1e-9)

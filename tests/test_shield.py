@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import daqp
 import numpy as np
 import pytest
 import qpsolvers
@@ -134,6 +135,7 @@ def test_solver_that_raises_is_caught_and_reported(monkeypatch, mode):
         raise ValueError("injected solver fault")
 
     monkeypatch.setattr(qpsolvers, "solve_qp", broken)
+    monkeypatch.setattr(daqp, "solve", broken)
     out = SafetyShield(scen, mode=mode).filter(scen.initial_positions, scen.initial_velocities,
                                                u_nom)
     assert np.all(np.isfinite(out.u_applied))

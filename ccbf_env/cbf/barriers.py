@@ -58,7 +58,8 @@ class RowTerms:
 
 
 def _dot(x: FloatArray, y: FloatArray) -> FloatArray:
-    return np.einsum("rk,rk->r", x, y)
+    # Row-wise 2-D dot product; explicit columns beat einsum for short rows.
+    return x[:, 0] * y[:, 0] + x[:, 1] * y[:, 1]
 
 
 def obstacle_rows(d: FloatArray, v: FloatArray, a_bar: FloatArray, SV: FloatArray,

@@ -12,7 +12,7 @@ from typing import Any, Literal
 
 from ccbf_env.errors import ConfigError
 
-SOLVERS = ("daqp", "quadprog", "piqp")
+SOLVERS = ("daqp", "qpsolvers-daqp", "quadprog", "piqp")
 
 
 @dataclass(frozen=True)
@@ -44,7 +44,8 @@ class ShieldConfig:
         infeasible: ``"box_only"`` (§6: min ||u^s|| over the box, i.e. the clipped nominal) or
         ``"least_violation"`` (the point in the box that violates the own first-order rows
         least; safer, not in the paper).
-    solver : qpsolvers backend for every QP and LP.
+    solver : ``"daqp"`` (direct C call, default), ``"qpsolvers-daqp"``, ``"quadprog"`` or
+        ``"piqp"`` (through qpsolvers) for every QP; LPs use daqp unless piqp is chosen.
     """
 
     neighbor_accel_scaling: Literal["kinematic_tau", "paper_inverse_tau"] = "kinematic_tau"

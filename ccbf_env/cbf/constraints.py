@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from ccbf_env.cbf.barriers import Gains, agent_rows, neighbor_effect, obstacle_rows
 from ccbf_env.cbf.config import ShieldConfig
-from ccbf_env.cbf.model import formation_acceleration, stiffness_blocks
+from ccbf_env.cbf.model import edge_formation_acceleration, edge_stiffness_blocks, edges
 from ccbf_env.scenarios import Scenario
 
 FloatArray = NDArray[np.float64]
@@ -98,67 +98,144 @@ def correction_box(u_nominal: FloatArray, a_bar: FloatArray, scenario: Scenario,
     return centre - half, centre + half
 
 
+class StepProblems:
+    """Every agent's rows at one step, stored as owner-sorted arrays.
+
+    ``problem(i)`` slices agent i's :class:`LocalProblem` on demand; the per-agent flags let the
+    shield skip agents that need no solver call.
+
+    Attributes
+    ----------
+    zero_admissible : (N,) u_i^s = 0 satisfies the box and every own first-order row.
+    q_nonnegative : (N,) every capability row has q >= 0 (so gamma* >= 0 at u = 0).
+    min_h : (N,) smallest barrier value per agent, ``inf`` without rows.
+    n_rows : (N,) rows per agent.
+    """
+
+    def __init__(self, builder: ConstraintBuilder, bounds: NDArray[np.intp],
+                 arrays: dict[str, FloatArray], lb: FloatArray, ub: FloatArray,
+                 S_edges: FloatArray) -> None:
+        self._builder = builder
+        self._bounds = bounds
+        self._arrays = arrays
+        self._S_edges = S_edges
+        self.lb, self.ub = lb, ub
+        n = bounds.size - 1
+        self.n_rows = np.diff(bounds)
+        owner = np.repeat(np.arange(n), self.n_rows)
+        box_ok = np.all(lb <= 0.0, axis=1) & np.all(ub >= 0.0, axis=1)
+        self.zero_admissible = box_ok & (np.bincount(owner, arrays["h1"] < 0.0, n) == 0)
+        self.q_nonnegative = np.bincount(owner, arrays["q"] < 0.0, n) == 0
+        self.min_h = np.full(n, np.inf)
+        np.minimum.at(self.min_h, owner, arrays["h"])
+        self._cache: dict[int, LocalProblem] = {}
+
+    def __len__(self) -> int:
+        return self._bounds.size - 1
+
+    def problem(self, i: int) -> LocalProblem:
+        """Agent i's :class:`LocalProblem` (slices, built once)."""
+        if i not in self._cache:
+            b, a = self._builder, self._arrays
+            s = slice(self._bounds[i], self._bounds[i + 1])
+            e = slice(b.edge_bounds[i], b.edge_bounds[i + 1])
+            self._cache[i] = LocalProblem(
+                agent=i, lb=self.lb[i], ub=self.ub[i], G1=a["G1"][s], h1=a["h1"][s],
+                B=a["B"][s], q=a["q"][s], h=a["h"][s], labels=a["labels"][s],
+                neighbors=b.neighbors[i], _d=a["d"][s], _S=self._S_edges[e],
+                _inv_m=float(b.inv_m[i]), _scale=b.scale, _exact=a["exact"][s],
+            )
+        return self._cache[i]
+
+    def problems(self) -> list[LocalProblem]:
+        """All agents' local problems, in agent order."""
+        return [self.problem(i) for i in range(len(self))]
+
+
+class ConstraintBuilder:
+    """Builds every agent's rows each step; the scenario's fixed structure is prepared once.
+
+    All (agent, obstacle) and (agent, robot) pairs are evaluated in one vectorised pass and
+    sorted by agent (obstacles first, then robots). Springs are handled on the edge list, so a
+    step costs O(N M + N^2 + E) array work with a sensing radius, without Python loops over
+    agents.
+    """
+
+    def __init__(self, scenario: Scenario, config: ShieldConfig) -> None:
+        self.scenario, self.config = scenario, config
+        n = scenario.n_agents
+        self.inv_m = 1.0 / scenario.mass
+        self.b_over_m = scenario.agent_damping * self.inv_m
+        self.ei, self.ej = edges(scenario.stiffness)
+        self.k_e = scenario.stiffness[self.ei, self.ej]
+        self.R_e = scenario.rest_lengths[self.ei, self.ej]
+        self.edge_bounds = np.searchsorted(self.ei, np.arange(n + 1))
+        self.neighbors = [self.ej[self.edge_bounds[i]:self.edge_bounds[i + 1]] for i in range(n)]
+        self.gains = Gains(scenario.alpha0, scenario.alpha1, scenario.alpha2)
+        self.scale = (scenario.tau if config.neighbor_accel_scaling == "kinematic_tau"
+                      else 1.0 / scenario.tau)
+        obs = scenario.obstacles
+        self.obstacle_xy = obs[:, :2]
+        self.obstacle_r = obs[:, 2] + config.safety_margin
+        self.agent_r = scenario.agent_safety_distance + config.safety_margin
+        self.radius_sq = None if scenario.sensing_radius is None else scenario.sensing_radius**2
+        if self.radius_sq is None:  # every pair, every step: index once
+            self.all_obstacle_pairs = np.nonzero(np.ones((n, obs.shape[0]), dtype=bool))
+            self.all_agent_pairs = np.nonzero(~np.eye(n, dtype=bool))
+        self.inter_agent = config.inter_agent_rows and n > 1
+
+    def build(self, P: FloatArray, V: FloatArray, u_nominal: FloatArray) -> StepProblems:
+        """Rows of every agent at state (P, V) with nominal forces ``u_nominal`` [N]."""
+        scen, g = self.scenario, self.gains
+        inv_m, b_over_m = self.inv_m, self.b_over_m
+        a_bar = (edge_formation_acceleration(P, V, self.ei, self.ej, self.k_e, self.R_e,
+                                             scen.agent_damping, scen.mass)
+                 + u_nominal * inv_m[:, None])
+        S_e = edge_stiffness_blocks(P, self.ei, self.ej, self.k_e, self.R_e)
+        dv = V[self.ej] - V[self.ei]
+        SV = np.zeros_like(P)
+        np.add.at(SV, self.ei, np.einsum("eab,eb->ea", S_e, dv))
+        lb, ub = correction_box(u_nominal, a_bar, scen, self.config.box)
+
+        if self.radius_sq is None:
+            oi, oo = self.all_obstacle_pairs
+            d_obs = P[oi] - self.obstacle_xy[oo]
+        else:
+            diff = P[:, None, :] - self.obstacle_xy[None, :, :]
+            oi, oo = np.nonzero(diff[..., 0] ** 2 + diff[..., 1] ** 2 <= self.radius_sq)
+            d_obs = diff[oi, oo]
+        t_obs = obstacle_rows(d_obs, V[oi], a_bar[oi], SV[oi], b_over_m[oi], inv_m[oi],
+                              self.obstacle_r[oo], g)
+        parts = {"h": [t_obs.h], "G1": [t_obs.G1], "h1": [t_obs.h1], "B": [t_obs.B],
+                 "q": [t_obs.q], "d": [d_obs], "labels": [oo], "exact": [np.zeros_like(d_obs)]}
+        owner = [oi]
+        if self.inter_agent:
+            if self.radius_sq is None:
+                ai, ak = self.all_agent_pairs
+                d_ag = P[ai] - P[ak]
+            else:
+                diff = P[:, None, :] - P[None, :, :]
+                sensed = diff[..., 0] ** 2 + diff[..., 1] ** 2 <= self.radius_sq
+                np.fill_diagonal(sensed, False)
+                ai, ak = np.nonzero(sensed)
+                d_ag = diff[ai, ak]
+            # A non-neighbour does not communicate its drift: estimate it by 0 (§4.4).
+            a_bar_k = np.where(scen.graph[ai, ak][:, None], a_bar[ak], 0.0)
+            t_ag, exact = agent_rows(d_ag, V[ai], V[ak], a_bar[ai], a_bar_k, SV[ai],
+                                     b_over_m[ai], inv_m[ai], np.full(ai.size, self.agent_r), g)
+            for key, value in (("h", t_ag.h), ("G1", t_ag.G1), ("h1", t_ag.h1), ("B", t_ag.B),
+                               ("q", t_ag.q), ("d", d_ag), ("labels", -ak - 1),
+                               ("exact", exact)):
+                parts[key].append(value)
+            owner.append(ai)
+        owner_all = np.concatenate(owner)
+        order = np.argsort(owner_all, kind="stable")  # obstacles first, then robots, per agent
+        arrays = {key: np.concatenate(vals)[order] for key, vals in parts.items()}
+        bounds = np.searchsorted(owner_all[order], np.arange(scen.n_agents + 1))
+        return StepProblems(self, bounds, arrays, lb, ub, S_e)
+
+
 def build_local_problems(positions: FloatArray, velocities: FloatArray, u_nominal: FloatArray,
                          scenario: Scenario, config: ShieldConfig) -> list[LocalProblem]:
     """Every agent's :class:`LocalProblem` from the joint state and nominal forces [N]."""
-    P, V = positions, velocities
-    n = scenario.n_agents
-    m = scenario.mass
-    inv_m = 1.0 / m
-    b_over_m = scenario.agent_damping * inv_m
-    K, R = scenario.stiffness, scenario.rest_lengths
-    gains = Gains(scenario.alpha0, scenario.alpha1, scenario.alpha2)
-    a_f = formation_acceleration(P, V, K, R, scenario.agent_damping, m)
-    a_bar = a_f + u_nominal * inv_m[:, None]
-    S = stiffness_blocks(P, K, R)
-    SV = np.einsum("ijab,ijb->ia", S, V[None, :, :] - V[:, None, :])
-    lb, ub = correction_box(u_nominal, a_bar, scenario, config.box)
-    scale = scenario.tau if config.neighbor_accel_scaling == "kinematic_tau" else 1.0 / scenario.tau
-    margin = config.safety_margin
-    radius = scenario.sensing_radius
-
-    obs = scenario.obstacles
-    d_obs = P[:, None, :] - obs[None, :, :2]
-    if radius is None:
-        oi, oo = np.nonzero(np.ones((n, obs.shape[0]), dtype=bool))
-    else:
-        oi, oo = np.nonzero(np.einsum("ijk,ijk->ij", d_obs, d_obs) <= radius * radius)
-    t_obs = obstacle_rows(d_obs[oi, oo], V[oi], a_bar[oi], SV[oi], b_over_m[oi], inv_m[oi],
-                          obs[oo, 2] + margin, gains)
-
-    if config.inter_agent_rows and n > 1:
-        d_ag = P[:, None, :] - P[None, :, :]
-        sensed = ~np.eye(n, dtype=bool)
-        if radius is not None:
-            sensed &= np.einsum("ijk,ijk->ij", d_ag, d_ag) <= radius * radius
-        ai, ak = np.nonzero(sensed)
-        # A non-neighbour does not communicate its drift: estimate it by 0 (§4.4).
-        a_bar_k = np.where(scenario.graph[ai, ak][:, None], a_bar[ak], 0.0)
-        t_ag, exact = agent_rows(d_ag[ai, ak], V[ai], V[ak], a_bar[ai], a_bar_k, SV[ai],
-                                 b_over_m[ai], inv_m[ai],
-                                 np.full(ai.shape, scenario.agent_safety_distance + margin), gains)
-        d_rows = np.concatenate([d_obs[oi, oo], d_ag[ai, ak]])
-        owner = np.concatenate([oi, ai])
-        labels = np.concatenate([oo, -ak - 1])
-        terms = [np.concatenate([getattr(t_obs, f), getattr(t_ag, f)])
-                 for f in ("h", "G1", "h1", "B", "q")]
-        exact_all = np.concatenate([np.zeros((oi.size, 2)), exact])
-    else:
-        d_rows, owner, labels = d_obs[oi, oo], oi, oo
-        terms = [getattr(t_obs, f) for f in ("h", "G1", "h1", "B", "q")]
-        exact_all = np.zeros((oi.size, 2))
-
-    order = np.argsort(owner, kind="stable")  # obstacles first, then robots, per agent
-    bounds = np.searchsorted(owner[order], np.arange(n + 1))
-    h, G1, h1, B, q = (t[order] for t in terms)
-    d_rows, labels, exact_all = d_rows[order], labels[order], exact_all[order]
-    problems = []
-    for i in range(n):
-        s = slice(bounds[i], bounds[i + 1])
-        nb = np.nonzero(scenario.graph[i])[0]
-        problems.append(LocalProblem(
-            agent=i, lb=lb[i], ub=ub[i], G1=G1[s], h1=h1[s], B=B[s], q=q[s], h=h[s],
-            labels=labels[s], neighbors=nb, _d=d_rows[s], _S=S[i, nb], _inv_m=float(inv_m[i]),
-            _scale=scale, _exact=exact_all[s],
-        ))
-    return problems
+    return ConstraintBuilder(scenario, config).build(positions, velocities, u_nominal).problems()

@@ -29,40 +29,63 @@ FloatArray = NDArray[np.float64]
 COINCIDENT_EPS = 1e-9
 
 
-def pair_geometry(P: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Pairwise Delta_ij = p_i - p_j (N, N, 2) and distances L_ij (N, N)."""
-    delta = P[:, None, :] - P[None, :, :]
-    return delta, np.sqrt(np.einsum("ijk,ijk->ij", delta, delta))
+def edges(K: FloatArray) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """Directed formation edges (i, j) with k_ij != 0, sorted by i (row-major)."""
+    ei, ej = np.nonzero(K)
+    return ei, ej
+
+
+def edge_formation_acceleration(P: FloatArray, V: FloatArray, ei: NDArray[np.intp],
+                                ej: NDArray[np.intp], k: FloatArray, R: FloatArray,
+                                b: FloatArray, m: FloatArray) -> FloatArray:
+    """Formation drift a_i^f over an edge list (ccbf-math §4.2).
+
+    a_i^f = (1/m_i) [ sum_j k_ij (1 - R_ij / L_ij) (p_j - p_i) - b_i v_i ]
+
+    ``ei, ej, k, R`` are (E,) edge arrays. The printed seed has the spring direction reversed
+    (§4.1); this is the attractive form the authors simulate. Coincident robots exert no
+    spring force on each other. Cost O(N + E).
+    """
+    offset = P[ej] - P[ei]  # p_j - p_i
+    L = np.sqrt(offset[:, 0] ** 2 + offset[:, 1] ** 2)
+    ok = L > COINCIDENT_EPS
+    coeff = np.where(ok, k * (1.0 - R / np.where(ok, L, 1.0)), 0.0)
+    force = -b[:, None] * V
+    np.add.at(force, ei, coeff[:, None] * offset)
+    return force / m[:, None]
+
+
+def edge_stiffness_blocks(P: FloatArray, ei: NDArray[np.intp], ej: NDArray[np.intp],
+                          k: FloatArray, R: FloatArray) -> FloatArray:
+    """(E, 2, 2) stiffness blocks S_ij = k_ij [I - (R_ij/L_ij)(I - u u^T)], u = (p_i - p_j)/L_ij.
+
+    S_ij is symmetric, d a_i^f / d p_j = S_ij / m_i and d a_i^f / d p_i = -(1/m_i) sum_j S_ij
+    (§4.2). Zero for coincident pairs.
+    """
+    delta = P[ei] - P[ej]
+    L = np.sqrt(delta[:, 0] ** 2 + delta[:, 1] ** 2)
+    ok = L > COINCIDENT_EPS
+    safe_L = np.where(ok, L, 1.0)
+    ux, uy = delta[:, 0] / safe_L, delta[:, 1] / safe_L
+    ratio = np.where(ok, R / safe_L, 0.0)
+    S = np.empty((ei.size, 2, 2))
+    S[:, 0, 0] = 1.0 - ratio * (1.0 - ux * ux)
+    S[:, 1, 1] = 1.0 - ratio * (1.0 - uy * uy)
+    S[:, 0, 1] = S[:, 1, 0] = ratio * ux * uy
+    return np.where(ok[:, None, None], k[:, None, None] * S, 0.0)
 
 
 def formation_acceleration(P: FloatArray, V: FloatArray, K: FloatArray, R: FloatArray,
                            b: FloatArray, m: FloatArray) -> FloatArray:
-    """Formation drift a_i^f (ccbf-math §4.2).
-
-    a_i^f = (1/m_i) [ sum_j k_ij (1 - R_ij / L_ij) (p_j - p_i) - b_i v_i ]
-
-    The printed seed has the spring direction reversed (§4.1); this is the attractive form the
-    authors simulate. Coincident robots exert no spring force on each other.
-    """
-    delta, L = pair_geometry(P)
-    safe_L = np.where(L > COINCIDENT_EPS, L, 1.0)
-    coeff = np.where(L > COINCIDENT_EPS, K * (1.0 - R / safe_L), 0.0)
-    spring = -np.einsum("ij,ijk->ik", coeff, delta)  # sum_j c_ij (p_j - p_i)
-    return (spring - b[:, None] * V) / m[:, None]
+    """Formation drift a_i^f from dense (N, N) spring matrices (zero off the graph)."""
+    ei, ej = edges(K)
+    return edge_formation_acceleration(P, V, ei, ej, K[ei, ej], R[ei, ej], b, m)
 
 
 def stiffness_blocks(P: FloatArray, K: FloatArray, R: FloatArray) -> FloatArray:
-    """Stiffness blocks S_ij = k_ij [I - (R_ij/L_ij)(I - u u^T)], u = Delta_ij/L_ij (§4.2).
-
-    Returns (N, N, 2, 2); zero on non-edges, the diagonal and coincident pairs. S_ij is
-    symmetric and d a_i^f / d p_j = S_ij / m_i, d a_i^f / d p_i = -(1/m_i) sum_j S_ij.
-    """
-    delta, L = pair_geometry(P)
-    ok = (L > COINCIDENT_EPS) & (K != 0.0)
-    safe_L = np.where(ok, L, 1.0)
-    unit = delta / safe_L[..., None]
-    eye = np.eye(2)
-    outer = unit[..., :, None] * unit[..., None, :]
-    ratio = (R / safe_L)[..., None, None]
-    S = K[..., None, None] * (eye - ratio * (eye - outer))
-    return np.where(ok[..., None, None], S, 0.0)
+    """Dense (N, N, 2, 2) stiffness blocks; zero on non-edges, the diagonal and coincident pairs."""
+    n = P.shape[0]
+    ei, ej = edges(K)
+    S = np.zeros((n, n, 2, 2))
+    S[ei, ej] = edge_stiffness_blocks(P, ei, ej, K[ei, ej], R[ei, ej])
+    return S

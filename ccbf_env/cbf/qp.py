@@ -9,6 +9,11 @@ LPs are QPs with P = 0, solved by daqp (or piqp when selected); quadprog, which 
 definite P, is used for QPs only. Infeasibility is a result (``status="infeasible"``), never an
 exception; a backend that raises or returns a non-finite or constraint-violating point gives
 ``status="error"`` with the reason, so the shield can apply its fallback and report it.
+
+Solver names: ``"daqp"`` calls daqp's C solver directly (bounds and rows in one call, the way
+qpsolvers' own daqp backend does, without its per-call problem checks: measured in
+``ccbf bench``), ``"qpsolvers-daqp"`` takes the same solver through qpsolvers, ``"quadprog"`` and
+``"piqp"`` go through qpsolvers. ``tests/test_cbf_qp.py`` checks that both daqp paths agree.
 """
 
 from __future__ import annotations
@@ -16,12 +21,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+import daqp
 import numpy as np
 import qpsolvers
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
-LP_SOLVERS = ("daqp", "piqp")
+LP_SOLVERS = ("daqp", "qpsolvers-daqp", "piqp")
+# daqp's "infinite" bound, as qpsolvers passes it.
+_DAQP_INF = 1e30
 # Residual above which a returned point is rejected as garbage [same units as the rows].
 FEASIBILITY_TOL = 1e-6
 
@@ -39,14 +47,28 @@ class QpResult:
         return self.status == "optimal"
 
 
+def _daqp_direct(P: FloatArray, c: FloatArray, G: FloatArray, h: FloatArray, lb: FloatArray,
+                 ub: FloatArray) -> FloatArray | None:
+    """One daqp call: box bounds first, then the rows (daqp's convention)."""
+    n, m = c.shape[0], G.shape[0]
+    upper = np.empty(n + m)
+    lower = np.full(n + m, -_DAQP_INF)
+    upper[:n] = np.minimum(ub, _DAQP_INF)
+    lower[:n] = np.maximum(lb, -_DAQP_INF)
+    upper[n:] = h
+    x, _, exitflag, _ = daqp.solve(P, c, G, upper, lower, np.zeros(n + m, dtype=np.intc))
+    return x if exitflag > 0 else None
+
+
 def _solve(P: FloatArray, c: FloatArray, G: FloatArray, h: FloatArray, lb: FloatArray,
            ub: FloatArray, solver: str) -> QpResult:
-    if G.shape[0] == 0:
-        G_qp, h_qp = None, None
-    else:
-        G_qp, h_qp = G, h
     try:
-        x = qpsolvers.solve_qp(P, c, G_qp, h_qp, lb=lb, ub=ub, solver=solver)
+        if solver == "daqp":
+            x = _daqp_direct(P, c, G, h, lb, ub)
+        else:
+            backend = "daqp" if solver == "qpsolvers-daqp" else solver
+            G_qp, h_qp = (None, None) if G.shape[0] == 0 else (G, h)
+            x = qpsolvers.solve_qp(P, c, G_qp, h_qp, lb=lb, ub=ub, solver=backend)
     except Exception as exc:  # backend faults become a reported status, never a crash in step
         return QpResult("error", message=f"{solver} raised {type(exc).__name__}: {exc}")
     if x is None:
@@ -54,14 +76,35 @@ def _solve(P: FloatArray, c: FloatArray, G: FloatArray, h: FloatArray, lb: Float
     x = np.asarray(x, dtype=np.float64)
     if x.shape != c.shape or not np.all(np.isfinite(x)):
         return QpResult("error", message=f"{solver} returned a non-finite or mis-shaped point")
-    scale = 1.0 + np.abs(h) if G.shape[0] else 0.0
-    viol = max(
-        float(np.max((G @ x - h) / scale)) if G.shape[0] else 0.0,
-        float(np.max(lb - x)), float(np.max(x - ub)),
-    )
+    viol = max(float((lb - x).max()), float((x - ub).max()))
+    if G.shape[0]:
+        viol = max(viol, float(((G @ x - h) / (1.0 + np.abs(h))).max()))
     if viol > FEASIBILITY_TOL:
         return QpResult("error", message=f"{solver} returned a point violating a row by {viol:.2e}")
     return QpResult("optimal", x=x)
+
+
+def _epigraph_lp(A: FloatArray, s: FloatArray, G: FloatArray, h: FloatArray, lb: FloatArray,
+                 ub: FloatArray, t_max: float, solver: str) -> tuple[QpResult, float]:
+    """max t s.t. t <= A u + s (rowwise), G u <= h, lb <= u <= ub, t <= t_max; x = (t, u)."""
+    K, n = A.shape
+    m = G.shape[0]
+    G_lp = np.zeros((K + m, n + 1))
+    G_lp[:K, 0] = 1.0
+    G_lp[:K, 1:] = -A
+    G_lp[K:, 1:] = G
+    lb_lp = np.empty(n + 1)
+    ub_lp = np.empty(n + 1)
+    lb_lp[0], ub_lp[0] = -np.inf, t_max
+    lb_lp[1:], ub_lp[1:] = lb, ub
+    c = np.zeros(n + 1)
+    c[0] = -1.0
+    res = _solve(np.zeros((n + 1, n + 1)), c, G_lp, np.concatenate([s, h]), lb_lp, ub_lp,
+                 _lp_solver(solver))
+    if not res.found:
+        return res, float("nan")
+    assert res.x is not None
+    return QpResult("optimal", x=res.x[1:]), float(res.x[0])
 
 
 def min_norm_point(G: FloatArray, h: FloatArray, lb: FloatArray, ub: FloatArray,
@@ -87,18 +130,7 @@ def max_min_lp(B: FloatArray, q: FloatArray, G: FloatArray, h: FloatArray, lb: F
     Variables xi = (gamma, u). ``q = 0`` gives the paper-literal form gamma <= B u.
     Returns the result for ``u`` (x = u*) and gamma* (nan unless found).
     """
-    K, n = B.shape
-    G_lp = np.block([[np.ones((K, 1)), -B], [np.zeros((G.shape[0], 1)), G]])
-    h_lp = np.concatenate([q, h])
-    lb_lp = np.concatenate([[-np.inf], lb])
-    ub_lp = np.concatenate([[np.inf], ub])
-    c = np.zeros(n + 1)
-    c[0] = -1.0
-    res = _solve(np.zeros((n + 1, n + 1)), c, G_lp, h_lp, lb_lp, ub_lp, _lp_solver(solver))
-    if not res.found:
-        return res, float("nan")
-    assert res.x is not None
-    return QpResult("optimal", x=res.x[1:]), float(res.x[0])
+    return _epigraph_lp(B, q, G, h, lb, ub, np.inf, solver)
 
 
 def least_violation_lp(A: FloatArray, s: FloatArray, G: FloatArray, h: FloatArray,
@@ -108,25 +140,12 @@ def least_violation_lp(A: FloatArray, s: FloatArray, G: FloatArray, h: FloatArra
 
     The soft rows A u + s >= 0 are normalised so the violation is a distance; the hard rows
     G u <= h and the box stay hard. Rows with ||A_o|| = 0 do not depend on u and are skipped.
+    t is capped at 0: beyond feasibility extra slack is worth nothing, and the LP stays bounded.
     Returns the result for ``u`` and t* (t* < 0: some soft row is violated by -t*).
     """
-    norms = np.linalg.norm(A, axis=1)
+    norms = np.sqrt((A * A).sum(axis=1))
     live = norms > 1e-12
-    A_n, s_n = A[live] / norms[live, None], s[live] / norms[live]
-    n = lb.shape[0]
     if not np.any(live):
-        res = min_norm_point(G, h, lb, ub, _lp_solver(solver))
-        return res, 0.0
-    G_lp = np.block([[np.ones((A_n.shape[0], 1)), -A_n], [np.zeros((G.shape[0], 1)), G]])
-    h_lp = np.concatenate([s_n, h])
-    # t is capped at 0 from above: beyond feasibility, the point closest to the nominal matters
-    # more than extra slack, and the LP stays bounded when every soft row can be met.
-    lb_lp = np.concatenate([[-np.inf], lb])
-    ub_lp = np.concatenate([[0.0], ub])
-    c = np.zeros(n + 1)
-    c[0] = -1.0
-    res = _solve(np.zeros((n + 1, n + 1)), c, G_lp, h_lp, lb_lp, ub_lp, _lp_solver(solver))
-    if not res.found:
-        return res, float("nan")
-    assert res.x is not None
-    return QpResult("optimal", x=res.x[1:]), float(res.x[0])
+        return min_norm_point(G, h, lb, ub, _lp_solver(solver)), 0.0
+    return _epigraph_lp(A[live] / norms[live, None], s[live] / norms[live], G, h, lb, ub, 0.0,
+                        solver)
