@@ -11,7 +11,15 @@ import numpy as np
 import pytest
 
 from ccbf_env.cli import main
-from ccbf_env.demo import DEMO_RUNS, SAFETY_TOLERANCE, _Progress, run_demo, run_metrics, run_one
+from ccbf_env.demo import (
+    DEMO_RUNS,
+    SAFETY_TOLERANCE,
+    _Progress,
+    metrics_table,
+    run_demo,
+    run_metrics,
+    run_one,
+)
 from ccbf_env.errors import ConfigError, DependencyNotInstalled
 from ccbf_env.scenarios import make_scenario
 
@@ -146,17 +154,23 @@ def test_progress_without_tqdm_prints_percentages(monkeypatch: pytest.MonkeyPatc
     assert len(lines) == 11
 
 
-def test_paper_demo_safety_claims() -> None:
+@pytest.fixture(scope="module")
+def full_runs() -> dict[str, Any]:
+    """Every demo run for the full 1,300 steps (no rendering): records and metrics."""
+    scenario = make_scenario("paper")
+    records = {name: run_one(name) for name in DEMO_RUNS}
+    return {"records": records,
+            "metrics": {name: run_metrics(r, scenario) for name, r in records.items()}}
+
+
+def test_paper_demo_safety_claims(full_runs: dict[str, Any]) -> None:
     """The issue's acceptance on the real 1,300-step runs (ccbf-math §8.1, §8.2).
 
     Collaborative and centralized keep every robot >= r - 1e-3 from every obstacle with zero
     contacts; with the recommended LP no request is sent, so collaborative == independent;
     the paper-literal preset does exchange requests and stays safe too.
     """
-    scenario = make_scenario("paper")
-    records = {name: run_one(name) for name in
-               ("collaborative", "centralized", "independent", "collaborative_paper_literal")}
-    metrics = {name: run_metrics(record, scenario) for name, record in records.items()}
+    records, metrics = full_runs["records"], full_runs["metrics"]
     for name in ("collaborative", "centralized", "collaborative_paper_literal"):
         m = metrics[name]
         assert m["steps"] == 1300, name
@@ -167,3 +181,26 @@ def test_paper_demo_safety_claims() -> None:
     np.testing.assert_array_equal(records["collaborative"].positions,
                                   records["independent"].positions)
     assert metrics["collaborative_paper_literal"]["requests"] > 0
+    assert metrics["none"]["contacts"] > 0
+
+
+def _table_rows(markdown: str) -> list[list[str]]:
+    """The body rows of the first Markdown table starting with ``| run |``, as cells."""
+    lines = markdown.splitlines()
+    start = next(k for k, line in enumerate(lines) if line.startswith("| run |"))
+    rows = []
+    for line in lines[start + 2:]:
+        if not line.startswith("|"):
+            break
+        rows.append([cell.strip() for cell in line.strip("|").split("|")])
+    return rows
+
+
+def test_readme_table_is_current(full_runs: dict[str, Any]) -> None:
+    """The README's Paper reproduction table is what the code produces (timings aside)."""
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    expected = _table_rows(metrics_table(full_runs["metrics"]))
+    found = _table_rows(readme)
+    assert [row[:-1] for row in found] == [row[:-1] for row in expected], (
+        "README.md's Paper reproduction table is stale: run `ccbf demo --out docs/figures` and "
+        "copy docs/figures/summary.md's table (and the numbers quoted below it) into README.md")
