@@ -20,6 +20,7 @@ from typing import Any, NoReturn
 import numpy as np
 
 from ccbf_env import __version__
+from ccbf_env.bench import add_bench_parser, bench_command
 from ccbf_env.demo import add_demo_parser, demo_command
 from ccbf_env.errors import ConfigError, DependencyNotInstalled
 from ccbf_env.scenarios import SCENARIOS
@@ -60,6 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
                               f"(default with --gif: {DEFAULT_OUT})")
     rollout.add_argument("--gif", action="store_true", help="render and write rollout.gif")
     add_demo_parser(commands)
+    add_bench_parser(commands)
     return parser
 
 
@@ -76,6 +78,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "demo":
             return demo_command(args)
+        if args.command == "bench":
+            return bench_command(args)
         summary = rollout(scenario=args.scenario, shield=args.shield, steps=args.steps,
                           seed=args.seed, out=args.out, gif=args.gif)
     except (ConfigError, DependencyNotInstalled) as exc:
