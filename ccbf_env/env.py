@@ -15,7 +15,7 @@ from ccbf_env.cbf.config import ShieldConfig
 from ccbf_env.errors import ActionError, ConfigError
 from ccbf_env.scenarios import Scenario, make_scenario
 from ccbf_env.shield import Certificate, SafetyShield
-from ccbf_env.sim import FormationWorld, obstacle_distances, robot_distances
+from ccbf_env.sim import FormationWorld
 
 FloatArray = NDArray[np.float64]
 
@@ -63,15 +63,17 @@ def observation_bounds(scenario: Scenario, n_neighbors: int,
     return np.asarray(low, dtype=np.float32), np.asarray(high, dtype=np.float32)
 
 
-def _nearest(distances: FloatArray, sensing_radius: float | None,
-             k: int) -> tuple[NDArray[np.intp], NDArray[np.bool_]]:
-    """Indices (N, k') of the k' = min(k, columns) nearest sensed columns per row and a mask."""
-    sensed = np.isfinite(distances)
+def _nearest_slots(dist_sq: FloatArray, sensing_radius: float | None,
+                   k: int) -> tuple[NDArray[np.intp], NDArray[np.bool_]]:
+    """Indices (N, k') of the k' = min(k, columns) nearest sensed columns per row and a mask.
+
+    ``dist_sq`` holds squared distances, ``inf`` for columns that can never be sensed.
+    """
+    sensed = np.isfinite(dist_sq)
     if sensing_radius is not None:
-        sensed &= distances <= sensing_radius
-    keys = np.where(sensed, distances, np.inf)
-    order = np.argsort(keys, axis=1, kind="stable")[:, :k]
-    return order, np.take_along_axis(sensed, order, axis=1)
+        sensed &= dist_sq <= sensing_radius * sensing_radius
+    order = np.argsort(np.where(sensed, dist_sq, np.inf), axis=1, kind="stable")[:, :k]
+    return order, sensed[np.arange(dist_sq.shape[0])[:, None], order]
 
 
 def agent_observations(positions: FloatArray, velocities: FloatArray, scenario: Scenario,
@@ -91,38 +93,45 @@ def agent_observations(positions: FloatArray, velocities: FloatArray, scenario: 
     obs[:, 0:2] = velocities
     if scenario.goal is not None:
         obs[:, 2:4] = scenario.goal - positions
+    rows = np.arange(n)[:, None]
     start = 4
     if n_neighbors:
-        order, mask = _nearest(robot_distances(positions), scenario.sensing_radius, n_neighbors)
-        block = np.zeros((n, n_neighbors, NEIGHBOR_FEATURES))
-        slots = order.shape[1]
-        block[:, :slots, 0:2] = positions[order] - positions[:, None, :]
-        block[:, :slots, 2:4] = velocities[order] - velocities[:, None, :]
-        block[:, :slots, 4] = 1.0
-        block[:, :slots] *= mask[..., None]
-        obs[:, start:start + block[0].size] = block.reshape(n, -1)
+        rel = positions[None, :, :] - positions[:, None, :]  # rel[i, j] = p_j - p_i
+        dist_sq = rel[..., 0] ** 2 + rel[..., 1] ** 2
+        np.fill_diagonal(dist_sq, np.inf)
+        order, mask = _nearest_slots(dist_sq, scenario.sensing_radius, n_neighbors)
+        slots, on = order.shape[1], mask[..., None]
+        block = obs[:, start:start + NEIGHBOR_FEATURES * n_neighbors].reshape(
+            n, n_neighbors, NEIGHBOR_FEATURES)
+        block[:, :slots, 0:2] = np.where(on, rel[rows, order], 0.0)
+        block[:, :slots, 2:4] = np.where(on, velocities[order] - velocities[:, None, :], 0.0)
+        block[:, :slots, 4] = mask
     start += NEIGHBOR_FEATURES * n_neighbors
     if n_obstacles and scenario.n_obstacles:
-        distances = obstacle_distances(positions, scenario.obstacles)
-        order, mask = _nearest(distances, scenario.sensing_radius, n_obstacles)
-        block = np.zeros((n, n_obstacles, OBSTACLE_FEATURES))
-        slots = order.shape[1]
-        chosen = scenario.obstacles[order]  # (N, k', 3)
-        block[:, :slots, 0:2] = chosen[..., :2] - positions[:, None, :]
-        block[:, :slots, 2] = chosen[..., 2]
-        block[:, :slots, 3] = 1.0
-        block[:, :slots] *= mask[..., None]
-        obs[:, start:start + block[0].size] = block.reshape(n, -1)
+        rel = scenario.obstacles[None, :, :2] - positions[:, None, :]  # p_o - p_i
+        order, mask = _nearest_slots(rel[..., 0] ** 2 + rel[..., 1] ** 2,
+                                     scenario.sensing_radius, n_obstacles)
+        slots, on = order.shape[1], mask[..., None]
+        block = obs[:, start:start + OBSTACLE_FEATURES * n_obstacles].reshape(
+            n, n_obstacles, OBSTACLE_FEATURES)
+        block[:, :slots, 0:2] = np.where(on, rel[rows, order], 0.0)
+        block[:, :slots, 2] = np.where(mask, scenario.obstacles[order, 2], 0.0)
+        block[:, :slots, 3] = mask
     obs[:, -2:] = scaled_corrections
     return obs.astype(np.float32)
 
 
-def formation_error(positions: FloatArray, scenario: Scenario) -> float:
-    """RMS over formation edges of L_ij - R_ij [m]; 0 without edges."""
-    i, j = np.nonzero(np.triu(scenario.graph))
+def formation_error(positions: FloatArray, scenario: Scenario,
+                    edges: tuple[NDArray[np.intp], NDArray[np.intp]] | None = None) -> float:
+    """RMS over formation edges of L_ij - R_ij [m]; 0 without edges.
+
+    ``edges`` (i, j) with i < j may be passed precomputed (the env does, once per episode).
+    """
+    i, j = np.nonzero(np.triu(scenario.graph)) if edges is None else edges
     if i.size == 0:
         return 0.0
-    lengths = np.linalg.norm(positions[i] - positions[j], axis=1)
+    offset = positions[i] - positions[j]
+    lengths = np.sqrt(offset[:, 0] ** 2 + offset[:, 1] ** 2)
     return float(np.sqrt(np.mean((lengths - scenario.rest_lengths[i, j]) ** 2)))
 
 
@@ -322,6 +331,7 @@ class FormationEnv(ParallelEnv, EzPickle):
                                                 dtype=np.float32)
         self._np_random: np.random.Generator | None = None
         self._renderer: Any = None
+        self._edges = np.nonzero(np.triu(self.scenario.graph))
         self.sim = FormationWorld(self.scenario)
         self._start_episode(self.scenario.initial_positions)
 
@@ -396,7 +406,7 @@ class FormationEnv(ParallelEnv, EzPickle):
         truncated = self._cycle >= scen.max_cycles
         weights = self.reward_weights
         reward = -scen.dt * (
-            weights.formation * formation_error(new_positions, scen)
+            weights.formation * formation_error(new_positions, scen, self._edges)
             + weights.effort * float(np.mean(np.sum((u_applied / scen.u_max) ** 2, axis=1)))
             + weights.correction * float(np.mean(np.linalg.norm(self._scaled_corrections,
                                                                 axis=1)))
@@ -478,8 +488,21 @@ class FormationEnv(ParallelEnv, EzPickle):
         missing = [agent for agent in self.agents if agent not in actions]
         if missing:
             raise ActionError(f"missing action(s) for {missing}")
-        commands = np.zeros((self.scenario.n_agents, 2))
-        for i, agent in enumerate(self.possible_agents):
+        try:  # the common case in one array operation; diagnose per agent otherwise
+            commands = np.array([actions[agent] for agent in self.possible_agents],
+                                dtype=np.float64)
+        except (TypeError, ValueError):
+            commands = None
+        if commands is None or commands.shape != (self.scenario.n_agents, 2) or not np.all(
+                np.isfinite(commands)):
+            self._diagnose_actions(actions)
+            raise ActionError(f"actions must stack to ({self.scenario.n_agents}, 2) finite "
+                              "values")
+        return np.clip(commands, -1.0, 1.0)
+
+    def _diagnose_actions(self, actions: dict[str, Any]) -> None:
+        """Raise the ActionError naming the first agent whose action is invalid."""
+        for agent in self.possible_agents:
             try:
                 action = np.asarray(actions[agent], dtype=np.float64)
             except (TypeError, ValueError) as exc:
@@ -489,8 +512,6 @@ class FormationEnv(ParallelEnv, EzPickle):
                 raise ActionError(f"{agent}: action must have shape (2,), got {action.shape}")
             if not np.all(np.isfinite(action)):
                 raise ActionError(f"{agent}: action contains NaN or inf: {action}")
-            commands[i] = np.clip(action, -1.0, 1.0)
-        return commands
 
     def _observations(self) -> dict[str, NDArray[np.float32]]:
         obs = agent_observations(self.sim.positions, self.sim.velocities, self.scenario,

@@ -97,6 +97,10 @@ class FormationWorld:
         self.scenario = scenario
         start_positions = scenario.initial_positions if positions is None else positions
         start_velocities = scenario.initial_velocities if velocities is None else velocities
+        # The spring graph is fixed: index its edges once for the per-substep force.
+        self._ei, self._ej = model.edges(scenario.stiffness)
+        self._k_e = scenario.stiffness[self._ei, self._ej]
+        self._R_e = scenario.rest_lengths[self._ei, self._ej]
         self.space = pymunk.Space()
         self.space.gravity = (0.0, 0.0)
         self.space.damping = 1.0
@@ -162,7 +166,9 @@ class FormationWorld:
         self.contact_events_this_step = 0
         for _ in range(scenario.physics_substeps):
             upcoming = self._positions + substep * self._velocities  # where Pymunk moves them
-            formation = mass * formation_acceleration(upcoming, self._velocities, scenario)
+            formation = mass * model.edge_formation_acceleration(
+                upcoming, self._velocities, self._ei, self._ej, self._k_e, self._R_e,
+                scenario.agent_damping, scenario.mass)
             self._force_records[:] = formation + command_forces
             pymunk.batch.set_space_bodies(self.space, _FORCE_FIELDS, self._force_buffer)
             self.space.step(substep)
