@@ -4,6 +4,8 @@
 the shield and prints a summary; ``--out DIR`` saves ``summary.json`` (with the resolved
 configuration, the version and the seed) and ``--gif`` a rendered ``rollout.gif`` there.
 ``ccbf demo`` reproduces the paper's demo under every shield (:mod:`ccbf_env.demo`).
+``ccbf train`` trains a policy with stable-baselines3 through the shield
+(:mod:`training.config`; torch and SB3 are imported only when it runs).
 
 Exit codes: 0 success, 2 usage or configuration error (one line on stderr).
 """
@@ -26,6 +28,7 @@ from ccbf_env.errors import ConfigError, DependencyNotInstalled
 from ccbf_env.scenarios import SCENARIOS
 from ccbf_env.shield import SHIELD_MODES
 from ccbf_env.sim import obstacle_distances, robot_distances
+from training.config import add_train_parser, train_command
 
 DEFAULT_OUT = Path("runs/rollout")
 GIF_FPS = 25  # frames per second of the written GIF (every k-th control period is drawn)
@@ -62,6 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     rollout.add_argument("--gif", action="store_true", help="render and write rollout.gif")
     add_demo_parser(commands)
     add_bench_parser(commands)
+    add_train_parser(commands)
     return parser
 
 
@@ -80,6 +84,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return demo_command(args)
         if args.command == "bench":
             return bench_command(args)
+        if args.command == "train":
+            return train_command(args)
         summary = rollout(scenario=args.scenario, shield=args.shield, steps=args.steps,
                           seed=args.seed, out=args.out, gif=args.gif)
     except (ConfigError, DependencyNotInstalled) as exc:

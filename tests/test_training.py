@@ -1,0 +1,220 @@
+"""Training: the SB3 adapter (slots, truncations, seeding, masking), ``train`` and ``ccbf train``.
+
+Tests that need stable-baselines3 (and so torch) skip without it: CI's default install has
+neither. The configuration tests run everywhere.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from ccbf_env import ConfigError, make_scenario
+from ccbf_env.cli import main
+from ccbf_env.env import FormationEnv
+from training.config import TrainConfig, load_config_file, resolve_config
+from training.safety import correction_mask, safety_margin
+
+PUSH = np.array([1.0, 0.0], dtype=np.float32)  # every robot pushes +x at u_max
+
+
+@pytest.fixture
+def sb3() -> Any:
+    """Skip without stable-baselines3; set one torch thread."""
+    module = pytest.importorskip("stable_baselines3")
+    import torch
+
+    torch.set_num_threads(1)
+    return module
+
+
+def _vec_env(n_copies: int = 2, mask_correction: bool = False, **kwargs: Any) -> Any:
+    from training.sb3_vec_env import FormationVecEnv
+
+    return FormationVecEnv([lambda: FormationEnv(**kwargs)] * n_copies,
+                           mask_correction=mask_correction)
+
+
+# -- configuration (no SB3 needed) ---------------------------------------------------------------
+def test_config_file_then_flags(tmp_path: Path) -> None:
+    path = tmp_path / "run.toml"
+    path.write_text('scenario = "random"\ntimesteps = 5000\n[scenario_kwargs]\nn_agents = 4\n'
+                    '[reward]\ncontact_penalty = 20.0\n[ppo]\nn_steps = 64\n')
+    config = resolve_config(path, timesteps=7000, shield=None)
+    assert config.scenario == "random" and config.timesteps == 7000
+    assert config.shield == "collaborative"  # the default survives a None flag
+    assert config.ppo_kwargs["n_steps"] == 64 and config.ppo_kwargs["n_epochs"] == 5
+    assert config.env_kwargs["contact_penalty"] == 20.0 and config.env_kwargs["n_agents"] == 4
+    saved = tmp_path / "config.json"
+    saved.write_text(json.dumps({"version": "0", **config.to_dict()}))
+    assert resolve_config(saved) == TrainConfig(**{**load_config_file(saved)})
+
+
+def test_no_correction_feedback_zeroes_the_penalty() -> None:
+    config = TrainConfig(reward={"correction_weight": 3.0}, correction_feedback=False)
+    assert config.env_kwargs["correction_weight"] == 0.0
+    assert TrainConfig().env_kwargs.get("correction_weight") is None  # the env's default, 1.0
+
+
+@pytest.mark.parametrize("settings, word", [
+    ({"shield": "magic"}, "shield"), ({"timesteps": 0}, "timesteps"),
+    ({"reward": {"speed": 1.0}}, "speed"), ({"n_envs": 1.5}, "n_envs"),
+])
+def test_bad_config_names_the_setting(settings: dict[str, Any], word: str) -> None:
+    with pytest.raises(ConfigError, match=word):
+        TrainConfig(**settings)
+
+
+def test_unknown_config_key_is_a_one_line_cli_error(tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "bad.json"
+    path.write_text('{"timestep": 10}')
+    assert main(["train", "--config", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "unknown key(s) ['timestep']" in err
+
+
+def test_correction_mask_and_margin() -> None:
+    mask = correction_mask(12, 6)
+    assert np.flatnonzero(mask).tolist() == [4, 5, 10, 11]
+    with pytest.raises(ValueError, match="multiple"):
+        correction_mask(13, 6)
+    scen = make_scenario("paper")
+    p = scen.initial_positions
+    to_obstacles = [np.linalg.norm(q - o[:2]) - o[2] for q in p for o in scen.obstacles]
+    between = [np.linalg.norm(p[i] - p[j]) - 1.0 for i in range(3) for j in range(i)]
+    expected = min(*to_obstacles, *between)  # robots 0 and 1, sqrt(13) - 1 m apart
+    assert safety_margin(scen.initial_positions, scen) == pytest.approx(expected)
+
+
+# -- the adapter ---------------------------------------------------------------------------------
+def test_adapter_maps_agents_to_slots(sb3: Any) -> None:
+    venv = _vec_env(n_copies=2, scenario="paper", shield="none", init_noise=0.2)
+    assert venv.num_envs == 6 and venv.n_agents == 3
+    assert venv.slot(1, "agent_2") == 5 and venv.slot_pair(4) == (1, "agent_1")
+    venv.seed(7)
+    observations = venv.reset()
+    for copy, seed in ((0, 7), (1, 8)):  # copy c is reset with seed + c
+        direct, _ = FormationEnv(scenario="paper", shield="none", init_noise=0.2).reset(seed=seed)
+        for agent, obs in direct.items():
+            np.testing.assert_array_equal(observations[venv.slot(copy, agent)], obs)
+    actions = np.linspace(-0.9, 0.9, 12, dtype=np.float32).reshape(6, 2)
+    _, rewards, dones, infos = venv.step(actions)
+    u_max = venv.envs[0].scenario.u_max
+    for slot in range(6):
+        np.testing.assert_allclose(infos[slot]["u_nominal"], actions[slot] * u_max, rtol=1e-6)
+    assert rewards[0] == rewards[1] == rewards[2] and not dones.any()
+    assert ["safety" in info for info in infos] == [True, False, False, True, False, False]
+    assert venv.get_attr("n_obs_neighbors", [0, 4]) == [4, 4]
+    states = venv.env_method("state", indices=[0, 1, 3])
+    assert len(states) == 3 and states[0] is states[1] and states[0].shape == (12,)
+    assert venv.env_is_wrapped(FormationEnv) == [True] * 6
+
+
+def test_adapter_marks_truncations_and_resets(sb3: Any) -> None:
+    venv = _vec_env(n_copies=2, scenario="paper", shield="none", max_cycles=3)
+    venv.reset()
+    for _ in range(2):
+        _, _, dones, infos = venv.step(np.zeros((6, 2), dtype=np.float32))
+        assert not dones.any() and not any(info["TimeLimit.truncated"] for info in infos)
+    observations, _, dones, infos = venv.step(np.tile(PUSH, (6, 1)))
+    assert dones.all()
+    assert all(info["TimeLimit.truncated"] for info in infos)
+    assert all("terminal_observation" in info for info in infos)
+    assert [("episode" in info) for info in infos] == [True, False, False, True, False, False]
+    assert infos[0]["episode"]["l"] == 3 and infos[0]["is_success"] is False
+    assert not np.array_equal(infos[0]["terminal_observation"], observations[0])  # reset
+    np.testing.assert_array_equal(observations[0], venv.reset()[0])  # back at the start
+
+
+def test_adapter_termination_is_not_a_truncation(sb3: Any) -> None:
+    scen = make_scenario("paper")
+    venv = _vec_env(n_copies=1, scenario="paper", shield="none",
+                    goal=scen.initial_positions.mean(axis=0), goal_radius=5.0)
+    venv.reset()
+    _, _, dones, infos = venv.step(np.zeros((3, 2), dtype=np.float32))
+    assert dones.all() and not any(info["TimeLimit.truncated"] for info in infos)
+    assert infos[0]["is_success"] is True
+
+
+def test_adapter_masks_the_correction(sb3: Any) -> None:
+    seen = {}
+    for mask in (False, True):
+        venv = _vec_env(n_copies=1, mask_correction=mask, scenario="paper",
+                        shield="collaborative", max_cycles=100)
+        venv.reset()
+        largest = 0.0
+        for _ in range(90):  # the shield starts correcting after about 70 steps of pushing
+            observations, _, _, infos = venv.step(np.tile(PUSH, (3, 1)))
+            largest = max(largest, float(np.abs(observations[:, -2:]).max()))
+        seen[mask] = largest
+        assert infos[0]["safety"]["intervened"]
+    assert seen[False] > 0.05 and seen[True] == 0.0
+
+
+def test_seed_reproduces_the_first_rollout(sb3: Any) -> None:
+    def first_rollout(seed: int) -> tuple[np.ndarray, np.ndarray]:
+        venv = _vec_env(n_copies=2, scenario="paper", shield="none", init_noise=0.3)
+        model = sb3.PPO("MlpPolicy", venv, n_steps=32, batch_size=64, n_epochs=1, seed=seed,
+                        device="cpu")
+        model.learn(32 * venv.num_envs)
+        buffer = model.rollout_buffer
+        return buffer.observations.copy(), buffer.actions.copy()
+
+    obs_a, act_a = first_rollout(3)
+    obs_b, act_b = first_rollout(3)
+    obs_c, _ = first_rollout(4)
+    np.testing.assert_array_equal(obs_a, obs_b)
+    np.testing.assert_array_equal(act_a, act_b)
+    assert not np.array_equal(obs_a, obs_c)
+
+
+# -- training runs -------------------------------------------------------------------------------
+def test_train_saves_reloads_and_evaluates(sb3: Any, tmp_path: Path) -> None:
+    from training.callbacks import evaluate_episodes, summarize
+    from training.train import load_model, make_vec_env, train
+
+    config = TrainConfig(scenario="paper", shield="collaborative", max_cycles=120,
+                         timesteps=3000, n_envs=2, eval_freq=1536, eval_episodes=1,
+                         checkpoint_freq=1500, progress_bar=False,
+                         ppo={"n_steps": 128, "batch_size": 256, "n_epochs": 2})
+    metrics = train(config, tmp_path)
+    for name in ("model.zip", "train_metrics.json", "learning_curve.png", "config.json",
+                 "episodes.json"):
+        assert (tmp_path / name).is_file(), name
+    assert list((tmp_path / "checkpoints").glob("model_*_steps.zip"))
+    assert list((tmp_path / "tb").rglob("events.out.tfevents.*"))
+    saved = json.loads((tmp_path / "train_metrics.json").read_text())
+    for key in ("timesteps", "episodes", "contacts_during_training", "mean_return_last",
+                "wall_s", "agent_steps_per_s"):
+        assert key in saved, key
+    assert saved["timesteps"] == 3072 and saved["env_steps"] == 1024  # 2 rollouts of 6 x 128
+    assert saved["episodes"] == 2 * (1024 // 2 // 120) and saved["contacts_during_training"] == 0
+    assert [(h["timesteps"], h["final"]) for h in metrics["eval"]] == [
+        (1536, False), (3072, False), (3072, True)]
+    assert metrics["final_eval"]["certified_fraction"] > 0.9
+    env = make_vec_env(config, 1)
+    model = load_model(tmp_path / "model.zip", env)
+    episodes = evaluate_episodes(model, env, 1, seed=config.seed + 10_000)
+    assert summarize(episodes)["mean_return"] == pytest.approx(
+        metrics["final_eval"]["mean_return"], rel=1e-6)
+
+
+def test_cli_trains_a_gymnasium_view(sb3: Any, tmp_path: Path,
+                                     capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "leader"
+    argv = ["train", "--env", "ccbf_env/LeaderFormation-v0", "--shield", "none",
+            "--timesteps", "1024", "--n-envs", "2", "--max-cycles", "200", "--eval-freq", "0",
+            "--eval-episodes", "1", "--checkpoint-freq", "0", "--no-correction-feedback",
+            "--no-progress", "--out", str(out)]
+    assert main(argv) == 0
+    assert "final evaluation" in capsys.readouterr().out
+    metrics = json.loads((out / "train_metrics.json").read_text())
+    assert metrics["timesteps"] == 1024 and metrics["slots"] == 2 and metrics["episodes"] == 4
+    config = json.loads((out / "config.json").read_text())
+    assert config["env"] == "ccbf_env/LeaderFormation-v0"
+    assert config["correction_feedback"] is False

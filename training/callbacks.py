@@ -1,0 +1,255 @@
+"""SB3 callbacks for formation training: progress bar, training safety record, safety evaluation.
+
+They read the per-step ``info["safety"]`` summaries (:mod:`training.safety`) that both the
+parameter-shared adapter (:class:`training.sb3_vec_env.FormationVecEnv`) and the Gymnasium path
+(:class:`training.safety.SafetyInfo`) write, and the ``info["episode"]`` / ``info["is_success"]``
+entries at episode ends, so they work with either VecEnv.
+
+Per-episode record (``EpisodeStats.as_dict``): ``return``, ``length`` (control periods),
+``success`` (goal reached), ``contacts`` (contact events), ``min_margin`` [m] (smallest distance
+minus safety distance; < 0 is a violation), ``certified_fraction`` (steps on which every robot was
+certified), ``intervention_rate`` (steps on which the shield changed some command) and
+``mean_correction`` (mean |correction| / u_max).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import VecEnv
+
+from training.safety import SAFETY_KEY
+
+
+@dataclass
+class EpisodeStats:
+    """Running safety totals of one episode (or of any span of control periods)."""
+
+    steps: int = 0
+    contacts: int = 0
+    min_margin: float = math.inf
+    certified_steps: int = 0
+    intervened_steps: int = 0
+    correction_sum: float = 0.0
+
+    def update(self, safety: Mapping[str, Any]) -> None:
+        """Add one control period's ``info["safety"]``."""
+        self.steps += 1
+        self.contacts += int(safety["contact_events"])
+        self.min_margin = min(self.min_margin, float(safety["min_margin"]))
+        self.certified_steps += bool(safety["certified"])
+        self.intervened_steps += bool(safety["intervened"])
+        self.correction_sum += float(safety["correction"])
+
+    def as_dict(self) -> dict[str, Any]:
+        """Totals and fractions (the module docstring's keys without return/success)."""
+        steps = max(self.steps, 1)
+        return {
+            "length": self.steps,
+            "contacts": self.contacts,
+            "min_margin": self.min_margin if math.isfinite(self.min_margin) else None,
+            "certified_fraction": self.certified_steps / steps,
+            "intervention_rate": self.intervened_steps / steps,
+            "mean_correction": self.correction_sum / steps,
+        }
+
+
+class EpisodeTracker:
+    """Turns the infos of successive VecEnv steps into per-episode records.
+
+    Slots whose info has ``"safety"`` are episode heads (every slot of a Gymnasium VecEnv, the
+    first slot of each copy of :class:`FormationVecEnv`); an episode closes when its head is done
+    and carries ``info["episode"]``.
+    """
+
+    def __init__(self) -> None:
+        self.running: dict[int, EpisodeStats] = {}
+        self.episodes: list[dict[str, Any]] = []
+
+    def update(self, infos: Sequence[Mapping[str, Any]], dones: Sequence[bool],
+               ) -> list[dict[str, Any]]:
+        """Add one step; returns the episodes that ended in it."""
+        ended = []
+        for slot, info in enumerate(infos):
+            if SAFETY_KEY not in info:
+                continue
+            stats = self.running.setdefault(slot, EpisodeStats())
+            stats.update(info[SAFETY_KEY])
+            if dones[slot] and "episode" in info:
+                record = {"return": float(info["episode"]["r"]),
+                          "success": bool(info.get("is_success", False)), **stats.as_dict()}
+                ended.append(record)
+                del self.running[slot]
+        self.episodes.extend(ended)
+        return ended
+
+
+def summarize(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Aggregates over episodes: means, rates and the worst margin.
+
+    ``safe_rate`` is the fraction of episodes in which no safety distance was violated
+    (``min_margin >= 0``, which also rules out contacts).
+    """
+    if not episodes:
+        return {"episodes": 0}
+    margins = [e["min_margin"] for e in episodes if e["min_margin"] is not None]
+    return {
+        "episodes": len(episodes),
+        "mean_return": float(np.mean([e["return"] for e in episodes])),
+        "mean_length": float(np.mean([e["length"] for e in episodes])),
+        "success_rate": float(np.mean([e["success"] for e in episodes])),
+        "safe_rate": float(np.mean([e["min_margin"] is None or e["min_margin"] >= 0
+                                    for e in episodes])),
+        "contacts": int(sum(e["contacts"] for e in episodes)),
+        "min_margin": float(min(margins)) if margins else None,
+        "certified_fraction": float(np.mean([e["certified_fraction"] for e in episodes])),
+        "intervention_rate": float(np.mean([e["intervention_rate"] for e in episodes])),
+        "mean_correction": float(np.mean([e["mean_correction"] for e in episodes])),
+    }
+
+
+def evaluate_episodes(model: BaseAlgorithm, env: VecEnv, n_episodes: int, seed: int | None,
+                      deterministic: bool = True) -> list[dict[str, Any]]:
+    """Run ``model`` on ``env`` until ``n_episodes`` episodes have ended; their records.
+
+    ``env.seed(seed)`` is applied before the first reset, so the same seed gives the same start
+    states on every call.
+    """
+    tracker = EpisodeTracker()
+    env.seed(seed)
+    observations = env.reset()
+    while len(tracker.episodes) < n_episodes:
+        actions, _ = model.predict(observations, deterministic=deterministic)
+        observations, _, dones, infos = env.step(actions)
+        tracker.update(infos, dones)
+    return tracker.episodes[:n_episodes]
+
+
+class TqdmProgressBar(BaseCallback):
+    """A plain tqdm progress bar over the agent-steps of ``learn`` (SB3's needs ``rich``)."""
+
+    def _on_training_start(self) -> None:
+        from tqdm.auto import tqdm
+
+        # On-policy algorithms stop at the first whole rollout past total_timesteps.
+        rollout = getattr(self.model, "n_steps", 1) * self.training_env.num_envs
+        total = -(-self.locals["total_timesteps"] // rollout) * rollout - self.model.num_timesteps
+        self.pbar = tqdm(total=total, unit="step", desc="training", dynamic_ncols=True)
+
+    def _on_step(self) -> bool:
+        self.pbar.update(self.training_env.num_envs)
+        return True
+
+    def _on_training_end(self) -> None:
+        self.pbar.close()
+
+
+class TrainingSafetyRecorder(BaseCallback):
+    """Records every training episode and the safety totals of all training steps.
+
+    ``episodes`` holds per-episode records with ``timesteps`` (the agent-step count when it
+    ended); ``totals`` covers every control period of every env copy, unfinished episodes
+    included, so ``totals.contacts`` is the number of contacts during training. After each
+    rollout it logs ``safety/contacts_total``, ``safety/rollout_contacts``,
+    ``safety/rollout_min_margin``, ``safety/rollout_certified_fraction``,
+    ``safety/rollout_intervention_rate`` and ``safety/rollout_mean_correction``.
+    """
+
+    def __init__(self, verbose: int = 0) -> None:
+        super().__init__(verbose)
+        self.tracker = EpisodeTracker()
+        self.totals = EpisodeStats()
+        self.rollout = EpisodeStats()
+
+    @property
+    def episodes(self) -> list[dict[str, Any]]:
+        """The finished training episodes."""
+        return self.tracker.episodes
+
+    def _on_rollout_start(self) -> None:
+        self.rollout = EpisodeStats()
+
+    def _on_step(self) -> bool:
+        infos = self.locals["infos"]
+        for info in infos:
+            if SAFETY_KEY in info:
+                self.totals.update(info[SAFETY_KEY])
+                self.rollout.update(info[SAFETY_KEY])
+        for record in self.tracker.update(infos, self.locals["dones"]):
+            record["timesteps"] = self.num_timesteps
+        return True
+
+    def _on_rollout_end(self) -> None:
+        rollout = self.rollout.as_dict()
+        self.logger.record("safety/contacts_total", self.totals.contacts)
+        self.logger.record("safety/rollout_contacts", rollout["contacts"])
+        if rollout["min_margin"] is not None:
+            self.logger.record("safety/rollout_min_margin", rollout["min_margin"])
+        for key in ("certified_fraction", "intervention_rate", "mean_correction"):
+            self.logger.record(f"safety/rollout_{key}", rollout[key])
+
+
+class SafetyEvalCallback(BaseCallback):
+    """Every ``eval_freq`` agent-steps, evaluate the policy and log returns with safety metrics.
+
+    Logs ``eval/mean_return``, ``eval/success_rate``, ``eval/safe_rate``, ``eval/contacts``,
+    ``eval/min_margin``, ``eval/certified_fraction``, ``eval/intervention_rate`` and
+    ``eval/mean_correction`` (see :func:`summarize`); ``history`` keeps each evaluation with its
+    ``timesteps``. SB3 calls callbacks while it collects a rollout, so a periodic evaluation sees
+    the policy before that rollout's update; one more evaluation, of the final policy, runs at
+    the end of training and is marked ``"final": True``.
+
+    Parameters
+    ----------
+    eval_env : a VecEnv of one env copy (the training env's settings, its own instance).
+    eval_freq : agent-steps between evaluations (rounded up to whole VecEnv steps); 0 evaluates
+        only at the end.
+    n_episodes : episodes per evaluation.
+    seed : ``eval_env.seed(seed)`` before every evaluation, so all evaluations share starts.
+    deterministic : use the policy's mean action.
+    """
+
+    def __init__(self, eval_env: VecEnv, eval_freq: int, n_episodes: int = 2,
+                 seed: int | None = 0, deterministic: bool = True, verbose: int = 0) -> None:
+        super().__init__(verbose)
+        if eval_freq < 0 or n_episodes < 1:
+            raise ValueError(f"eval_freq must be >= 0 and n_episodes >= 1, got {eval_freq} and "
+                             f"{n_episodes}")
+        self.eval_env = eval_env
+        self.eval_freq = eval_freq
+        self.n_episodes = n_episodes
+        self.seed = seed
+        self.deterministic = deterministic
+        self.history: list[dict[str, Any]] = []
+        self._next_eval = eval_freq
+
+    def _on_step(self) -> bool:
+        if self.eval_freq and self.num_timesteps >= self._next_eval:
+            while self._next_eval <= self.num_timesteps:
+                self._next_eval += self.eval_freq
+            self.evaluate()
+        return True
+
+    def _on_training_end(self) -> None:
+        self.evaluate(final=True)
+
+    def evaluate(self, final: bool = False) -> dict[str, Any]:
+        """Run one evaluation now, log it and append it to ``history``."""
+        episodes = evaluate_episodes(self.model, self.eval_env, self.n_episodes, self.seed,
+                                     self.deterministic)
+        summary = {"timesteps": self.num_timesteps, "final": final, **summarize(episodes)}
+        for key, value in summary.items():
+            if key not in ("timesteps", "final", "episodes") and value is not None:
+                self.logger.record(f"eval/{key}", value)
+        self.logger.dump(self.num_timesteps)
+        self.history.append(summary)
+        if self.verbose:
+            print(f"eval at {self.num_timesteps}: return {summary['mean_return']:.2f}, success "
+                  f"{summary['success_rate']:.2f}, contacts {summary['contacts']}")
+        return summary

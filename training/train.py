@@ -1,0 +1,215 @@
+"""PPO training through the safety shield: vectorised envs, the run, its outputs and figure.
+
+:func:`train` writes to its output folder:
+
+======================  =======================================================================
+``config.json``         the resolved :class:`training.config.TrainConfig` and the version
+``model.zip``           the final SB3 model (``PPO.load``)
+``train_metrics.json``  ``timesteps`` (agent-steps), ``env_steps``, ``episodes``,
+                        ``contacts_during_training``, ``mean_return_last`` (mean over the last
+                        ``LAST_EPISODES`` training episodes), ``success_rate_last``,
+                        ``wall_s``, ``agent_steps_per_s``, ``env_steps_per_s``,
+                        ``training_safety`` (totals over every training step), ``eval``
+                        (each evaluation), ``final_eval`` and the library versions
+``episodes.json``       every training episode (:mod:`training.callbacks` record, ``timesteps``)
+``learning_curve.png``  returns, contacts and shield interventions over training
+``checkpoints/``        ``model_<steps>_steps.zip`` every ``checkpoint_freq`` agent-steps
+``tb/``                 TensorBoard logs (``tensorboard --logdir DIR/tb``)
+======================  =======================================================================
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from collections.abc import Mapping, Sequence
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import gymnasium
+import numpy as np
+import stable_baselines3
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+
+from ccbf_env import PETTINGZOO_ID, __version__
+from ccbf_env.env import FormationEnv
+from ccbf_env.errors import ConfigError
+from training.callbacks import (
+    SafetyEvalCallback,
+    TqdmProgressBar,
+    TrainingSafetyRecorder,
+)
+from training.config import TrainConfig, save_config
+from training.safety import MaskCorrection, SafetyInfo
+from training.sb3_vec_env import FormationVecEnv
+
+LAST_EPISODES = 20  # training episodes averaged into mean_return_last
+EVAL_SEED_OFFSET = 10_000  # evaluation starts are seeded away from the training copies'
+CURVE_WINDOW = 10  # episodes in the moving averages of learning_curve.png
+
+
+def make_vec_env(config: TrainConfig, n_copies: int) -> VecEnv:
+    """``n_copies`` env copies as one SB3 VecEnv, as ``config.env`` asks.
+
+    The PettingZoo env gives a :class:`FormationVecEnv` (K * N slots, one shared policy); a
+    Gymnasium id gives a ``DummyVecEnv`` of K envs wrapped in :class:`SafetyInfo`,
+    :class:`MaskCorrection` (feedback off) and SB3's ``Monitor``.
+    """
+    kwargs = config.env_kwargs
+    if config.env == PETTINGZOO_ID:
+        return FormationVecEnv([partial(FormationEnv, **kwargs)] * n_copies,
+                               mask_correction=not config.correction_feedback)
+    return DummyVecEnv([partial(_make_gym_env, config.env, kwargs, config.correction_feedback)
+                        for _ in range(n_copies)])
+
+
+def _make_gym_env(env_id: str, kwargs: dict[str, Any], correction_feedback: bool) -> Monitor:
+    env: gymnasium.Env = SafetyInfo(gymnasium.make(env_id, **kwargs))
+    if not correction_feedback:
+        env = MaskCorrection(env)
+    return Monitor(env)
+
+
+def build_model(config: TrainConfig, env: VecEnv, tensorboard_log: str | None = None) -> PPO:
+    """The PPO model of ``config`` on ``env`` (``torch.set_num_threads`` applied first)."""
+    torch.set_num_threads(config.torch_threads)
+    try:
+        return PPO("MlpPolicy", env, seed=config.seed, device=config.device,
+                   tensorboard_log=tensorboard_log, verbose=0, **config.ppo_kwargs)
+    except TypeError as exc:
+        raise ConfigError(f"bad [ppo] settings {config.ppo}: {exc}") from exc
+
+
+def train(config: TrainConfig, out: str | Path,
+          extra_callbacks: Sequence[BaseCallback] = ()) -> dict[str, Any]:
+    """Train as ``config`` says and write the outputs listed in the module docstring.
+
+    Parameters
+    ----------
+    config : the resolved configuration.
+    out : output folder (created).
+    extra_callbacks : more SB3 callbacks for ``learn``.
+
+    Returns
+    -------
+    The content of ``train_metrics.json``.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(config, out / "config.json")
+    env = make_vec_env(config, config.n_envs)
+    eval_env = make_vec_env(config, 1)
+    model = build_model(config, env, tensorboard_log=str(out / "tb"))
+    recorder = TrainingSafetyRecorder()
+    evaluator = SafetyEvalCallback(eval_env, config.eval_freq, config.eval_episodes,
+                                   seed=config.seed + EVAL_SEED_OFFSET)
+    callbacks: list[BaseCallback] = [recorder, evaluator, *extra_callbacks]
+    if config.checkpoint_freq:
+        callbacks.append(CheckpointCallback(max(config.checkpoint_freq // env.num_envs, 1),
+                                            str(out / "checkpoints"), name_prefix="model"))
+    if config.progress_bar:
+        callbacks.append(TqdmProgressBar())
+    start = time.perf_counter()
+    model.learn(config.timesteps, callback=CallbackList(callbacks), tb_log_name="ppo")
+    wall_s = time.perf_counter() - start
+    model.save(out / "model.zip")
+    env.close()
+    eval_env.close()
+
+    episodes = recorder.episodes
+    last = episodes[-LAST_EPISODES:]
+    env_steps = recorder.totals.steps
+    metrics: dict[str, Any] = {
+        "timesteps": int(model.num_timesteps),
+        "env_steps": env_steps,
+        "episodes": len(episodes),
+        "contacts_during_training": recorder.totals.contacts,
+        "mean_return_last": float(np.mean([e["return"] for e in last])) if last else None,
+        "success_rate_last": float(np.mean([e["success"] for e in last])) if last else None,
+        "wall_s": wall_s,
+        "agent_steps_per_s": model.num_timesteps / wall_s,
+        "env_steps_per_s": env_steps / wall_s,
+        "slots": env.num_envs,
+        "training_safety": recorder.totals.as_dict(),
+        "eval": evaluator.history,
+        "final_eval": evaluator.history[-1],
+        "versions": {"ccbf_env": __version__, "stable_baselines3": stable_baselines3.__version__,
+                     "torch": torch.__version__, "python": platform.python_version()},
+        "torch_threads": torch.get_num_threads(),
+    }
+    (out / "train_metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    (out / "episodes.json").write_text(json.dumps(episodes) + "\n")
+    title = (f"PPO, {config.scenario}, shield {config.shield}"
+             f"{'' if config.correction_feedback else ', no correction feedback'}")
+    plot_learning_curves({config.shield: {"episodes": episodes, "eval": evaluator.history}},
+                         out / "learning_curve.png", title=title)
+    return metrics
+
+
+def _moving_average(values: Sequence[float], window: int) -> np.ndarray:
+    values = np.asarray(values, dtype=float)
+    if values.size == 0:
+        return values
+    kernel = np.ones(min(window, values.size))
+    return np.convolve(values, kernel, mode="valid") / kernel.size
+
+
+def plot_learning_curves(runs: Mapping[str, Mapping[str, Any]], path: str | Path,
+                         title: str = "", colors: Mapping[str, str] | None = None) -> None:
+    """Three panels against agent-steps: return, cumulative contacts, shield interventions.
+
+    Parameters
+    ----------
+    runs : label -> ``{"episodes": training episode records, "eval": evaluation history}``.
+    path : the PNG to write.
+    title : figure title.
+    colors : label -> matplotlib colour (default: the colour cycle).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), constrained_layout=True)
+    for k, (label, run) in enumerate(runs.items()):
+        color = (colors or {}).get(label, f"C{k}")
+        episodes = run["episodes"]
+        steps = [e["timesteps"] for e in episodes]
+        if episodes:
+            smooth_steps = steps[min(CURVE_WINDOW, len(steps)) - 1:]
+            axes[0].plot(smooth_steps, _moving_average([e["return"] for e in episodes],
+                                                       CURVE_WINDOW),
+                         color=color, label=f"{label}: training (mean of {CURVE_WINDOW})")
+            axes[1].step(steps, np.cumsum([e["contacts"] for e in episodes]), where="post",
+                         color=color, label=label)
+            axes[2].plot(smooth_steps, _moving_average(
+                [e["intervention_rate"] for e in episodes], CURVE_WINDOW), color=color,
+                label=label)
+        history = run["eval"]
+        if history:
+            axes[0].plot([h["timesteps"] for h in history], [h["mean_return"] for h in history],
+                         "o--", color=color, label=f"{label}: evaluation")
+    axes[0].set(xlabel="agent-steps", ylabel="episode return", title="return")
+    axes[1].set(xlabel="agent-steps", ylabel="contacts", title="cumulative contacts in training")
+    axes[2].set(xlabel="agent-steps", ylabel="fraction of steps",
+                title="shield interventions in training")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    axes[1].legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def load_model(path: str | Path, env: VecEnv | None = None) -> PPO:
+    """A saved model (``model.zip``) on the CPU, optionally attached to ``env``."""
+    return PPO.load(path, env=env, device="cpu")
+
