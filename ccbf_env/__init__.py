@@ -14,7 +14,13 @@ import pettingzoo
 
 from ccbf_env.cbf.config import ShieldConfig
 from ccbf_env.env import FormationEnv
-from ccbf_env.errors import ActionError, CCBFError, ConfigError, DependencyNotInstalled, SolverError
+from ccbf_env.errors import (
+    ActionError,
+    CCBFError,
+    ConfigError,
+    DependencyNotInstalled,
+    ShieldWarning,
+)
 from ccbf_env.scenarios import SCENARIOS, Scenario, make_scenario
 from ccbf_env.shield import SHIELD_MODES, Certificate, SafetyShield, ShieldOutput
 
@@ -23,7 +29,7 @@ __version__ = "0.1.0"
 __all__ = [
     "SCENARIOS", "SHIELD_MODES", "ActionError", "CCBFError", "Certificate", "ConfigError",
     "DependencyNotInstalled", "FormationEnv", "SafetyShield", "Scenario", "ShieldConfig",
-    "ShieldOutput", "SolverError", "__version__", "make_scenario",
+    "ShieldOutput", "ShieldWarning", "__version__", "make_scenario",
 ]
 
 PETTINGZOO_ID = "ccbf_env/formation-v0"

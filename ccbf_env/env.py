@@ -369,7 +369,7 @@ class FormationEnv(ParallelEnv, EzPickle):
         if self.init_noise > 0:
             positions = self._jittered_start()
         self.sim = FormationWorld(self.scenario, positions)
-        self.shield.reset()
+        self.shield.reset(seed)  # the message-fault draws follow the reset seed
         self._start_episode(positions)
         self.agents = self.possible_agents[:]
         observations = self._observations()

@@ -15,9 +15,9 @@ class ActionError(CCBFError, ValueError):
     """An action passed to ``step`` is invalid; the message names the agent and the problem."""
 
 
-class SolverError(CCBFError, RuntimeError):
-    """A QP/LP backend raised; re-raised from the backend error to avoid abstraction leakage."""
-
-
 class DependencyNotInstalled(CCBFError, ImportError):
     """An optional dependency is missing; the message names the extra to install."""
+
+
+class ShieldWarning(CCBFError, UserWarning):
+    """The shield could not certify a step (fallback or round cap); warned once per episode."""

@@ -15,6 +15,7 @@ the formation's spring-damper force). ``u_applied = u_nominal - correction``.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -25,7 +26,7 @@ from ccbf_env.cbf.centralized import centralized_commands
 from ccbf_env.cbf.config import PRESETS, ShieldConfig
 from ccbf_env.cbf.constraints import ConstraintBuilder
 from ccbf_env.cbf.negotiation import FinalCommand, negotiate, solve_with_fallback
-from ccbf_env.errors import ConfigError
+from ccbf_env.errors import ConfigError, ShieldWarning
 from ccbf_env.scenarios import Scenario
 
 # The command of an agent whose nominal already satisfies its box and every own row.
@@ -55,6 +56,8 @@ class Certificate:
         ``"box_only"`` or ``"least_violation"`` (see :class:`ShieldConfig`).
     messages : messages this agent sent and received this step.
     n_constraints : first-order rows the agent enforced (sensed obstacles and robots).
+    messages_lost : messages this agent sent that the faulty bus dropped (fault injection).
+    message : why a solve failed, when one did (the backend's words), else "".
     """
 
     mode: str
@@ -72,6 +75,8 @@ class Certificate:
     requests_received: int = 0
     compromises: int = 0
     n_constraints: int = 0
+    messages_lost: int = 0
+    message: str = ""
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-Python form for infos and JSON (the correction as a float64 array)."""
@@ -86,6 +91,7 @@ class Certificate:
             "requests_sent": int(self.requests_sent),
             "requests_received": int(self.requests_received),
             "compromises": int(self.compromises), "n_constraints": int(self.n_constraints),
+            "messages_lost": int(self.messages_lost), "message": self.message,
         }
 
 
@@ -141,9 +147,19 @@ class SafetyShield:
         self.mode = mode
         self.config = resolve_config(config)
         self._builder = ConstraintBuilder(scenario, self.config)
+        self.reset()
 
-    def reset(self) -> None:
-        """Forget per-episode state (the shield itself is stateless between steps)."""
+    def reset(self, seed: int | None = None) -> None:
+        """Start an episode: zero :attr:`episode_stats`, re-arm the warning, reseed the
+        message-fault generator (``seed``, else ``config.comm_seed``).
+
+        The filter itself keeps no state between steps.
+        """
+        self._comm_rng = np.random.default_rng(self.config.comm_seed if seed is None else seed)
+        #: steps filtered, steps with any uncertified agent, agent-steps with a fallback,
+        #: steps that hit the round cap, and warnings issued, since the last reset.
+        self.episode_stats = {"steps": 0, "uncertified_steps": 0, "fallbacks": 0,
+                              "capped_steps": 0, "warnings": 0}
 
     def filter(self, positions: NDArray, velocities: NDArray, u_nominal: NDArray) -> ShieldOutput:
         """Certified commands for nominal forces ``u_nominal`` [N] at the given state.
@@ -197,7 +213,7 @@ class SafetyShield:
             # negotiation ends after its check round with every nominal command admissible.
             commands, rounds_checked = [_ZERO] * n, 1
         else:
-            result = negotiate(step.problems(), self.config)
+            result = negotiate(step.problems(), self.config, self._comm_rng)
             commands = [agent.final_command() for agent in result.agents]
             converged = result.converged
             rounds, rounds_checked = result.rounds, result.rounds_checked
@@ -211,6 +227,7 @@ class SafetyShield:
                 rounds_checked=rounds_checked,
                 min_h=float(step.min_h[i]) if step.n_rows[i] else None,
                 correction=corr, fallback=cmd.fallback, n_constraints=int(step.n_rows[i]),
+                message=cmd.solver_message,
             )
             if result is not None:
                 agent = result.agents[i]
@@ -219,5 +236,28 @@ class SafetyShield:
                 cert.requests_sent = agent.requests_sent
                 cert.requests_received = agent.requests_received
                 cert.compromises = agent.compromises
+                cert.messages_lost = int(result.bus.lost[i])
             certs.append(cert)
+        self._count(certs, converged)
         return ShieldOutput(W - corrections, corrections, certs)
+
+    def _count(self, certs: list[Certificate], converged: bool) -> None:
+        """Update :attr:`episode_stats`; warn at the first uncertified step of the episode."""
+        stats = self.episode_stats
+        stats["steps"] += 1
+        stats["fallbacks"] += sum(c.fallback is not None for c in certs)
+        stats["capped_steps"] += not converged
+        bad = [i for i, c in enumerate(certs) if not c.certified]
+        if not bad:
+            return
+        stats["uncertified_steps"] += 1
+        if stats["warnings"] == 0:
+            stats["warnings"] = 1
+            c = certs[bad[0]]
+            reason = (f"fallback {c.fallback!r}" if c.fallback else
+                      "the negotiation hit the round cap")
+            warnings.warn(ShieldWarning(
+                f"{self.mode} shield could not certify agent_{bad[0]} at step "
+                f"{stats['steps']} ({reason}{': ' + c.message if c.message else ''}); "
+                "later uncertified steps this episode are counted in shield.episode_stats, "
+                "not warned"), stacklevel=3)

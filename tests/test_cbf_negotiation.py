@@ -125,3 +125,38 @@ def test_message_bus_counts_and_delivers():
     assert list(inbox) == [1] and len(inbox[1]) == 2
     assert bus.total == 2 and bus.received.tolist() == [0, 2, 0]
     assert bus.deliver() == {}
+
+
+def test_lost_messages_leave_the_deficit_open_and_mark_the_neighbour():
+    # Nearly every message is lost: the responder never commits, the requester never counts.
+    probs = [toy(0, [1], B=[[1.0, 0.0]], q=[-5.0], A=[[[0.0, 10.0]]]), toy(1, [0])]
+    cfg = ShieldConfig(message_loss=0.999999, max_rounds=4)
+    res = negotiate(probs, cfg, np.random.default_rng(0))
+    a0, a1 = res.agents
+    assert not res.converged and res.rounds == 4
+    assert res.bus.lost[0] == 4 and res.bus.received.sum() == 0
+    assert a1.commitments == {} and a0.shares == {}
+    assert 1 in a0.constrained  # treated as non-compliant
+    # Whatever was lost, the responder's final command is its own safe minimum.
+    np.testing.assert_allclose(a1.final_command().u, [0.0, 0.0])
+
+
+def test_delayed_messages_still_close_the_deficit():
+    probs = [toy(0, [1], B=[[1.0, 0.0]], q=[-5.0], A=[[[0.0, 10.0]]]), toy(1, [0])]
+    res = negotiate(probs, ShieldConfig(message_delay=1), np.random.default_rng(0))
+    a0, a1 = res.agents
+    assert res.converged and res.rounds > 1  # answers arrive a round late
+    np.testing.assert_allclose(a0.shares[1], [-4.0])
+    assert a1.final_command().u[1] >= 0.4 - 1e-9
+
+
+def test_message_faults_are_reproducible_from_the_seed():
+    def run(seed):
+        probs = [toy(0, [1, 2], B=[[1.0, 0.0]], q=[-5.0], A=[[[0.0, 10.0], [0.0, 5.0]]]),
+                 toy(1, [0]), toy(2, [0])]
+        res = negotiate(probs, ShieldConfig(message_loss=0.5), np.random.default_rng(seed))
+        return res.bus.lost.tolist(), res.rounds, {k: v.tolist() for k, v in
+                                                   res.agents[0].shares.items()}
+
+    assert run(3) == run(3)
+    assert len({str(run(s)) for s in range(8)}) > 1

@@ -339,7 +339,7 @@ class _HalvingShield:
         self.n = n
         self.calls = 0
 
-    def reset(self) -> None:
+    def reset(self, seed: int | None = None) -> None:
         self.calls = 0
 
     def filter(self, positions: np.ndarray, velocities: np.ndarray,

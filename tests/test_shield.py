@@ -167,3 +167,53 @@ def test_coincident_robots_give_finite_commands(mode):
     out = SafetyShield(scen, mode=mode).filter(P, np.zeros((3, 2)), np.zeros((3, 2)))
     assert np.all(np.isfinite(out.u_applied))
     assert out.certificates[1].min_h is not None and out.certificates[1].min_h < 0
+
+
+def test_uncertified_steps_warn_once_per_episode_and_are_counted():
+    from ccbf_env import ShieldWarning
+
+    scen = dragged_into_obstacle()
+    shield = SafetyShield(scen, mode="independent")
+    with pytest.warns(ShieldWarning, match="agent_0 at step 1") as record:
+        for _ in range(5):
+            shield.filter(scen.initial_positions, scen.initial_velocities, np.zeros((2, 2)))
+    assert len(record) == 1
+    assert shield.episode_stats == {"steps": 5, "uncertified_steps": 5, "fallbacks": 5,
+                                    "capped_steps": 0, "warnings": 1}
+    shield.reset()
+    with pytest.warns(ShieldWarning):
+        shield.filter(scen.initial_positions, scen.initial_velocities, np.zeros((2, 2)))
+    assert shield.episode_stats["steps"] == 1
+
+
+def first_negotiating_state(scenario, steps=500):
+    """Roll S-TOW-HELP forward under the reliable collaborative shield until robots negotiate."""
+    from ccbf_env.sim import FormationWorld
+
+    world, shield = FormationWorld(scenario), SafetyShield(scenario, "collaborative")
+    u_nom = np.zeros((scenario.n_agents, 2))
+    u_nom[0] = scenario.leader_command
+    for _ in range(steps):
+        P, V = world.positions, world.velocities
+        out = shield.filter(P, V, u_nom)
+        if any(c.requests_sent for c in out.certificates):
+            return P, V, u_nom
+        world.step(out.u_applied)
+    raise AssertionError("no negotiation happened")
+
+
+def test_lossy_links_keep_every_certified_command_safe():
+    scen = make_scenario("tow_help")
+    P, V, u_nom = first_negotiating_state(scen)
+    lost = 0
+    for seed in range(10):
+        cfg = ShieldConfig(message_loss=0.5, comm_seed=seed)
+        out = SafetyShield(scen, "collaborative", cfg).filter(P, V, u_nom)
+        lost += sum(c.messages_lost for c in out.certificates)
+        for p, cert in zip(build_local_problems(P, V, u_nom, scen, cfg), out.certificates,
+                           strict=True):
+            u_s = cert.correction / scen.mass[p.agent]
+            assert np.all(u_s >= p.lb - 1e-9) and np.all(u_s <= p.ub + 1e-9)
+            if cert.certified:
+                assert np.all(p.G1 @ u_s <= p.h1 + 1e-6 * (1 + np.abs(p.h1)))
+    assert lost > 0

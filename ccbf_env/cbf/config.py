@@ -44,6 +44,10 @@ class ShieldConfig:
         infeasible: ``"box_only"`` (§6: min ||u^s|| over the box, i.e. the clipped nominal) or
         ``"least_violation"`` (the point in the box that violates the own first-order rows
         least; safer, not in the paper).
+    message_loss : probability that a negotiation message is lost (fault injection; 0 = the
+        paper's reliable links).
+    message_delay : rounds a delivered message takes to arrive (0 = within the round).
+    comm_seed : seed of the message-fault generator (reseeded by ``SafetyShield.reset``).
     solver : ``"daqp"`` (direct C call, default), ``"qpsolvers-daqp"``, ``"quadprog"`` or
         ``"piqp"`` (through qpsolvers) for every QP; LPs use daqp unless piqp is chosen.
     """
@@ -59,6 +63,9 @@ class ShieldConfig:
     safety_margin: float = 0.005
     max_rounds: int = 12
     final_fallback: Literal["box_only", "least_violation"] = "box_only"
+    message_loss: float = 0.0
+    message_delay: int = 0
+    comm_seed: int = 0
     solver: str = "daqp"
 
     def __post_init__(self) -> None:
@@ -76,6 +83,10 @@ class ShieldConfig:
                 raise ConfigError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if not (self.safety_margin >= 0):
             raise ConfigError(f"safety_margin must be >= 0, got {self.safety_margin!r}")
+        if not (0.0 <= self.message_loss < 1.0):
+            raise ConfigError(f"message_loss must be in [0, 1), got {self.message_loss!r}")
+        if not isinstance(self.message_delay, int) or self.message_delay < 0:
+            raise ConfigError(f"message_delay must be an integer >= 0, got {self.message_delay!r}")
         if not isinstance(self.max_rounds, int) or self.max_rounds < 1:
             raise ConfigError(f"max_rounds must be an integer >= 1, got {self.max_rounds!r}")
 

@@ -64,24 +64,40 @@ class Adjustment:
 
 
 class MessageBus:
-    """Delivers messages between formation neighbours and counts them per agent."""
+    """Delivers messages between formation neighbours and counts them per agent.
 
-    def __init__(self, n_agents: int) -> None:
-        self._queue: list[Request | Adjustment] = []
+    Communication faults (beyond the paper, for robustness studies): each message is lost with
+    probability ``loss`` and otherwise arrives ``delay`` rounds after it was sent, drawn from
+    ``rng``. Messages still in flight when the step's negotiation ends are discarded.
+    """
+
+    def __init__(self, n_agents: int, loss: float = 0.0, delay: int = 0,
+                 rng: np.random.Generator | None = None) -> None:
+        self._queue: list[tuple[int, Request | Adjustment]] = []
+        self.loss, self.delay, self._rng = loss, delay, rng
         self.sent = np.zeros(n_agents, dtype=np.int64)
         self.received = np.zeros(n_agents, dtype=np.int64)
+        self.lost = np.zeros(n_agents, dtype=np.int64)
 
-    def send(self, message: Request | Adjustment) -> None:
-        self._queue.append(message)
+    def send(self, message: Request | Adjustment, round_: int = 0) -> None:
+        """Queue ``message`` in round ``round_`` (it may be lost or delayed)."""
         self.sent[message.sender] += 1
+        if self.loss > 0.0 and self._rng is not None and self._rng.random() < self.loss:
+            self.lost[message.sender] += 1
+            return
+        self._queue.append((round_ + self.delay, message))
 
-    def deliver(self) -> dict[int, list]:
-        """Hand every queued message to its receiver; the queue is emptied."""
+    def deliver(self, round_: int = 0, kind: type | None = None) -> dict[int, list]:
+        """Hand the messages of ``kind`` due by ``round_`` to their receivers (and dequeue them)."""
         inbox: dict[int, list] = {}
-        for msg in self._queue:
-            inbox.setdefault(msg.receiver, []).append(msg)
-            self.received[msg.receiver] += 1
-        self._queue = []
+        waiting = []
+        for due, msg in self._queue:
+            if due <= round_ and (kind is None or isinstance(msg, kind)):
+                inbox.setdefault(msg.receiver, []).append(msg)
+                self.received[msg.receiver] += 1
+            else:
+                waiting.append((due, msg))
+        self._queue = waiting
         return inbox
 
     @property
@@ -304,10 +320,19 @@ class NegotiationResult:
     bus: MessageBus
 
 
-def negotiate(problems: list[LocalProblem], config: ShieldConfig) -> NegotiationResult:
-    """Run Algorithm 1 with SPRU rounds (§3.3) until no deficit remains or the round cap."""
+def negotiate(problems: list[LocalProblem], config: ShieldConfig,
+              rng: np.random.Generator | None = None) -> NegotiationResult:
+    """Run Algorithm 1 with SPRU rounds (§3.3) until no deficit remains or the round cap.
+
+    With message faults (``config.message_loss``, ``config.message_delay``, drawn from
+    ``rng``), a requester that gets no adjustment for a request within the round treats that
+    neighbour as non-compliant: the share is not counted as committed, and the neighbour is
+    marked constrained so the next requests go to the others (its deficit stays until someone
+    commits). A late adjustment still records what the neighbour committed. Whatever the
+    messages, every robot's final QP keeps its own first-order rows.
+    """
     agents = [NegotiatingAgent(p, config) for p in problems]
-    bus = MessageBus(len(problems))
+    bus = MessageBus(len(problems), config.message_loss, config.message_delay, rng)
     rounds = 0
     for r in range(1, config.max_rounds + 1):
         requests = [req for a in agents for req in a.make_requests(a.capability())]
@@ -315,10 +340,15 @@ def negotiate(problems: list[LocalProblem], config: ShieldConfig) -> Negotiation
             return NegotiationResult(agents, True, rounds, r, bus)
         rounds = r
         for req in requests:
-            bus.send(req)
-        for j, inbox in bus.deliver().items():
+            bus.send(req, r)
+        for j, inbox in bus.deliver(r, Request).items():
             for adj in agents[j].process(inbox):
-                bus.send(adj)
-        for i, inbox in bus.deliver().items():
+                bus.send(adj, r)
+        answered = set()
+        for i, inbox in bus.deliver(r, Adjustment).items():
             agents[i].receive(inbox)
+            answered.update((i, adj.sender) for adj in inbox)
+        for req in requests:
+            if (req.sender, req.receiver) not in answered:
+                agents[req.sender].constrained.add(req.receiver)
     return NegotiationResult(agents, False, rounds, config.max_rounds, bus)
