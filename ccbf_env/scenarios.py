@@ -10,6 +10,7 @@ Named scenarios (``make_scenario(name, **overrides)``):
 ``paper``      the seed's 3-agent demo (ccbf-math §2.2): 24 obstacles, leader pull (14, 1) N, 13 s
 ``random``     seeded field of ``n_agents`` robots and ``n_obstacles`` obstacles, fixed density
 ``corridor``   a formation squeezing between two walls of posts
+``crossing``   the leader turns back through the line of its followers: robots cross each other
 ``dense_field`` the random generator with twice the obstacle density
 ``tow_help``   S-TOW-HELP of ccbf-math §8.9: collaboration is needed and suffices
 ``tow_limit``  S-TOW-LIMIT: only the centralized filter is safe
@@ -432,6 +433,36 @@ def corridor(n_agents: int = 3, gap: float = 5.0, **overrides: Any) -> Scenario:
     return Scenario(**defaults)
 
 
+def crossing(n_agents: int = 4, spacing: float = 2.4, **overrides: Any) -> Scenario:
+    """Robots crossing each other: the leader turns back through the line of its followers.
+
+    The leader starts 3 m ahead (+x) of a line abreast of the ``n_agents - 1`` followers,
+    ``spacing`` metres apart across the direction of travel; the goal lies 16 m behind the line.
+    The leader must pass the line and the towed followers turn round and cross each other's
+    paths; with an odd number of followers (the default, 3) the leader heads straight at the
+    middle one. No obstacles: only the inter-agent rows keep the robots apart. Light edge
+    damping (0.2 N s/m) so that the leader alone can tow the group.
+    """
+    if n_agents < 2:
+        raise ConfigError(f"crossing needs n_agents >= 2, got {n_agents}")
+    followers = n_agents - 1
+    line = [(0.0, (k - (followers - 1) / 2) * spacing) for k in range(followers)]
+    starts = np.array([(3.0, 0.0), *line])
+    defaults: dict[str, Any] = dict(
+        name="crossing",
+        initial_positions=starts,
+        obstacles=np.zeros((0, 3)),
+        rest_length=_pairwise(starts),
+        damping=0.2,
+        leader_command=np.array([-9.0, 0.0]),
+        goal=np.array([-16.0, 0.0]),
+        goal_radius=1.0,
+        max_cycles=1200,
+    )
+    defaults.update(overrides)
+    return Scenario(**defaults)
+
+
 def _tow(u_max_accel: float, posts: list[tuple[float, float]], label: str,
          **overrides: Any) -> Scenario:
     """Common set-up of the §8.9 stress scenarios (accelerations converted to forces, m = 0.5)."""
@@ -479,6 +510,7 @@ SCENARIOS: dict[str, Callable[..., Scenario]] = {
     "random": random_field,
     "dense_field": dense_field,
     "corridor": corridor,
+    "crossing": crossing,
     "tow_help": tow_help,
     "tow_limit": tow_limit,
     "gate": gate,
