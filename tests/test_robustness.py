@@ -1,0 +1,112 @@
+"""Robustness of env + shield: degenerate geometry, fuzzed episodes, disconnected graphs, soak."""
+
+from __future__ import annotations
+
+import tracemalloc
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from ccbf_env import SHIELD_MODES, ShieldConfig, formation_v0, make_scenario
+from ccbf_env.cbf.constraints import build_local_problems
+from ccbf_env.sim import FormationWorld
+
+SHIELDS = [m for m in SHIELD_MODES if m != "none"]
+
+
+def finite_step_outputs(obs, rewards, infos) -> bool:
+    values = [*obs.values(), *rewards.values()]
+    for info in infos.values():
+        values += [info[k] for k in ("position", "velocity", "u_nominal", "u_applied")]
+        cert = info["certificate"]
+        values.append(cert["correction"])
+        values += [cert[k] for k in ("gamma", "min_h") if cert[k] is not None]
+    return all(np.all(np.isfinite(np.asarray(v, dtype=np.float64))) for v in values)
+
+
+@pytest.mark.parametrize("shield", SHIELD_MODES)
+def test_coincident_robots_on_an_obstacle_at_huge_speed_stay_finite(shield):
+    env = formation_v0.parallel_env(scenario="paper", shield=shield)
+    env.reset(seed=0)
+    scen = env.unwrapped.scenario
+    P = scen.initial_positions.copy()
+    P[2] = P[1]  # robots 1 and 2 exactly on top of each other
+    P[0] = scen.obstacles[0, :2]  # robot 0 on an obstacle's centre
+    env.unwrapped.sim = FormationWorld(scen, P, np.array([[1e6, 0.0], [0.0, -1e6], [0.0, 0.0]]))
+    for _ in range(20):
+        obs, rewards, _, _, infos = env.step({a: np.ones(2, np.float32) for a in env.agents})
+        assert finite_step_outputs(obs, rewards, infos)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(n_agents=st.integers(2, 6), field_seed=st.integers(0, 50),
+       shield=st.sampled_from(SHIELDS), action_seed=st.integers(0, 2**31 - 1),
+       sensing=st.sampled_from([None, 4.0]))
+def test_fuzzed_episodes_never_raise_and_certified_steps_hold_every_row(
+        n_agents, field_seed, shield, action_seed, sensing):
+    env = formation_v0.parallel_env(scenario="random", n_agents=n_agents, seed=field_seed,
+                                    shield=shield, sensing_radius=sensing, max_cycles=40)
+    _, infos = env.reset(seed=action_seed)
+    scen, cfg = env.unwrapped.scenario, ShieldConfig()
+    rng = np.random.default_rng(action_seed)
+    while env.agents:
+        P = np.array([infos[a]["position"] for a in env.possible_agents])
+        V = np.array([infos[a]["velocity"] for a in env.possible_agents])
+        # Out-of-range values are part of the fuzz: the env clips them to [-1, 1].
+        actions = {a: rng.uniform(-3, 3, size=2).astype(np.float32) for a in env.agents}
+        obs, rewards, _, _, infos = env.step(actions)
+        assert finite_step_outputs(obs, rewards, infos)
+        u_nom = np.array([infos[a]["u_nominal"] for a in env.possible_agents])
+        assert np.all(np.abs(u_nom) <= scen.u_max + 1e-9)
+        for p in build_local_problems(P, V, u_nom, scen, cfg):
+            cert = infos[f"agent_{p.agent}"]["certificate"]
+            u_s = cert["correction"] / scen.mass[p.agent]
+            assert np.all(u_s >= p.lb - 1e-9) and np.all(u_s <= p.ub + 1e-9)
+            if cert["certified"]:
+                assert np.all(p.G1 @ u_s <= p.h1 + 1e-6 * (1 + np.abs(p.h1)))
+
+
+def test_disconnected_formation_is_two_independent_groups():
+    """Documented behaviour: a disconnected graph is allowed; components negotiate apart."""
+    scen = make_scenario("random", n_agents=4, seed=2)
+    graph = np.zeros((4, 4), dtype=bool)
+    graph[0, 1] = graph[1, 0] = graph[2, 3] = graph[3, 2] = True
+    env = formation_v0.parallel_env(scenario=scen.replace(graph=graph), shield="collaborative",
+                                    max_cycles=200)
+    env.reset(seed=0)
+    while env.agents:
+        _, _, _, _, infos = env.step({a: np.full(2, 0.5, np.float32) for a in env.agents})
+        assert finite_step_outputs({}, {}, infos)
+    assert env.unwrapped.contacts_total == 0
+
+
+@pytest.mark.slow
+def test_soak_ten_thousand_steps_no_leak_no_contacts():
+    """10,000+ collaborative steps over random resets of feasible scenarios."""
+    envs = [formation_v0.parallel_env(scenario="paper", shield="collaborative", max_cycles=400,
+                                      init_noise=0.3),
+            formation_v0.parallel_env(scenario="random", n_agents=5, seed=1,
+                                      shield="collaborative", max_cycles=400, init_noise=0.3)]
+    rng = np.random.default_rng(0)
+    steps, contacts, snapshots = 0, 0, []
+    tracemalloc.start()
+    try:
+        while steps < 10_400:
+            env = envs[int(rng.integers(len(envs)))]
+            env.reset(seed=int(rng.integers(2**31)))
+            scen = env.unwrapped.scenario
+            lead = np.zeros((scen.n_agents, 2), np.float32)
+            lead[0] = scen.leader_command / scen.u_max
+            while env.agents:
+                env.step({a: lead[i] for i, a in enumerate(env.possible_agents)})
+                steps += 1
+            contacts += env.unwrapped.contacts_total
+            snapshots.append(tracemalloc.get_traced_memory()[0])
+    finally:
+        tracemalloc.stop()
+    assert contacts == 0
+    # Memory after the first few episodes stays flat (no per-step accumulation).
+    warm = snapshots[3]
+    assert max(snapshots[3:]) - warm < 2_000_000, snapshots
