@@ -44,7 +44,9 @@ class Certificate:
     ----------
     mode : the shield mode that produced it.
     certified : converged, and the final QP was feasible with every constraint (no fallback).
-    converged : the negotiation terminated before the round cap (always True without one).
+    converged : the negotiation ended with no deficit left (always True without one).
+    termination : how the negotiation ended: ``"converged"``, ``"stalled"`` (a fixed point
+        with a deficit left: no round could change anything) or ``"round_cap"``.
     feasible : the final QP with every constraint had a solution.
     rounds : negotiation rounds in which messages were exchanged (§8.3 P5).
     rounds_checked : rounds evaluated, including the final check round.
@@ -63,6 +65,7 @@ class Certificate:
     mode: str
     certified: bool = True
     converged: bool = True
+    termination: str = "converged"
     feasible: bool = True
     rounds: int = 0
     rounds_checked: int = 0
@@ -82,7 +85,8 @@ class Certificate:
         """Plain-Python form for infos and JSON (the correction as a float64 array)."""
         return {
             "mode": self.mode, "certified": bool(self.certified),
-            "converged": bool(self.converged), "feasible": bool(self.feasible),
+            "converged": bool(self.converged), "termination": self.termination,
+            "feasible": bool(self.feasible),
             "rounds": int(self.rounds), "rounds_checked": int(self.rounds_checked),
             "gamma": None if self.gamma is None else float(self.gamma),
             "min_h": None if self.min_h is None else float(self.min_h),
@@ -157,9 +161,9 @@ class SafetyShield:
         """
         self._comm_rng = np.random.default_rng(self.config.comm_seed if seed is None else seed)
         #: steps filtered, steps with any uncertified agent, agent-steps with a fallback,
-        #: steps that hit the round cap, and warnings issued, since the last reset.
+        #: steps that hit the round cap or stalled, and warnings issued, since the last reset.
         self.episode_stats = {"steps": 0, "uncertified_steps": 0, "fallbacks": 0,
-                              "capped_steps": 0, "warnings": 0}
+                              "capped_steps": 0, "stalled_steps": 0, "warnings": 0}
 
     def filter(self, positions: NDArray, velocities: NDArray, u_nominal: NDArray) -> ShieldOutput:
         """Certified commands for nominal forces ``u_nominal`` [N] at the given state.
@@ -187,11 +191,11 @@ class SafetyShield:
             arrays[name] = arr
         P, V, W = arrays["positions"], arrays["velocities"], arrays["u_nominal"]
         if self.mode == "none":
-            certs = [Certificate(mode="none", certified=False, converged=False, feasible=False)
-                     for _ in range(n)]
+            certs = [Certificate(mode="none", certified=False, converged=False,
+                                 termination="none", feasible=False) for _ in range(n)]
             return ShieldOutput(W.copy(), np.zeros((n, 2)), certs)
         step = self._builder.build(P, V, W)
-        converged, rounds, rounds_checked = True, 0, 0
+        termination, rounds, rounds_checked = "converged", 0, 0
         result = None
         if self.mode == "independent":
             commands = []
@@ -215,15 +219,17 @@ class SafetyShield:
         else:
             result = negotiate(step.problems(), self.config, self._comm_rng)
             commands = [agent.final_command() for agent in result.agents]
-            converged = result.converged
+            termination = result.termination
             rounds, rounds_checked = result.rounds, result.rounds_checked
+        converged = termination == "converged"
         corrections = self.scenario.mass[:, None] * np.array([c.u for c in commands])
         certs = []
         for i, (cmd, corr) in enumerate(zip(commands, corrections, strict=True)):
             cert = Certificate(
                 mode=self.mode,
                 certified=bool(converged and cmd.feasible and cmd.fallback is None),
-                converged=converged, feasible=cmd.feasible, rounds=rounds,
+                converged=converged, termination=termination, feasible=cmd.feasible,
+                rounds=rounds,
                 rounds_checked=rounds_checked,
                 min_h=float(step.min_h[i]) if step.n_rows[i] else None,
                 correction=corr, fallback=cmd.fallback, n_constraints=int(step.n_rows[i]),
@@ -238,15 +244,16 @@ class SafetyShield:
                 cert.compromises = agent.compromises
                 cert.messages_lost = int(result.bus.lost[i])
             certs.append(cert)
-        self._count(certs, converged)
+        self._count(certs, termination)
         return ShieldOutput(W - corrections, corrections, certs)
 
-    def _count(self, certs: list[Certificate], converged: bool) -> None:
+    def _count(self, certs: list[Certificate], termination: str) -> None:
         """Update :attr:`episode_stats`; warn at the first uncertified step of the episode."""
         stats = self.episode_stats
         stats["steps"] += 1
         stats["fallbacks"] += sum(c.fallback is not None for c in certs)
-        stats["capped_steps"] += not converged
+        stats["capped_steps"] += termination == "round_cap"
+        stats["stalled_steps"] += termination == "stalled"
         bad = [i for i, c in enumerate(certs) if not c.certified]
         if not bad:
             return
@@ -255,7 +262,7 @@ class SafetyShield:
             stats["warnings"] = 1
             c = certs[bad[0]]
             reason = (f"fallback {c.fallback!r}" if c.fallback else
-                      "the negotiation hit the round cap")
+                      f"negotiation ended: {c.termination}")
             warnings.warn(ShieldWarning(
                 f"{self.mode} shield could not certify agent_{bad[0]} at step "
                 f"{stats['steps']} ({reason}{': ' + c.message if c.message else ''}); "

@@ -77,9 +77,10 @@ def test_conflicting_requests_give_adjustment_and_mark_constrained():
     a0, a1, a2 = res.agents
     assert a1.compromises >= 1 and a1.singleton is not None
     np.testing.assert_allclose(a1.singleton[1], 0.0, atol=1e-9)  # equidistant compromise
-    assert 1 in a0.constrained or 1 in a2.constrained or res.rounds == 5
-    # Unmet requests repeat; the cap ends the negotiation and it is reported as such.
-    assert not res.converged and res.rounds == 5 and res.rounds_checked == 5
+    # Round 2 repeats round 1 exactly (same requests, same compromise): a terminally
+    # infeasible fixed point, reported as "stalled" well before the cap.
+    assert res.termination == "stalled" and not res.converged
+    assert res.rounds == res.rounds_checked == 2
 
 
 def test_adjustment_marks_requester_constrained_in_first_round():
@@ -133,7 +134,7 @@ def test_lost_messages_leave_the_deficit_open_and_mark_the_neighbour():
     cfg = ShieldConfig(message_loss=0.999999, max_rounds=4)
     res = negotiate(probs, cfg, np.random.default_rng(0))
     a0, a1 = res.agents
-    assert not res.converged and res.rounds == 4
+    assert res.termination == "round_cap" and res.rounds == 4
     assert res.bus.lost[0] == 4 and res.bus.received.sum() == 0
     assert a1.commitments == {} and a0.shares == {}
     assert 1 in a0.constrained  # treated as non-compliant

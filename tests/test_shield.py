@@ -179,7 +179,7 @@ def test_uncertified_steps_warn_once_per_episode_and_are_counted():
             shield.filter(scen.initial_positions, scen.initial_velocities, np.zeros((2, 2)))
     assert len(record) == 1
     assert shield.episode_stats == {"steps": 5, "uncertified_steps": 5, "fallbacks": 5,
-                                    "capped_steps": 0, "warnings": 1}
+                                    "capped_steps": 0, "stalled_steps": 0, "warnings": 1}
     shield.reset()
     with pytest.warns(ShieldWarning):
         shield.filter(scen.initial_positions, scen.initial_velocities, np.zeros((2, 2)))

@@ -165,7 +165,6 @@ class NegotiatingAgent:
     requests_sent: int = 0
     requests_received: int = 0
     compromises: int = 0
-    capability_failed: bool = False
 
     # -- the sets ------------------------------------------------------------------------
     def base_rows(self) -> tuple[FloatArray, FloatArray]:
@@ -207,7 +206,6 @@ class NegotiatingAgent:
         res, gamma = max_min_lp(p.B, q_lp, G, h, p.lb, p.ub, cfg.solver)
         if not res.found:
             # The agent cannot meet its own set: it sends nothing and its final QP falls back.
-            self.capability_failed = True
             return None
         assert res.x is not None
         c_bar = p.B @ res.x + p.q
@@ -311,13 +309,32 @@ class NegotiatingAgent:
 
 @dataclass
 class NegotiationResult:
-    """What the rounds produced, before the final QPs."""
+    """What the rounds produced, before the final QPs.
+
+    ``termination`` is ``"converged"`` (a round ended with no deficit), ``"stalled"`` (a round
+    changed no agent's shares, marks, commitments or point while a deficit remained: a
+    terminally infeasible fixed point, every later round would repeat it) or ``"round_cap"``.
+    """
 
     agents: list[NegotiatingAgent]
-    converged: bool
+    termination: str
     rounds: int
     rounds_checked: int
     bus: MessageBus
+
+    @property
+    def converged(self) -> bool:
+        return self.termination == "converged"
+
+
+def _fingerprint(agents: list[NegotiatingAgent]) -> tuple:
+    """Everything a round can change; equal before and after a round means a fixed point."""
+    return tuple(
+        (tuple((j, v.tobytes()) for j, v in sorted(a.shares.items())),
+         tuple(sorted(a.constrained)),
+         tuple((k, A.tobytes(), c.tobytes()) for k, (A, c) in sorted(a.commitments.items())),
+         None if a.singleton is None else a.singleton.tobytes())
+        for a in agents)
 
 
 def negotiate(problems: list[LocalProblem], config: ShieldConfig,
@@ -335,9 +352,10 @@ def negotiate(problems: list[LocalProblem], config: ShieldConfig,
     bus = MessageBus(len(problems), config.message_loss, config.message_delay, rng)
     rounds = 0
     for r in range(1, config.max_rounds + 1):
+        before = _fingerprint(agents)
         requests = [req for a in agents for req in a.make_requests(a.capability())]
         if not requests:
-            return NegotiationResult(agents, True, rounds, r, bus)
+            return NegotiationResult(agents, "converged", rounds, r, bus)
         rounds = r
         for req in requests:
             bus.send(req, r)
@@ -351,4 +369,7 @@ def negotiate(problems: list[LocalProblem], config: ShieldConfig,
         for req in requests:
             if (req.sender, req.receiver) not in answered:
                 agents[req.sender].constrained.add(req.receiver)
-    return NegotiationResult(agents, False, rounds, config.max_rounds, bus)
+        if config.message_loss == 0.0 and config.message_delay == 0 and \
+                _fingerprint(agents) == before:
+            return NegotiationResult(agents, "stalled", rounds, r, bus)
+    return NegotiationResult(agents, "round_cap", rounds, config.max_rounds, bus)
