@@ -1,52 +1,71 @@
-"""Nominal policies for the formation environment (filled in by later issues).
+"""Nominal policies for the formation environment.
 
-A policy maps the parallel env's observations to its actions. ``policies`` is a generic
-top-level name: import from it explicitly (``from policies import ConstantLeaderPolicy``) so a
-clash with another distribution's ``policies`` package shows at once.
+A policy maps the parallel env's observation dict to its action dict and has ``reset(seed)``
+(:class:`Policy`). ``policies`` is a generic top-level name: import from it explicitly
+(``from policies import ConstantLeaderPolicy``) so a clash with another distribution's
+``policies`` package shows at once. Importing it never loads torch (:mod:`policies.sb3` imports
+stable-baselines3 only when a model is loaded).
+
+=====================  ============================================================  ========
+name                   policy                                                        reads
+=====================  ============================================================  ========
+``constant_leader``    :class:`ConstantLeaderPolicy`: the paper's constant pull       nothing
+``goal_seeking``       :class:`GoalSeekingLeaderPolicy`: saturated PD leader, towed   own obs
+                       followers
+``consensus``          :class:`ConsensusFormationPolicy`: every robot tracks its      all obs
+                       slot in a line, column, wedge or circle
+``random``             :class:`RandomPolicy`: uniform actions                         nothing
+``sb3``                :func:`load_sb3_policy`: a trained SB3 model, shared           own obs
+=====================  ============================================================  ========
 
 >>> from ccbf_env import make_scenario
 >>> policy = ConstantLeaderPolicy(make_scenario("paper"))
 >>> policy({"agent_0": None, "agent_1": None})["agent_0"]
 array([0.93333334, 0.06666667], dtype=float32)
+>>> make_policy("consensus", make_scenario("paper"), shape="line").offsets.shape
+(3, 2)
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from typing import Any, Protocol
+from collections.abc import Callable
+from typing import Any
 
-import numpy as np
-from numpy.typing import NDArray
-
+from ccbf_env.errors import ConfigError
 from ccbf_env.scenarios import Scenario
+from policies.base import PerAgentPolicy, Policy
+from policies.consensus import SHAPES, ConsensusFormationPolicy, formation_shape
+from policies.leader import ConstantLeaderPolicy, GoalSeekingLeaderPolicy
+from policies.random_policy import RandomPolicy
+from policies.sb3 import SB3Policy, load_sb3_policy
 
-__all__ = ["ConstantLeaderPolicy", "Policy"]
+__all__ = [
+    "POLICIES", "SHAPES", "ConsensusFormationPolicy", "ConstantLeaderPolicy",
+    "GoalSeekingLeaderPolicy", "PerAgentPolicy", "Policy", "RandomPolicy", "SB3Policy",
+    "formation_shape", "load_sb3_policy", "make_policy",
+]
+
+POLICIES: dict[str, Callable[..., Policy]] = {
+    "constant_leader": ConstantLeaderPolicy,
+    "goal_seeking": GoalSeekingLeaderPolicy,
+    "consensus": ConsensusFormationPolicy,
+    "random": lambda scenario, **params: RandomPolicy(**params),
+    "sb3": lambda scenario, path, **params: load_sb3_policy(path, **params),
+}
+"""Policy name -> factory ``(scenario, **params) -> Policy``."""
 
 
-class Policy(Protocol):
-    """Anything that maps observations per agent to actions per agent (Box(-1, 1, (2,)))."""
+def make_policy(name: str, scenario: Scenario, **params: Any) -> Policy:
+    """Build the policy ``name`` of :data:`POLICIES` for ``scenario``.
 
-    def __call__(self, observations: Mapping[str, Any]) -> dict[str, NDArray[np.float32]]:
-        """Actions for the agents present in ``observations``."""
-        ...
-
-
-class ConstantLeaderPolicy:
-    """The paper's nominal policy: the leader pulls with ``leader_command``, followers idle.
-
-    The leader's action is ``leader_command / u_max`` clipped to [-1, 1] (the env scales actions
-    by ``u_max``), every other agent's action is zero.
-
-    Parameters
-    ----------
-    scenario : gives ``leader_command`` [N] and ``u_max`` [N].
+    Raises
+    ------
+    ConfigError
+        If the name is unknown or a parameter is not accepted (the message names it).
     """
-
-    def __init__(self, scenario: Scenario) -> None:
-        self.leader_action = np.clip(scenario.leader_command / scenario.u_max, -1.0, 1.0
-                                     ).astype(np.float32)
-
-    def __call__(self, observations: Mapping[str, Any]) -> dict[str, NDArray[np.float32]]:
-        """Actions for the agents present in ``observations``."""
-        return {agent: self.leader_action.copy() if agent == "agent_0"
-                else np.zeros(2, dtype=np.float32) for agent in observations}
+    if name not in POLICIES:
+        raise ConfigError(f"unknown policy {name!r}; choose from {sorted(POLICIES)}")
+    try:
+        return POLICIES[name](scenario, **params)
+    except TypeError as exc:  # an unknown or missing keyword: name it instead of a traceback
+        raise ConfigError(f"policy {name!r}: {exc}") from exc
