@@ -217,3 +217,11 @@ def test_lossy_links_keep_every_certified_command_safe():
             if cert.certified:
                 assert np.all(p.G1 @ u_s <= p.h1 + 1e-6 * (1 + np.abs(p.h1)))
     assert lost > 0
+
+
+def test_uninstalled_solver_is_refused_at_configuration():
+    if "piqp" in qpsolvers.available_solvers:
+        pytest.skip("piqp is installed here")
+    with pytest.raises(ConfigError, match="'piqp' is not installed"):
+        ShieldConfig(solver="piqp")
+    assert ShieldConfig(solver="quadprog").solver == "quadprog"

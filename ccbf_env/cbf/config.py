@@ -81,6 +81,13 @@ class ShieldConfig:
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        backend = "daqp" if self.solver == "qpsolvers-daqp" else self.solver
+        if backend != "daqp":
+            import qpsolvers  # only to list what is installed
+
+            if backend not in qpsolvers.available_solvers:
+                raise ConfigError(f"solver {self.solver!r} is not installed (pip install "
+                                  f"{backend}); installed: {qpsolvers.available_solvers}")
         if not (self.safety_margin >= 0):
             raise ConfigError(f"safety_margin must be >= 0, got {self.safety_margin!r}")
         if not (0.0 <= self.message_loss < 1.0):
