@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import platform
 import time
+import warnings
 from collections.abc import Mapping, Sequence
 from functools import partial
 from pathlib import Path
@@ -39,7 +40,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from ccbf_env import PETTINGZOO_ID, __version__
 from ccbf_env.env import FormationEnv
-from ccbf_env.errors import ConfigError
+from ccbf_env.errors import ConfigError, ShieldWarning
 from training.callbacks import (
     SafetyEvalCallback,
     TqdmProgressBar,
@@ -116,7 +117,11 @@ def train(config: TrainConfig, out: str | Path,
     if config.progress_bar:
         callbacks.append(TqdmProgressBar())
     start = time.perf_counter()
-    model.learn(config.timesteps, callback=CallbackList(callbacks), tb_log_name="ppo")
+    with warnings.catch_warnings():
+        # Uncertified steps are counted (training_safety, eval/certified_fraction), not warned
+        # once per episode, which would be hundreds of lines.
+        warnings.simplefilter("ignore", ShieldWarning)
+        model.learn(config.timesteps, callback=CallbackList(callbacks), tb_log_name="ppo")
     wall_s = time.perf_counter() - start
     model.save(out / "model.zip")
     env.close()
@@ -201,8 +206,9 @@ def plot_learning_curves(runs: Mapping[str, Mapping[str, Any]], path: str | Path
                 title="shield interventions in training")
     for ax in axes:
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
-    axes[1].legend(fontsize=7)
+    for ax in axes[:2]:
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
     if title:
         fig.suptitle(title)
     fig.savefig(path, dpi=110)

@@ -1,0 +1,216 @@
+"""The documented experiments: the shield's effect on PPO, and the correction feedback's.
+
+``python -m training.experiment shield [--out DIR] [--seed S] [--timesteps N]`` trains one run per
+shield (collaborative, none) with the settings of ``training/hyperparams/shield_experiment.toml``
+(``ccbf train --config`` reads the same file), then evaluates every final policy under both
+shields on the same seeded starts (deterministic actions), and writes to DIR (default
+``runs/shield-experiment``):
+
+- ``collaborative/`` and ``none/``: the two ``ccbf train`` outputs;
+- ``experiment.json``: training metrics and the cross evaluation;
+- ``summary.md``: the tables of ``docs/training.md``;
+- ``shield_vs_none.png``: both learning curves.
+
+On a 2-core CPU it takes about 15 minutes.
+
+``python -m training.experiment feedback [--out DIR] [--seeds S ...] [--timesteps N]`` trains
+with the collaborative shield with and without the correction feedback (observation and
+penalty) for each seed and writes ``feedback.json``, ``summary.md`` and ``feedback.png`` (default
+DIR ``runs/feedback-study``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+import warnings
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from ccbf_env.errors import ShieldWarning
+from training.callbacks import evaluate_episodes, summarize
+from training.config import TrainConfig, resolve_config
+from training.train import load_model, make_vec_env, plot_learning_curves, train
+
+EXPERIMENT_CONFIG = Path(__file__).parent / "hyperparams" / "shield_experiment.toml"
+SHIELDS = ("collaborative", "none")
+FINAL_EVAL_SEED = 20_000  # starts of the final evaluation, distinct from training and eval
+COLORS = {"collaborative": "tab:blue", "none": "tab:red"}
+
+
+def run_experiment(out: str | Path, seed: int = 0, timesteps: int | None = None,
+                   eval_episodes: int = 20) -> dict[str, Any]:
+    """Train with and without the shield, cross-evaluate, write the outputs; their content.
+
+    Parameters
+    ----------
+    out : output folder.
+    seed : the seed of both runs.
+    timesteps : agent-steps per run (None: the config file's).
+    eval_episodes : episodes of each final evaluation.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    configs: dict[str, TrainConfig] = {}
+    runs: dict[str, dict[str, Any]] = {}
+    curves: dict[str, dict[str, Any]] = {}
+    for shield in SHIELDS:
+        config = resolve_config(EXPERIMENT_CONFIG, shield=shield, seed=seed,
+                                timesteps=timesteps, progress_bar=False)
+        configs[shield] = config
+        metrics = train(config, out / shield)
+        runs[shield] = {key: metrics[key] for key in (
+            "timesteps", "env_steps", "episodes", "contacts_during_training",
+            "mean_return_last", "success_rate_last", "wall_s", "agent_steps_per_s",
+            "env_steps_per_s", "training_safety")}
+        episodes = json.loads((out / shield / "episodes.json").read_text())
+        curves[shield] = {"episodes": episodes, "eval": metrics["eval"]}
+    evaluations: dict[str, dict[str, Any]] = {}
+    for trained in SHIELDS:
+        for deployed in SHIELDS:
+            config = replace(configs[trained], shield=deployed)
+            env = make_vec_env(config, 1)
+            model = load_model(out / trained / "model.zip", env)
+            with warnings.catch_warnings():  # counted in certified_fraction instead
+                warnings.simplefilter("ignore", ShieldWarning)
+                episodes = evaluate_episodes(model, env, eval_episodes,
+                                             seed=FINAL_EVAL_SEED + seed)
+            env.close()
+            evaluations[f"trained_{trained}__eval_{deployed}"] = summarize(episodes)
+    plot_learning_curves(curves, out / "shield_vs_none.png", colors=COLORS,
+                         title=f"PPO on {configs['none'].scenario} "
+                               f"{configs['none'].scenario_kwargs}, seed {seed}: "
+                               f"collaborative shield vs none")
+    result = {"seed": seed, "config_file": EXPERIMENT_CONFIG.name, "runs": runs,
+              "final_evaluation": evaluations, "eval_episodes": eval_episodes,
+              "wall_s": time.perf_counter() - start}
+    (out / "experiment.json").write_text(json.dumps(result, indent=2) + "\n")
+    (out / "summary.md").write_text(summary_markdown(result))
+    return result
+
+
+def summary_markdown(result: dict[str, Any]) -> str:
+    """The experiment's two tables (training, final evaluation) as Markdown."""
+    lines = ["| training shield | agent-steps | episodes | contacts in training | "
+             "min margin [m] | goal reached (last 20) | return (last 20) | wall [s] | "
+             "agent-steps/s |", "|---|---|---|---|---|---|---|---|---|"]
+    for shield, run in result["runs"].items():
+        margin = run["training_safety"]["min_margin"]
+        lines.append(
+            f"| {shield} | {run['timesteps']} | {run['episodes']} | "
+            f"{run['contacts_during_training']} | {_fmt(margin, 4)} | "
+            f"{_fmt(run['success_rate_last'], 2)} | {_fmt(run['mean_return_last'], 1)} | "
+            f"{run['wall_s']:.0f} | {run['agent_steps_per_s']:.0f} |")
+    lines += ["", f"Final evaluation, {result['eval_episodes']} episodes per row, deterministic "
+              "actions, the same seeded starts:", "",
+              "| trained with | evaluated with | safe | success | contacts | min margin [m] | "
+              "return | certified | intervention |", "|---|---|---|---|---|---|---|---|---|"]
+    for key, s in result["final_evaluation"].items():
+        trained, deployed = key.removeprefix("trained_").split("__eval_")
+        lines.append(
+            f"| {trained} | {deployed} | {s['safe_rate']:.2f} | {s['success_rate']:.2f} | "
+            f"{s['contacts']} | {_fmt(s['min_margin'], 4)} | {s['mean_return']:.1f} | "
+            f"{s['certified_fraction']:.2f} | {s['intervention_rate']:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def _fmt(value: float | None, digits: int) -> str:
+    return "n/a" if value is None else f"{value:.{digits}f}"
+
+
+def run_feedback_study(out: str | Path, seeds: Sequence[int] = (0, 1),
+                       timesteps: int = 120_000, eval_episodes: int = 20) -> dict[str, Any]:
+    """Collaborative-shield runs with and without the correction feedback, per seed.
+
+    Each run uses the shield experiment's settings; its final policy is evaluated with the
+    shield on the final-evaluation starts. Writes ``feedback.json``, ``summary.md`` and
+    ``feedback.png`` to ``out``; returns the content of ``feedback.json``.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    rows: list[dict[str, Any]] = []
+    curves: dict[str, dict[str, Any]] = {}
+    for seed in seeds:
+        for feedback in (True, False):
+            label = f"feedback {'on' if feedback else 'off'}, seed {seed}"
+            config = resolve_config(EXPERIMENT_CONFIG, shield="collaborative", seed=seed,
+                                    timesteps=timesteps, correction_feedback=feedback,
+                                    checkpoint_freq=0, progress_bar=False)
+            run_dir = out / f"{'on' if feedback else 'off'}-seed{seed}"
+            metrics = train(config, run_dir)
+            episodes = json.loads((run_dir / "episodes.json").read_text())
+            curves[label] = {"episodes": episodes, "eval": metrics["eval"]}
+            env = make_vec_env(config, 1)
+            model = load_model(run_dir / "model.zip", env)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", ShieldWarning)
+                final = summarize(evaluate_episodes(model, env, eval_episodes,
+                                                    seed=FINAL_EVAL_SEED + seed))
+            env.close()
+            last = summarize(episodes[-20:])
+            rows.append({"seed": seed, "correction_feedback": feedback,
+                         "train_last20": last, "final_evaluation": final,
+                         "contacts_during_training": metrics["contacts_during_training"],
+                         "wall_s": metrics["wall_s"]})
+    plot_learning_curves(curves, out / "feedback.png",
+                         title="PPO with the collaborative shield: correction feedback on/off")
+    result = {"timesteps": timesteps, "eval_episodes": eval_episodes, "runs": rows,
+              "wall_s": time.perf_counter() - start}
+    (out / "feedback.json").write_text(json.dumps(result, indent=2) + "\n")
+    (out / "summary.md").write_text(feedback_markdown(result))
+    return result
+
+
+def feedback_markdown(result: dict[str, Any]) -> str:
+    """The feedback study's table as Markdown."""
+    lines = ["| seed | feedback | training (last 20): intervention, mean correction, success | "
+             "final eval: intervention, mean correction, success, return | "
+             "contacts (training + final eval) |",
+             "|---|---|---|---|---|"]
+    for row in result["runs"]:
+        t, f = row["train_last20"], row["final_evaluation"]
+        lines.append(
+            f"| {row['seed']} | {'on' if row['correction_feedback'] else 'off'} | "
+            f"{_fmt(t.get('intervention_rate'), 2)}, {_fmt(t.get('mean_correction'), 3)}, "
+            f"{_fmt(t.get('success_rate'), 2)} | {f['intervention_rate']:.2f}, "
+            f"{f['mean_correction']:.3f}, {f['success_rate']:.2f}, {f['mean_return']:.1f} | "
+            f"{row['contacts_during_training']} + {f['contacts']} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line of ``python -m training.experiment``."""
+    parser = argparse.ArgumentParser(prog="python -m training.experiment",
+                                     description=__doc__.splitlines()[0])
+    studies = parser.add_subparsers(dest="study", required=True)
+    shield = studies.add_parser("shield", help="PPO with the collaborative shield vs none")
+    shield.add_argument("--out", type=Path, default=Path("runs/shield-experiment"))
+    shield.add_argument("--seed", type=int, default=0)
+    shield.add_argument("--timesteps", type=int, default=None,
+                        help="agent-steps per run (default: the config file's)")
+    shield.add_argument("--eval-episodes", type=int, default=20)
+    feedback = studies.add_parser("feedback", help="correction feedback on vs off")
+    feedback.add_argument("--out", type=Path, default=Path("runs/feedback-study"))
+    feedback.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    feedback.add_argument("--timesteps", type=int, default=120_000)
+    feedback.add_argument("--eval-episodes", type=int, default=20)
+    args = parser.parse_args(argv)
+    if args.study == "shield":
+        result = run_experiment(args.out, seed=args.seed, timesteps=args.timesteps,
+                                eval_episodes=args.eval_episodes)
+        print(summary_markdown(result))
+    else:
+        result = run_feedback_study(args.out, seeds=args.seeds, timesteps=args.timesteps,
+                                    eval_episodes=args.eval_episodes)
+        print(feedback_markdown(result))
+    print(f"wrote {args.out} in {result['wall_s']:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
