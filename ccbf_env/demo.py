@@ -106,6 +106,7 @@ class RunRecord:
     corrections: FloatArray
     certified: NDArray[np.bool_]
     converged: NDArray[np.bool_]
+    termination: NDArray[np.str_]
     fallback: NDArray[np.bool_]
     rounds: NDArray[np.int64]
     rounds_checked: NDArray[np.int64]
@@ -181,7 +182,7 @@ def run_one(name: str, max_cycles: int | None = None, render: bool = False,
         frames.append(first[rows].copy())
     per_step: dict[str, list[Any]] = {key: [] for key in (
         "u_nominal", "u_applied", "certified", "converged", "fallback", "rounds", "rounds_checked",
-        "requests", "compromises")}
+        "requests", "compromises", "termination")}
     steps = 0
     while env.agents:
         _, _, _, _, infos = env.step({a: actions[i] for i, a in enumerate(agents)})
@@ -196,6 +197,7 @@ def run_one(name: str, max_cycles: int | None = None, render: bool = False,
         per_step["rounds_checked"].append(max(c["rounds_checked"] for c in certificates))
         per_step["requests"].append(sum(c["requests_sent"] for c in certificates))
         per_step["compromises"].append(sum(c["compromises"] for c in certificates))
+        per_step["termination"].append(certificates[0]["termination"])
         steps += 1
         if render and steps % GIF_EVERY == 0:
             frames.append(env.render()[rows].copy())
@@ -211,6 +213,7 @@ def run_one(name: str, max_cycles: int | None = None, render: bool = False,
         u_nominal=u_nominal, u_applied=u_applied, corrections=u_nominal - u_applied,
         certified=np.asarray(per_step["certified"], dtype=bool),
         converged=np.asarray(per_step["converged"], dtype=bool),
+        termination=np.asarray(per_step["termination"], dtype=str),
         fallback=np.asarray(per_step["fallback"], dtype=bool),
         rounds=np.asarray(per_step["rounds"], dtype=np.int64),
         rounds_checked=np.asarray(per_step["rounds_checked"], dtype=np.int64),
@@ -258,8 +261,9 @@ def run_metrics(record: RunRecord, scenario: Scenario) -> dict[str, Any]:
     ``min_obstacle_clearance`` (min of distance - r_io [m]), ``violation_steps`` (steps with a
     robot closer than r_io - :data:`SAFETY_TOLERANCE`), ``min_agent_distance`` [m],
     ``contacts``, ``certified_fraction`` (of robot-steps), ``rounds_max``, ``rounds_mean``,
-    ``rounds_checked_max``, ``unconverged_steps`` (steps where the negotiation hit the round
-    cap; 0 without a shield), ``requests``, ``request_steps``, ``compromises``, ``fallbacks``
+    ``rounds_checked_max``, ``unconverged_steps`` (steps where the negotiation ended with a
+    deficit; 0 without a shield), ``stalled_steps`` and ``capped_steps`` (of those, the ones
+    that stopped at a fixed point and at the round cap), ``requests``, ``request_steps``, ``compromises``, ``fallbacks``
     (robot-steps with a fallback stage), ``followers_swapped`` (the followers' vertical order
     changed at some step), ``followers_swapped_at_end``, ``final_positions`` [m],
     ``max_abs_correction`` [N], ``shield_ms_per_step_median`` [ms] and ``wall_s`` [s].
@@ -285,6 +289,8 @@ def run_metrics(record: RunRecord, scenario: Scenario) -> dict[str, Any]:
         "rounds_checked_max": int(record.rounds_checked.max(initial=0)),
         "unconverged_steps": 0 if record.shield == "none" else int(
             np.count_nonzero(~record.converged.all(axis=1))),
+        "stalled_steps": int(np.count_nonzero(record.termination == "stalled")),
+        "capped_steps": int(np.count_nonzero(record.termination == "round_cap")),
         "requests": int(record.requests.sum()),
         "request_steps": int(np.count_nonzero(record.requests)),
         "compromises": int(record.compromises.sum()),
@@ -561,9 +567,11 @@ def differences_from_paper(metrics: dict[str, dict[str, Any]],
             f"- **The paper-literal preset exchanges requests.** With the LP as printed "
             f"(gamma <= B u) and the paper's 1/tau neighbour scaling, the collaborative shield "
             f"sent {literal['requests']} requests in {literal['request_steps']} steps "
-            f"({literal['compromises']} compromises; {literal['unconverged_steps']} steps hit "
-            f"the {ShieldConfig().max_rounds}-round cap, where each robot applies its final QP, "
-            f"which keeps its own first-order safety rows, without a certificate: certified "
+            f"({literal['compromises']} compromises; {literal['unconverged_steps']} steps ended "
+            f"with a deficit, {literal['stalled_steps']} at a fixed point no further round "
+            f"could change and {literal['capped_steps']} at the {ShieldConfig().max_rounds}-round "
+            f"cap; there each robot applies its final QP, which keeps its own first-order safety "
+            f"rows, without a certificate: certified "
             f"{literal['certified_fraction']:.1%}), and kept the closest obstacle at "
             f"{literal['min_obstacle_distance']:.4f} m with {literal['contacts']} contacts.")
     swapped = {name: m["followers_swapped"] for name, m in metrics.items()}

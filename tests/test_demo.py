@@ -36,7 +36,8 @@ RUN_KEYS: dict[str, type | tuple[type, ...]] = {
     "requests": int, "compromises": int, "fallbacks": int, "final_positions": list,
     "shield_ms_per_step_median": float, "wall_s": float, "min_obstacle_clearance": float,
     "violation_steps": int, "followers_swapped": bool, "shield": str,
-    "shield_config": (str, type(None)),
+    "shield_config": (str, type(None)), "unconverged_steps": int, "stalled_steps": int,
+    "capped_steps": int,
 }
 TIMINGS = ("shield_ms_per_step_median", "wall_s")
 

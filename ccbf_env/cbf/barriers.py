@@ -82,16 +82,12 @@ def obstacle_rows(d: FloatArray, v: FloatArray, a_bar: FloatArray, SV: FloatArra
     B = -[6 v + 2 (alpha0 + beta - b_i/m_i) d].
     q = 2 alpha0 |v|^2 + 6 v.a_bar + (2/m_i) d.SV + 2 (alpha0 - b_i/m_i) d.a_bar
         + beta psi + alpha1 alpha2 phi1.
+    These are :func:`agent_rows` for a "robot" at rest with no drift (w = v_i, a_bar_k = 0),
+    which is how the shield evaluates them: one pass over every sensed object.
     """
-    a0, beta = g.alpha0, g.beta
-    vv, dv, da = _dot(v, v), _dot(d, v), _dot(d, a_bar)
-    h = _dot(d, d) - r * r
-    phi1 = 2.0 * dv + a0 * h
-    psi = 2.0 * vv + 2.0 * a0 * dv + 2.0 * da
-    B = -(6.0 * v + (2.0 * (a0 + beta - b_over_m))[:, None] * d)
-    q = (2.0 * a0 * vv + 6.0 * _dot(v, a_bar) + 2.0 * inv_m * _dot(d, SV)
-         + 2.0 * (a0 - b_over_m) * da + beta * psi + g.alpha1 * g.alpha2 * phi1)
-    return RowTerms(h, phi1, psi, 2.0 * d, psi + g.alpha1 * phi1, B, q)
+    zero = np.zeros_like(v)
+    terms, _ = agent_rows(d, v, zero, a_bar, zero, SV, b_over_m, inv_m, r, g)
+    return terms
 
 
 def agent_rows(d: FloatArray, v_i: FloatArray, v_k: FloatArray, a_bar_i: FloatArray,

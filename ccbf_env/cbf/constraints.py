@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from ccbf_env.cbf.barriers import Gains, agent_rows, neighbor_effect, obstacle_rows
+from ccbf_env.cbf.barriers import Gains, agent_rows, neighbor_effect
 from ccbf_env.cbf.config import ShieldConfig
 from ccbf_env.cbf.model import edge_formation_acceleration, edge_stiffness_blocks, edges
 from ccbf_env.scenarios import Scenario
@@ -155,15 +155,17 @@ class StepProblems:
 class ConstraintBuilder:
     """Builds every agent's rows each step; the scenario's fixed structure is prepared once.
 
-    All (agent, obstacle) and (agent, robot) pairs are evaluated in one vectorised pass and
-    sorted by agent (obstacles first, then robots). Springs are handled on the edge list, so a
-    step costs O(N M + N^2 + E) array work with a sensing radius, without Python loops over
-    agents.
+    Every sensed object is a column of one list, the M obstacles then the N robots; a static
+    obstacle is a robot at rest with no drift, so all rows come from one vectorised
+    :func:`agent_rows` pass. Row-major pair indices are already sorted by agent with obstacles
+    before robots (§4.6), so nothing is re-sorted. Without a sensing radius the pairs are fixed
+    and indexed once; with one, a step costs O(N (M + N) + E) array work, no Python loop.
     """
 
     def __init__(self, scenario: Scenario, config: ShieldConfig) -> None:
         self.scenario, self.config = scenario, config
-        n = scenario.n_agents
+        n, m = scenario.n_agents, scenario.n_obstacles
+        self.n_obstacles = m
         self.inv_m = 1.0 / scenario.mass
         self.b_over_m = scenario.agent_damping * self.inv_m
         self.ei, self.ej = edges(scenario.stiffness)
@@ -174,64 +176,54 @@ class ConstraintBuilder:
         self.gains = Gains(scenario.alpha0, scenario.alpha1, scenario.alpha2)
         self.scale = (scenario.tau if config.neighbor_accel_scaling == "kinematic_tau"
                       else 1.0 / scenario.tau)
-        obs = scenario.obstacles
-        self.obstacle_xy = obs[:, :2]
-        self.obstacle_r = obs[:, 2] + config.safety_margin
-        self.agent_r = scenario.agent_safety_distance + config.safety_margin
         self.radius_sq = None if scenario.sensing_radius is None else scenario.sensing_radius**2
-        if self.radius_sq is None:  # every pair, every step: index once
-            self.all_obstacle_pairs = np.nonzero(np.ones((n, obs.shape[0]), dtype=bool))
-            self.all_agent_pairs = np.nonzero(~np.eye(n, dtype=bool))
-        self.inter_agent = config.inter_agent_rows and n > 1
+        # Columns: obstacles 0..M-1, then robots M..M+N-1.
+        self.object_r = np.concatenate([
+            scenario.obstacles[:, 2], np.full(n, scenario.agent_safety_distance)]) + \
+            config.safety_margin
+        self.labels = np.concatenate([np.arange(m), -np.arange(n) - 1])
+        candidate = np.ones((n, m + n), dtype=bool)
+        candidate[:, m:] = config.inter_agent_rows & ~np.eye(n, dtype=bool)
+        self.candidate = candidate
+        # A non-neighbour robot does not communicate its drift: it is estimated by 0 (§4.4).
+        self.communicates = np.zeros((n, m + n), dtype=bool)
+        self.communicates[:, m:] = scenario.graph
+        self.fixed_pairs = None if self.radius_sq is not None else self._pairs(candidate)
+
+    def _pairs(self, sensed: NDArray[np.bool_]) -> tuple[NDArray[np.intp], ...]:
+        rows, cols = np.nonzero(sensed)  # row-major: by agent, obstacles first
+        bounds = np.searchsorted(rows, np.arange(sensed.shape[0] + 1))
+        return rows, cols, bounds, self.communicates[rows, cols]
 
     def build(self, P: FloatArray, V: FloatArray, u_nominal: FloatArray) -> StepProblems:
         """Rows of every agent at state (P, V) with nominal forces ``u_nominal`` [N]."""
-        scen, g = self.scenario, self.gains
+        scen, m = self.scenario, self.n_obstacles
         inv_m, b_over_m = self.inv_m, self.b_over_m
         a_bar = (edge_formation_acceleration(P, V, self.ei, self.ej, self.k_e, self.R_e,
                                              scen.agent_damping, scen.mass)
                  + u_nominal * inv_m[:, None])
         S_e = edge_stiffness_blocks(P, self.ei, self.ej, self.k_e, self.R_e)
-        dv = V[self.ej] - V[self.ei]
         SV = np.zeros_like(P)
-        np.add.at(SV, self.ei, np.einsum("eab,eb->ea", S_e, dv))
+        np.add.at(SV, self.ei, np.einsum("eab,eb->ea", S_e, V[self.ej] - V[self.ei]))
         lb, ub = correction_box(u_nominal, a_bar, scen, self.config.box)
 
-        if self.radius_sq is None:
-            oi, oo = self.all_obstacle_pairs
-            d_obs = P[oi] - self.obstacle_xy[oo]
+        where = np.concatenate([scen.obstacles[:, :2], P])
+        if self.fixed_pairs is None:
+            diff = P[:, None, :] - where[None, :, :]
+            sensed = self.candidate & (diff[..., 0] ** 2 + diff[..., 1] ** 2 <= self.radius_sq)
+            rows, cols, bounds, talks = self._pairs(sensed)
+            d = diff[rows, cols]
         else:
-            diff = P[:, None, :] - self.obstacle_xy[None, :, :]
-            oi, oo = np.nonzero(diff[..., 0] ** 2 + diff[..., 1] ** 2 <= self.radius_sq)
-            d_obs = diff[oi, oo]
-        t_obs = obstacle_rows(d_obs, V[oi], a_bar[oi], SV[oi], b_over_m[oi], inv_m[oi],
-                              self.obstacle_r[oo], g)
-        parts = {"h": [t_obs.h], "G1": [t_obs.G1], "h1": [t_obs.h1], "B": [t_obs.B],
-                 "q": [t_obs.q], "d": [d_obs], "labels": [oo], "exact": [np.zeros_like(d_obs)]}
-        owner = [oi]
-        if self.inter_agent:
-            if self.radius_sq is None:
-                ai, ak = self.all_agent_pairs
-                d_ag = P[ai] - P[ak]
-            else:
-                diff = P[:, None, :] - P[None, :, :]
-                sensed = diff[..., 0] ** 2 + diff[..., 1] ** 2 <= self.radius_sq
-                np.fill_diagonal(sensed, False)
-                ai, ak = np.nonzero(sensed)
-                d_ag = diff[ai, ak]
-            # A non-neighbour does not communicate its drift: estimate it by 0 (§4.4).
-            a_bar_k = np.where(scen.graph[ai, ak][:, None], a_bar[ak], 0.0)
-            t_ag, exact = agent_rows(d_ag, V[ai], V[ak], a_bar[ai], a_bar_k, SV[ai],
-                                     b_over_m[ai], inv_m[ai], np.full(ai.size, self.agent_r), g)
-            for key, value in (("h", t_ag.h), ("G1", t_ag.G1), ("h1", t_ag.h1), ("B", t_ag.B),
-                               ("q", t_ag.q), ("d", d_ag), ("labels", -ak - 1),
-                               ("exact", exact)):
-                parts[key].append(value)
-            owner.append(ai)
-        owner_all = np.concatenate(owner)
-        order = np.argsort(owner_all, kind="stable")  # obstacles first, then robots, per agent
-        arrays = {key: np.concatenate(vals)[order] for key, vals in parts.items()}
-        bounds = np.searchsorted(owner_all[order], np.arange(scen.n_agents + 1))
+            rows, cols, bounds, talks = self.fixed_pairs
+            d = P[rows] - where[cols]
+        robot = cols >= m
+        other = np.where(robot, cols - m, 0)
+        v_k = np.where(robot[:, None], V[other], 0.0)
+        a_bar_k = np.where(talks[:, None], a_bar[other], 0.0)
+        terms, exact = agent_rows(d, V[rows], v_k, a_bar[rows], a_bar_k, SV[rows],
+                                  b_over_m[rows], inv_m[rows], self.object_r[cols], self.gains)
+        arrays = {"h": terms.h, "G1": terms.G1, "h1": terms.h1, "B": terms.B, "q": terms.q,
+                  "d": d, "labels": self.labels[cols], "exact": exact}
         return StepProblems(self, bounds, arrays, lb, ub, S_e)
 
 
