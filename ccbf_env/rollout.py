@@ -66,6 +66,10 @@ class EpisodeRecord:
         the negotiation ended before the round cap, a fallback stage was used.
     rounds : (T,) int, the largest certificate ``rounds`` over the robots.
     requests, compromises : (T,) int, requests sent and compromises made, summed over robots.
+    messages_sent, messages_lost : (T,) int, negotiation messages sent, and of those lost by a
+        faulty bus (``ShieldConfig.message_loss``), summed over robots.
+    termination : (T,) str, how each step's negotiation ended (the certificate's
+        ``termination``: converged, stalled, round_cap, or none without a shield).
     contacts : (T,) int, contacts (robot-obstacle and robot-robot pairs) that began each step.
     terminated : the formation's centroid reached the goal; truncated: ``max_cycles`` ran out.
     shield_ms, step_ms : (T,) wall time of each shield call and of each whole ``env.step`` [ms].
@@ -86,6 +90,9 @@ class EpisodeRecord:
     rounds: IntArray
     requests: IntArray
     compromises: IntArray
+    messages_sent: IntArray
+    messages_lost: IntArray
+    termination: NDArray[np.str_]
     contacts: IntArray
     terminated: bool
     truncated: bool
@@ -142,7 +149,8 @@ def run_episode(env: Any, policy: EpisodePolicy, seed: int | None = None,
         positions = [np.array([infos[a]["position"] for a in agents])]
         columns: dict[str, list[Any]] = {key: [] for key in (
             "u_nominal", "u_applied", "certified", "converged", "fallback", "rounds",
-            "requests", "compromises", "contacts", "step_ms")}
+            "requests", "compromises", "messages_sent", "messages_lost", "termination",
+            "contacts", "step_ms")}
         terminated = truncated = False
         contacts_before = base.contacts_total
         while env.agents:
@@ -160,6 +168,9 @@ def run_episode(env: Any, policy: EpisodePolicy, seed: int | None = None,
             columns["rounds"].append(max(c["rounds"] for c in certificates))
             columns["requests"].append(sum(c["requests_sent"] for c in certificates))
             columns["compromises"].append(sum(c["compromises"] for c in certificates))
+            columns["messages_sent"].append(sum(c["messages_sent"] for c in certificates))
+            columns["messages_lost"].append(sum(c["messages_lost"] for c in certificates))
+            columns["termination"].append(certificates[0]["termination"])
             columns["contacts"].append(base.contacts_total - contacts_before)
             contacts_before = base.contacts_total
             terminated = any(terminations.values())
@@ -182,6 +193,9 @@ def run_episode(env: Any, policy: EpisodePolicy, seed: int | None = None,
         rounds=np.asarray(columns["rounds"], dtype=np.int64),
         requests=np.asarray(columns["requests"], dtype=np.int64),
         compromises=np.asarray(columns["compromises"], dtype=np.int64),
+        messages_sent=np.asarray(columns["messages_sent"], dtype=np.int64),
+        messages_lost=np.asarray(columns["messages_lost"], dtype=np.int64),
+        termination=np.asarray(columns["termination"], dtype=str),
         contacts=np.asarray(columns["contacts"], dtype=np.int64),
         terminated=bool(terminated), truncated=bool(truncated),
         shield_ms=np.asarray(timer.ms, dtype=np.float64),

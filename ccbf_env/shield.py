@@ -58,6 +58,7 @@ class Certificate:
         ``"box_only"`` or ``"least_violation"`` (see :class:`ShieldConfig`).
     messages : messages this agent sent and received this step.
     n_constraints : first-order rows the agent enforced (sensed obstacles and robots).
+    messages_sent : negotiation messages this agent sent (requests and adjustments).
     messages_lost : messages this agent sent that the faulty bus dropped (fault injection).
     message : why a solve failed, when one did (the backend's words), else "".
     """
@@ -78,6 +79,7 @@ class Certificate:
     requests_received: int = 0
     compromises: int = 0
     n_constraints: int = 0
+    messages_sent: int = 0
     messages_lost: int = 0
     message: str = ""
 
@@ -95,7 +97,8 @@ class Certificate:
             "requests_sent": int(self.requests_sent),
             "requests_received": int(self.requests_received),
             "compromises": int(self.compromises), "n_constraints": int(self.n_constraints),
-            "messages_lost": int(self.messages_lost), "message": self.message,
+            "messages_sent": int(self.messages_sent), "messages_lost": int(self.messages_lost),
+            "message": self.message,
         }
 
 
@@ -242,6 +245,7 @@ class SafetyShield:
                 cert.requests_sent = agent.requests_sent
                 cert.requests_received = agent.requests_received
                 cert.compromises = agent.compromises
+                cert.messages_sent = int(result.bus.sent[i])
                 cert.messages_lost = int(result.bus.lost[i])
             certs.append(cert)
         self._count(certs, termination)

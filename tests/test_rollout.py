@@ -42,7 +42,9 @@ def _two_robots(**changes: object) -> EpisodeRecord:
         converged=np.array([[True, True], [False, True], [True, True]]),
         fallback=np.array([[False, False], [False, True], [True, True]]),
         rounds=np.array([0, 3, 1]), requests=np.array([0, 2, 0]),
-        compromises=np.array([0, 1, 0]), contacts=np.array([0, 0, 1]),
+        compromises=np.array([0, 1, 0]), messages_sent=np.array([0, 4, 0]),
+        messages_lost=np.array([0, 1, 0]),
+        termination=np.array(["converged", "round_cap", "converged"]), contacts=np.array([0, 0, 1]),
         terminated=True, truncated=False, shield_ms=np.array([1.0, 2.0, 3.0]),
         step_ms=np.array([2.0, 3.0, 4.0]), desired_distances=scen.rest_lengths,
     )

@@ -1,0 +1,88 @@
+"""How do safety and certification degrade when negotiation messages are lost? (issue 8)
+
+Runs the collaborative shield with seeded message loss (and optionally delay) on scenarios where
+robots negotiate (S-TOW-HELP, S-TOW-LIMIT, the paper field with the paper-literal preset, a
+dense random field) and prints one markdown row per (scenario, loss rate): contacts, smallest
+distance margin, violation steps, certified fraction, fallback and round-cap steps, requests and
+the share of messages lost. A lost request or adjustment makes the requester treat that
+neighbour as non-compliant (see ``ccbf_env.cbf.negotiation.negotiate``).
+
+    python scripts/message_loss_study.py --out docs/message_loss.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import warnings
+
+from ccbf_env import ShieldConfig, ShieldWarning, formation_v0
+from ccbf_env.rollout import episode_metrics, run_episode
+from policies import ConstantLeaderPolicy
+
+SCENARIOS = {
+    "tow_help": ({}, None),
+    "tow_limit": ({}, None),
+    "paper (paper-literal preset)": ({"scenario": "paper"}, "paper_literal"),
+    "dense_field N=5": ({"scenario": "dense_field", "n_agents": 5, "max_cycles": 1500}, None),
+}
+LOSS_RATES = (0.0, 0.1, 0.3, 0.5, 0.8)
+
+
+def study(loss_rates: tuple[float, ...], delay: int, seeds: int) -> list[dict]:
+    rows = []
+    for label, (kwargs, preset) in SCENARIOS.items():
+        kwargs = {"scenario": label, **kwargs}
+        for loss in loss_rates:
+            base = ShieldConfig.paper_literal() if preset else ShieldConfig()
+            metrics, lost, sent = [], 0, 0
+            for seed in range(seeds):
+                cfg = base.replace(message_loss=loss, message_delay=delay)
+                env = formation_v0.parallel_env(shield="collaborative", shield_config=cfg,
+                                                **kwargs)
+                record = run_episode(env, ConstantLeaderPolicy(env.unwrapped.scenario), seed)
+                metrics.append(episode_metrics(record))
+                lost += int(record.messages_lost.sum())
+                sent += int(record.messages_sent.sum())
+            rows.append({
+                "scenario": label, "loss": loss, "seeds": seeds,
+                "contacts": sum(m["contacts"] for m in metrics),
+                "min_margin": min(m["min_distance_margin"] for m in metrics),
+                "violation_steps": sum(m["violation_steps"] for m in metrics),
+                "certified": sum(m["certified_fraction"] for m in metrics) / seeds,
+                "fallback_steps": sum(m["fallback_steps"] for m in metrics),
+                "capped_steps": sum(m["capped_steps"] for m in metrics),
+                "requests": sum(m["requests"] for m in metrics),
+                "lost_share": lost / sent if sent else 0.0,
+            })
+    return rows
+
+
+def to_markdown(rows: list[dict], delay: int) -> str:
+    lines = [f"Message delay: {delay} round(s). Sums over seeds except where noted.", "",
+             "| scenario | loss rate | contacts | min margin [m] | violation steps | certified "
+             "(mean) | fallback steps | unconverged steps | requests | messages lost |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(
+            f"| {r['scenario']} | {r['loss']:.1f} | {r['contacts']} | {r['min_margin']:.3f} | "
+            f"{r['violation_steps']} | {100 * r['certified']:.1f}% | {r['fallback_steps']} | "
+            f"{r['capped_steps']} | {r['requests']} | {100 * r['lost_share']:.0f}% |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--delay", type=int, default=0, help="message delay in rounds")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    warnings.simplefilter("ignore", ShieldWarning)  # uncertified steps are what is measured
+    table = to_markdown(study(LOSS_RATES, args.delay, args.seeds), args.delay)
+    print(table)
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write(table + "\n")
+
+
+if __name__ == "__main__":
+    main()
