@@ -266,7 +266,8 @@ def run_metrics(record: RunRecord, scenario: Scenario) -> dict[str, Any]:
     that stopped at a fixed point and at the round cap), ``requests``, ``request_steps``,
     ``compromises``, ``fallbacks`` (robot-steps with a fallback stage), ``followers_swapped``
     (the followers' vertical order changed at some step), ``followers_swapped_at_end``,
-    ``final_positions`` [m], ``max_abs_correction`` [N], ``shield_ms_per_step_median`` [ms] and ``wall_s`` [s].
+    ``final_positions`` [m], ``max_abs_correction`` [N], ``shield_ms_per_step_median`` [ms]
+    and ``wall_s`` [s].
     """
     obstacle, clearance, agent = distance_series(record, scenario)
     per_agent = np.stack([obstacle_distances(p, scenario.obstacles).min(axis=1)
