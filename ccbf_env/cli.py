@@ -6,6 +6,7 @@ configuration, the version and the seed) and ``--gif`` a rendered ``rollout.gif`
 ``ccbf demo`` reproduces the paper's demo under every shield (:mod:`ccbf_env.demo`).
 ``ccbf train`` trains a policy with stable-baselines3 through the shield
 (:mod:`training.config`; torch and SB3 are imported only when it runs).
+``ccbf eval`` compares shields and policies over scenarios and seeds (:mod:`training.evaluate`).
 
 Exit codes: 0 success, 2 usage or configuration error (one line on stderr).
 """
@@ -29,6 +30,7 @@ from ccbf_env.scenarios import SCENARIOS
 from ccbf_env.shield import SHIELD_MODES
 from ccbf_env.sim import obstacle_distances, robot_distances
 from training.config import add_train_parser, train_command
+from training.evaluate import add_eval_parser, eval_command
 
 DEFAULT_OUT = Path("runs/rollout")
 GIF_FPS = 25  # frames per second of the written GIF (every k-th control period is drawn)
@@ -66,6 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_demo_parser(commands)
     add_bench_parser(commands)
     add_train_parser(commands)
+    add_eval_parser(commands)
     return parser
 
 
@@ -86,6 +89,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return bench_command(args)
         if args.command == "train":
             return train_command(args)
+        if args.command == "eval":
+            return eval_command(args)
         summary = rollout(scenario=args.scenario, shield=args.shield, steps=args.steps,
                           seed=args.seed, out=args.out, gif=args.gif)
     except (ConfigError, DependencyNotInstalled) as exc:

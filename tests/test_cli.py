@@ -59,9 +59,7 @@ def test_help_and_version(capsys: pytest.CaptureFixture[str]) -> None:
     assert cli.main(["--help"]) == 0
     help_text = capsys.readouterr().out
     assert "rollout" in help_text and "demo" in help_text and "bench" in help_text
-    assert "train" in help_text
-    for later in ("eval",):
-        assert later not in help_text.split("positional arguments")[1].split("options")[0]
+    assert "train" in help_text and "eval" in help_text
     assert cli.main(["--version"]) == 0
     assert "ccbf-env" in capsys.readouterr().out
 

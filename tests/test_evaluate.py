@@ -1,0 +1,192 @@
+"""``ccbf eval``: spec parsing, a tiny evaluation end to end, aggregates, workers, the CLI."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from ccbf_env import ConfigError, cli
+from training.evaluate import (
+    DEFAULT_INIT_NOISE,
+    TIMING_KEYS,
+    add_eval_parser,
+    env_kwargs,
+    evaluate,
+    expand,
+    jobs_from_args,
+    parse_list,
+    parse_spec,
+    run_jobs,
+    validate,
+)
+from training.report import aggregate
+from training.suites import SUITES
+
+ROW_KEYS = {"scenario", "shield", "policy", "seed", "success", "safe", "finished", "contacts",
+            "min_distance_margin", "formation_error", "intervention", "certified_fraction",
+            "rounds_mean", "ms_per_step", "steps", "violation_steps", "fallback_steps",
+            "requests", "compromises", "capped_steps"}
+TINY = (parse_list("paper:max_cycles=25,tow_help:max_cycles=25", "scenarios"),
+        parse_list("none,collaborative", "shields"),
+        parse_list("constant_leader,random", "policies"))
+
+
+def test_parse_spec_values_and_aliases() -> None:
+    spec = parse_spec(" random:N=5:obstacle_density=0.02:name=x:flag=true ")
+    assert spec.name == "random"
+    assert spec.label == "random:N=5:obstacle_density=0.02:name=x:flag=true"
+    assert dict(spec.params) == {"n_agents": 5, "obstacle_density": 0.02, "name": "x",
+                                 "flag": True}
+    assert isinstance(dict(spec.params)["n_agents"], int)
+    assert [s.label for s in parse_list("paper, corridor,", "scenarios")] == ["paper", "corridor"]
+    for bad in ("paper:max_cycles", ":x=1", "paper:=3"):
+        with pytest.raises(ConfigError):
+            parse_spec(bad)
+    with pytest.raises(ConfigError, match="--shields: no shields"):
+        parse_list(" , ", "shields")
+
+
+def test_env_kwargs_seeds_tau_and_shield_options() -> None:
+    none = parse_spec("none")
+    generated = env_kwargs(parse_spec("random:N=4"), none, seed=7)
+    assert generated["seed"] == 7 and generated["n_agents"] == 4 and "init_noise" not in generated
+    fixed = env_kwargs(parse_spec("paper"), none, seed=7)
+    assert fixed["init_noise"] == DEFAULT_INIT_NOISE and "seed" not in fixed
+    assert fixed["shield_config"] is None
+    swept = env_kwargs(parse_spec("tow_help"), parse_spec("centralized:tau=0.05"), seed=0)
+    assert swept["tau"] == 0.05 and swept["shield"] == "centralized"
+    inverse = env_kwargs(parse_spec("gate"), parse_spec(
+        "collaborative:neighbor_accel_scaling=paper_inverse_tau"), seed=0)
+    assert inverse["shield_config"].neighbor_accel_scaling == "paper_inverse_tau"
+    literal = env_kwargs(parse_spec("paper"), parse_spec("collaborative:config=paper_literal:"
+                                                         "max_rounds=4"), seed=0)
+    assert literal["shield_config"].capability_lp == "paper_literal"
+    assert literal["shield_config"].max_rounds == 4
+    for scenario, shield, match in (("moon", "none", "unknown scenario"),
+                                    ("paper", "magic", "unknown shield"),
+                                    ("paper", "collaborative:colour=red", "unknown shield opt")):
+        with pytest.raises(ConfigError, match=match):
+            env_kwargs(parse_spec(scenario), parse_spec(shield), seed=0)
+
+
+def test_validate_names_the_failing_combination() -> None:
+    jobs = expand([(parse_list("paper", "s"), parse_list("none", "s"),
+                    parse_list("consensus:shape=star", "p"))], seeds=1)
+    with pytest.raises(ConfigError, match="paper / none / consensus:shape=star"):
+        validate(jobs)
+    with pytest.raises(ConfigError, match="seeds"):
+        expand([TINY], seeds=0)
+
+
+def test_every_suite_expands_and_validates() -> None:
+    parser = argparse.ArgumentParser()
+    add_eval_parser(parser.add_subparsers(dest="command"))
+    for name in ("quick", "main", "tau-sweep"):
+        jobs, meta = jobs_from_args(parser.parse_args(["eval", "--suite", name]))
+        assert meta["seeds"] == SUITES[name].seeds and len(jobs) % meta["seeds"] == 0
+        validate(jobs)
+    full, _ = jobs_from_args(parser.parse_args(["eval", "--suite", "full", "--seeds", "1"]))
+    labels = {(j.scenario.label, j.shield.label) for j in full}
+    assert ("gate", "centralized:neighbor_accel_scaling=paper_inverse_tau") in labels
+    assert {j.scenario.name for j in full} >= {"paper", "random", "corridor", "dense_field",
+                                              "crossing", "tow_help", "tow_limit", "gate"}
+    assert {j.scenario.label.split(":")[1] for j in full if j.scenario.name == "random"} == {
+        "N=3", "N=5", "N=10", "N=20"}
+
+
+def _tiny_evaluation(tmp_path: Path, workers: int) -> dict[str, Any]:
+    return evaluate(expand([TINY], seeds=2), tmp_path, workers=workers, progress=False,
+                    plots=workers == 1, meta={"command": "test"})
+
+
+def test_tiny_evaluation_end_to_end(tmp_path: Path) -> None:
+    pytest.importorskip("matplotlib")
+    results = _tiny_evaluation(tmp_path, workers=1)
+    on_disk = json.loads((tmp_path / "results.json").read_text())
+    assert on_disk["meta"]["episodes"] == 16 == len(on_disk["episodes"])
+    rows = on_disk["episodes"]
+    for row in rows:
+        assert ROW_KEYS <= set(row)
+        assert row["steps"] == 25 and not row["finished"] and not row["success"]
+        assert row["safe"] == (row["contacts"] == 0 and row["violation_steps"] == 0)
+    assert [(r["scenario"], r["shield"], r["policy"], r["seed"]) for r in rows][:3] == [
+        ("paper:max_cycles=25", "none", "constant_leader", 0),
+        ("paper:max_cycles=25", "none", "constant_leader", 1),
+        ("paper:max_cycles=25", "none", "random", 0)]
+    none_rows = [r for r in rows if r["shield"] == "none"]
+    assert all(r["certified_fraction"] == 0.0 and r["intervention"] == 0.0 for r in none_rows)
+    groups = on_disk["groups"]
+    assert len(groups) == 8 and all(g["episodes"] == 2 for g in groups)
+    for g in groups:
+        members = [r for r in rows if (r["scenario"], r["shield"], r["policy"])
+                   == (g["scenario"], g["shield"], g["policy"])]
+        assert g["safe_rate"] == np.mean([m["safe"] for m in members])
+        assert g["intervention_mean"] == pytest.approx(np.mean([m["intervention"]
+                                                                for m in members]))
+        assert g["min_distance_margin_min"] == min(m["min_distance_margin"] for m in members)
+    assert [s["shield"] for s in on_disk["shields"]] == ["none", "collaborative"]
+    assert results["groups"] == groups
+    markdown = (tmp_path / "results.md").read_text()
+    assert "## `tow_help:max_cycles=25`" in markdown and "| `collaborative` | `random` | 2 |" \
+        in markdown and "Command: `test`" in markdown
+    pngs = {p.name for p in tmp_path.glob("*.png")}
+    assert pngs == {"safety_vs_intervention.png", "rates_constant_leader.png",
+                    "rates_random.png"}
+
+
+def test_workers_give_the_same_rows(tmp_path: Path) -> None:
+    jobs = expand([TINY], seeds=2)
+    serial = run_jobs(jobs, workers=1, progress=False)
+    parallel = run_jobs(jobs, workers=2, progress=False)
+    assert len(parallel) == len(serial)
+    for a, b in zip(serial, parallel, strict=True):
+        assert {k: v for k, v in a.items() if k not in TIMING_KEYS} == {
+            k: v for k, v in b.items() if k not in TIMING_KEYS}
+
+
+def test_aggregate_rates_and_spread() -> None:
+    base = {"scenario": "s", "shield": "none", "policy": "p", "success": False, "finished": True,
+            **{k: 0 for k in ("contacts", "formation_error", "intervention",
+                              "certified_fraction", "rounds_mean", "ms_per_step", "steps",
+                              "violation_steps", "fallback_steps", "requests", "compromises",
+                              "capped_steps")}}
+    rows = [{**base, "safe": True, "min_distance_margin": 0.5, "contacts": 0},
+            {**base, "safe": False, "min_distance_margin": -0.1, "contacts": 2},
+            {**base, "safe": True, "min_distance_margin": None, "contacts": 1}]
+    (group,) = aggregate(rows)
+    assert group["safe_rate"] == pytest.approx(2 / 3) and group["safe"] == 2
+    assert group["finish_rate"] == 1.0 and group["success_rate"] == 0.0
+    assert group["contacts_mean"] == 1.0 and group["contacts_std"] == pytest.approx(1.0)
+    assert group["min_distance_margin_mean"] == pytest.approx(0.2)
+    assert group["min_distance_margin_min"] == -0.1
+
+
+def test_cli_eval_writes_results(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "eval"
+    assert cli.main(["eval", "--scenarios", "crossing:max_cycles=20", "--shields",
+                     "none,independent", "--seeds", "1", "--out", str(out), "--no-plots",
+                     "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "| `independent` | 1 | 1 |" in printed and "2 episodes" in printed
+    meta = json.loads((out / "results.json").read_text())["meta"]
+    assert meta["command"].startswith("ccbf eval --scenarios crossing:max_cycles=20")
+    assert not list(out.glob("*.png"))
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["eval", "--suite", "quick", "--shields", "none"], "--suite sets"),
+    (["eval", "--scenarios", "paper:steps"], "KEY=VALUE"),
+    (["eval", "--policies", "magic", "--seeds", "1"], "unknown policy"),
+    (["eval", "--workers", "0", "--seeds", "1", "--scenarios", "paper:max_cycles=2"],
+     "--workers"),
+])
+def test_cli_eval_errors_are_one_line(argv: list[str], message: str, tmp_path: Path,
+                                      capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main([*argv, "--out", str(tmp_path), "--no-plots", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err

@@ -1,0 +1,408 @@
+"""``ccbf eval``: every scenario x shield x policy x seed, in parallel processes if asked.
+
+Each combination is one episode of :func:`ccbf_env.rollout.run_episode` in the PettingZoo env,
+measured by :func:`ccbf_env.rollout.episode_metrics`; :func:`evaluate` writes ``results.json``
+(one row per episode, the aggregates and the run's metadata), ``results.md`` (the aggregated
+tables) and the plots of :mod:`training.report`.
+
+Specifications
+--------------
+Scenarios, shields and policies are given as ``NAME[:KEY=VALUE[:KEY=VALUE...]]``, separated by
+commas (values are read as int, float, ``true``/``false``, else text):
+
+- scenario: a name of ``ccbf_env.SCENARIOS``; keys are scenario overrides (``N`` is short for
+  ``n_agents``: ``random:N=5``) or env arguments (``max_cycles``, ``init_noise``, ...).
+- shield: a mode of ``ccbf_env.SHIELD_MODES``; ``config=PRESET`` starts from a preset
+  (``paper_literal``), ``tau=T`` sets the look-ahead (a scenario field, ccbf-math §8.5), any
+  other key is a :class:`ccbf_env.ShieldConfig` field:
+  ``collaborative:neighbor_accel_scaling=paper_inverse_tau`` is the paper's 1/tau.
+- policy: a name of ``policies.POLICIES`` with its keyword arguments (``consensus:shape=wedge``,
+  ``sb3:path=model.zip``).
+
+Seeds
+-----
+``--seeds K`` runs seeds 0 .. K-1. For the generated scenarios (``random``, ``dense_field``) the
+seed picks the field (the generator's ``seed``) and the start is not jittered; for the others it
+seeds the env's ``init_noise`` jitter of the start (:data:`DEFAULT_INIT_NOISE` m unless the spec
+sets ``init_noise``). The reset seed, and with it the random policy, is the seed in both cases.
+Every number of a row is a function of its specification and seed, except the timings
+(:data:`TIMING_KEYS`): ``--workers`` changes nothing else.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import os
+import platform
+import sys
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ccbf_env import __version__
+from ccbf_env.cbf.config import ShieldConfig
+from ccbf_env.errors import ConfigError, ShieldWarning
+from ccbf_env.formation_v0 import parallel_env
+from ccbf_env.rollout import episode_metrics, run_episode
+from ccbf_env.scenarios import SCENARIOS
+from ccbf_env.shield import SHIELD_MODES, resolve_config
+from policies import POLICIES, make_policy
+from training.report import (
+    aggregate,
+    check_plotting,
+    shield_summary,
+    shield_table,
+    write_markdown,
+    write_plots,
+)
+from training.suites import SUITES, Suite
+
+DEFAULT_INIT_NOISE = 0.05  # m, start jitter of the non-generated scenarios
+GENERATED = ("random", "dense_field")  # scenarios whose seed picks the generated field
+KEY_ALIASES = {"N": "n_agents"}
+TIMING_KEYS = ("ms_per_step", "env_ms_per_step", "wall_s")
+DEFAULT_OUT = "runs/eval"
+DEFAULTS = {"scenarios": "paper", "shields": ",".join(SHIELD_MODES), "policies": "goal_seeking"}
+
+
+@dataclass(frozen=True)
+class Spec:
+    """``NAME[:KEY=VALUE...]`` parsed: ``label`` is the text as given (the row's key)."""
+
+    name: str
+    params: tuple[tuple[str, Any], ...]
+    label: str
+
+
+@dataclass(frozen=True)
+class Job:
+    """One episode to run (picklable: specs and a seed only)."""
+
+    index: int
+    scenario: Spec
+    shield: Spec
+    policy: Spec
+    seed: int
+
+
+def parse_value(text: str) -> Any:
+    """``text`` as an int, a float, a bool (``true``/``false``), else the text itself."""
+    lowered = text.lower()
+    if lowered in ("true", "false"):
+        return lowered == "true"
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            continue
+    return text
+
+
+def parse_spec(text: str) -> Spec:
+    """Parse ``NAME[:KEY=VALUE...]``.
+
+    Raises
+    ------
+    ConfigError
+        If the name is empty or a part after ``:`` is not ``KEY=VALUE``.
+    """
+    label = text.strip()
+    name, *parts = label.split(":")
+    if not name:
+        raise ConfigError(f"empty name in specification {text!r}")
+    params = []
+    for part in parts:
+        key, sep, value = part.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"{label!r}: expected KEY=VALUE after ':', got {part!r}")
+        params.append((KEY_ALIASES.get(key, key), parse_value(value)))
+    return Spec(name, tuple(params), label)
+
+
+def parse_list(text: str, what: str) -> list[Spec]:
+    """Comma-separated specifications; ``what`` names the option in errors."""
+    specs = [parse_spec(part) for part in text.split(",") if part.strip()]
+    if not specs:
+        raise ConfigError(f"--{what}: no {what} given")
+    return specs
+
+
+def env_kwargs(scenario: Spec, shield: Spec, seed: int) -> dict[str, Any]:
+    """Keywords of ``formation_v0.parallel_env`` for a scenario and shield spec and a seed.
+
+    Raises
+    ------
+    ConfigError
+        If the scenario or shield mode is unknown, or a shield option is invalid.
+    """
+    if scenario.name not in SCENARIOS:
+        raise ConfigError(f"unknown scenario {scenario.name!r}; choose from {sorted(SCENARIOS)}")
+    if shield.name not in SHIELD_MODES:
+        raise ConfigError(f"unknown shield {shield.name!r}; choose from {list(SHIELD_MODES)}")
+    overrides = dict(scenario.params)
+    if scenario.name in GENERATED:
+        overrides.setdefault("seed", seed)
+    else:
+        overrides.setdefault("init_noise", DEFAULT_INIT_NOISE)
+    options = dict(shield.params)
+    preset = options.pop("config", None)
+    if "tau" in options:
+        overrides["tau"] = options.pop("tau")
+    config: ShieldConfig | None = None
+    if preset is not None or options:
+        config = resolve_config(preset).replace(**options)
+    return {"scenario": scenario.name, "shield": shield.name, "shield_config": config,
+            **overrides}
+
+
+def run_job(job: Job) -> dict[str, Any]:
+    """Run one episode; returns its row: the labels, the seed, ``n_agents``, the resolved
+    ``shield_mode``, ``tau`` [s] and ``neighbor_accel_scaling``, :func:`episode_metrics` and the
+    episode's ``wall_s``."""
+    start = time.perf_counter()
+    with warnings.catch_warnings():
+        # The first uncertified step warns once per episode; the row counts every one of them.
+        warnings.simplefilter("ignore", ShieldWarning)
+        env = parallel_env(**env_kwargs(job.scenario, job.shield, job.seed))
+        policy = make_policy(job.policy.name, env.scenario, **dict(job.policy.params))
+        record = run_episode(env, policy, seed=job.seed)
+    return {"scenario": job.scenario.label, "shield": job.shield.label,
+            "policy": job.policy.label, "seed": job.seed, "n_agents": env.scenario.n_agents,
+            "shield_mode": env.shield.mode, "tau": env.scenario.tau,
+            "neighbor_accel_scaling": env.shield.config.neighbor_accel_scaling,
+            **episode_metrics(record), "wall_s": time.perf_counter() - start}
+
+
+def expand(blocks: Sequence[tuple[Sequence[Spec], Sequence[Spec], Sequence[Spec]]],
+           seeds: int) -> list[Job]:
+    """Jobs of every (scenarios, shields, policies) block's cross product, times the seeds."""
+    if not isinstance(seeds, int) or seeds < 1:
+        raise ConfigError(f"--seeds must be an integer >= 1, got {seeds!r}")
+    jobs: list[Job] = []
+    for scenarios, shields, policies in blocks:
+        for scenario in scenarios:
+            for shield in shields:
+                for policy in policies:
+                    for seed in range(seeds):
+                        jobs.append(Job(len(jobs), scenario, shield, policy, seed))
+    return jobs
+
+
+def validate(jobs: Sequence[Job]) -> None:
+    """Build each distinct env and policy once (seed 0) so that a bad spec fails before the run.
+
+    Raises
+    ------
+    ConfigError
+        With the offending spec named.
+    """
+    seen: set[tuple[str, str, str]] = set()
+    for job in jobs:
+        key = (job.scenario.label, job.shield.label, job.policy.label)
+        if key in seen:
+            continue
+        seen.add(key)
+        if job.policy.name not in POLICIES:
+            raise ConfigError(f"unknown policy {job.policy.name!r}; choose from "
+                              f"{sorted(POLICIES)}")
+        try:
+            env = parallel_env(**env_kwargs(job.scenario, job.shield, job.seed))
+            make_policy(job.policy.name, env.scenario, **dict(job.policy.params))
+        except ConfigError as exc:
+            raise ConfigError(f"{job.scenario.label} / {job.shield.label} / "
+                              f"{job.policy.label}: {exc}") from exc
+
+
+def run_jobs(jobs: Sequence[Job], workers: int = 1, progress: bool = True) -> list[dict[str, Any]]:
+    """Rows of ``jobs`` in job order; ``workers > 1`` runs them in spawned processes."""
+    _check_workers(workers)
+    bar = _progress_bar(len(jobs), progress)
+    rows: list[dict[str, Any] | None] = [None] * len(jobs)
+    try:
+        if workers == 1:
+            for job in jobs:
+                rows[job.index] = run_job(job)
+                bar()
+        else:
+            context = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+                futures = {pool.submit(run_job, job): job.index for job in jobs}
+                for future in as_completed(futures):
+                    rows[futures[future]] = future.result()
+                    bar()
+    finally:
+        bar(close=True)
+    return [row for row in rows if row is not None]
+
+
+def evaluate(jobs: Sequence[Job], out_dir: str | Path = DEFAULT_OUT, workers: int = 1,
+             progress: bool = True, plots: bool = True,
+             meta: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Run ``jobs`` and write ``results.json``, ``results.md`` and (with ``plots``) the plots.
+
+    Parameters
+    ----------
+    jobs : from :func:`expand`.
+    out_dir : output folder, created if needed; files of the same names are replaced.
+    workers : processes (1: in this process).
+    progress : show a progress bar (tqdm if installed) on stderr.
+    plots : write the PNG plots (needs matplotlib, the ``render`` extra).
+    meta : extra metadata for ``results.json`` and ``results.md`` (the command, the suite).
+
+    Returns
+    -------
+    The content of ``results.json``: ``meta``, ``episodes`` (one row per job, in job order),
+    ``groups`` (:func:`training.report.aggregate`) and ``shields``
+    (:func:`training.report.shield_summary`).
+
+    Raises
+    ------
+    ConfigError
+        If a spec is invalid (before anything runs).
+    DependencyNotInstalled
+        If ``plots`` and matplotlib is missing (before anything runs).
+    """
+    _check_workers(workers)
+    if plots:
+        check_plotting()
+    validate(jobs)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    rows = run_jobs(jobs, workers, progress)
+    wall = time.perf_counter() - start
+    groups = aggregate(rows)
+    results = {
+        "meta": {**(meta or {}), "version": __version__, "episodes": len(rows),
+                 "workers": workers, "wall_s": wall, "machine": _machine(),
+                 "default_init_noise_m": DEFAULT_INIT_NOISE},
+        "episodes": rows, "groups": groups, "shields": shield_summary(rows),
+    }
+    (out / "results.json").write_text(json.dumps(results, indent=1) + "\n", encoding="utf-8")
+    write_markdown(results, out / "results.md")
+    if plots:
+        write_plots(rows, groups, out)
+    return results
+
+
+def _check_workers(workers: int) -> None:
+    if not isinstance(workers, int) or workers < 1:
+        raise ConfigError(f"--workers must be an integer >= 1, got {workers!r}")
+
+
+def _machine() -> dict[str, Any]:
+    return {"platform": platform.platform(), "python": platform.python_version(),
+            "cpus": os.cpu_count(), "processor": platform.processor() or platform.machine()}
+
+
+def _progress_bar(total: int, enabled: bool) -> Callable[..., None]:
+    """``tick()`` advances a tqdm bar (or prints every 10% without tqdm); ``tick(close=True)``
+    ends it. Disabled: a no-op."""
+    if not enabled:
+        return lambda close=False: None
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        done = [0]
+
+        def tick_plain(close: bool = False) -> None:
+            if close:
+                return
+            done[0] += 1
+            if done[0] * 10 // max(total, 1) != (done[0] - 1) * 10 // max(total, 1):
+                print(f"ccbf eval: {done[0]}/{total} episodes", file=sys.stderr, flush=True)
+
+        return tick_plain
+    bar = tqdm(total=total, unit="episode", desc="ccbf eval", file=sys.stderr)
+
+    def tick(close: bool = False) -> None:
+        if close:
+            bar.close()
+        else:
+            bar.update()
+
+    return tick
+
+
+# -- command line --------------------------------------------------------------------------------
+
+def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``ccbf eval`` on an ``argparse`` subparsers object (run it with
+    :func:`eval_command`)."""
+    parser = subparsers.add_parser(
+        "eval", help="evaluate shields and policies over scenarios and seeds",
+        description="Run every scenario x shield x policy x seed and write results.json, "
+                    "results.md and plots. Specs are NAME[:KEY=VALUE...], comma-separated "
+                    "(e.g. random:N=5, collaborative:tau=0.05, consensus:shape=wedge).")
+    parser.add_argument("--suite", choices=sorted(SUITES), default=None,
+                        help="a predefined set of runs: " + "; ".join(
+                            f"{name}: {suite.summary}" for name, suite in SUITES.items())
+                        + " (not combined with --scenarios, --shields, --policies)")
+    parser.add_argument("--scenarios", default=None, metavar="LIST",
+                        help=f"scenario specs (default: {DEFAULTS['scenarios']})")
+    parser.add_argument("--shields", default=None, metavar="LIST",
+                        help=f"shield specs (default: {DEFAULTS['shields']})")
+    parser.add_argument("--policies", default=None, metavar="LIST",
+                        help=f"policy specs, among {', '.join(POLICIES)} "
+                             f"(default: {DEFAULTS['policies']})")
+    parser.add_argument("--seeds", type=int, default=None, metavar="K",
+                        help="seeds 0..K-1 per combination (default: 3, or the suite's)")
+    parser.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
+                        help=f"output folder (default: ./{DEFAULT_OUT})")
+    parser.add_argument("--workers", type=int, default=1, metavar="W",
+                        help="worker processes (default: 1)")
+    parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser
+
+
+def jobs_from_args(args: argparse.Namespace) -> tuple[list[Job], dict[str, Any]]:
+    """The jobs and the metadata (suite, seeds, command) of parsed ``ccbf eval`` arguments.
+
+    Raises
+    ------
+    ConfigError
+        If ``--suite`` is combined with ``--scenarios``, ``--shields`` or ``--policies``, or a
+        spec is malformed.
+    """
+    given = [name for name in DEFAULTS if getattr(args, name) is not None]
+    suite: Suite | None = None
+    if args.suite is not None:
+        if given:
+            raise ConfigError(f"--suite sets the scenarios, shields and policies; do not also "
+                              f"give --{', --'.join(given)}")
+        suite = SUITES[args.suite]
+        texts = suite.blocks
+        seeds = suite.seeds if args.seeds is None else args.seeds
+    else:
+        texts = ((args.scenarios or DEFAULTS["scenarios"], args.shields or DEFAULTS["shields"],
+                  args.policies or DEFAULTS["policies"]),)
+        seeds = 3 if args.seeds is None else args.seeds
+    blocks = [(parse_list(s, "scenarios"), parse_list(h, "shields"), parse_list(p, "policies"))
+              for s, h, p in texts]
+    argv = ["ccbf", "eval"]
+    if suite is not None:
+        argv += ["--suite", args.suite]
+    for name in given:
+        argv += [f"--{name}", getattr(args, name)]
+    argv += ["--seeds", str(seeds), "--workers", str(args.workers), "--out", str(args.out)]
+    meta = {"command": " ".join(argv), "suite": args.suite, "seeds": seeds,
+            "suite_description": None if suite is None else suite.description}
+    return expand(blocks, seeds), meta
+
+
+def eval_command(args: argparse.Namespace) -> int:
+    """Run ``ccbf eval`` from parsed arguments; print the per-shield summary; return 0."""
+    jobs, meta = jobs_from_args(args)
+    results = evaluate(jobs, args.out, workers=args.workers, progress=not args.no_progress,
+                       plots=not args.no_plots, meta=meta)
+    print(shield_table(results["shields"]))
+    print(f"\n{len(jobs)} episodes in {results['meta']['wall_s']:.0f} s; wrote results.json, "
+          f"results.md{'' if args.no_plots else ' and plots'} in {args.out}")
+    return 0

@@ -1,0 +1,337 @@
+"""Aggregates, tables and plots of ``ccbf eval`` results (rows of ``training.evaluate.run_job``).
+
+Rates are as GCBF+ reports them: the *safe rate* is the share of episodes without any contact
+and without any distance below its safety distance minus 1e-3 m, the *finish rate* the share
+that reached the goal, the *success rate* the share that reached the goal without any contact.
+Every other column is the mean over the group's episodes (seeds) with the sample standard
+deviation as the spread; ``min margin`` also gives the worst episode.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ccbf_env.errors import DependencyNotInstalled
+from ccbf_env.shield import SHIELD_MODES
+
+RATES = {"safe_rate": "safe", "finish_rate": "finished", "success_rate": "success"}
+NUMERIC = ("contacts", "min_distance_margin", "formation_error", "intervention",
+           "certified_fraction", "rounds_mean", "ms_per_step", "steps", "violation_steps",
+           "fallback_steps", "requests", "compromises", "capped_steps")
+GROUP_KEYS = ("scenario", "shield", "policy")
+PLOT_INSTALL = 'pip install "ccbf-env[render]" (or pass --no-plots)'
+SHIELD_COLOURS = {"none": "0.45", "independent": "tab:orange", "centralized": "tab:green",
+                  "collaborative": "tab:red"}
+SHIELD_MARKERS = {"none": ("o", 60), "independent": ("s", 70), "centralized": ("^", 70),
+                  "collaborative": ("D", 150)}  # collaborative hollow and large: others show
+RATE_COLOURS = {"safe_rate": "tab:blue", "finish_rate": "0.6", "success_rate": "tab:green"}
+
+# columns of the per-scenario tables: (header, key of the group, format)
+_COLUMNS: tuple[tuple[str, str, str], ...] = (
+    ("contacts", "contacts", ".1f"), ("min margin [m] (worst)", "min_distance_margin", ".3f"),
+    ("formation err [m]", "formation_error", ".2f"), ("intervention [N]", "intervention", ".2f"),
+    ("certified", "certified_fraction", ".2f"), ("rounds", "rounds_mean", ".2f"),
+    ("shield ms/step", "ms_per_step", ".2f"), ("steps", "steps", ".0f"),
+    ("violation steps", "violation_steps", ".1f"), ("fallback steps", "fallback_steps", ".1f"),
+    ("requests", "requests", ".0f"), ("compromises", "compromises", ".0f"),
+    ("capped steps", "capped_steps", ".1f"),
+)
+
+
+def _stats(values: Iterable[Any]) -> tuple[float | None, float | None]:
+    """Mean and sample standard deviation (0 for one value) of the non-None values."""
+    data = np.array([v for v in values if v is not None], dtype=np.float64)
+    if data.size == 0:
+        return None, None
+    return float(data.mean()), float(data.std(ddof=1)) if data.size > 1 else 0.0
+
+
+def aggregate(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One entry per (scenario, shield, policy), in order of first appearance.
+
+    Each has the three labels, ``episodes``, the rates of :data:`RATES` (with ``safe``,
+    ``finished`` and ``success`` counts), ``<key>_mean`` and ``<key>_std`` for every key of
+    :data:`NUMERIC`, and ``min_distance_margin_min`` (the worst episode).
+    """
+    groups: dict[tuple[str, ...], list[dict[str, Any]]] = {}
+    for row in rows:
+        groups.setdefault(tuple(row[k] for k in GROUP_KEYS), []).append(row)
+    result = []
+    for key, members in groups.items():
+        entry: dict[str, Any] = dict(zip(GROUP_KEYS, key, strict=True))
+        entry["episodes"] = len(members)
+        for rate, flag in RATES.items():
+            count = sum(bool(m[flag]) for m in members)
+            entry[flag] = count
+            entry[rate] = count / len(members)
+        for name in NUMERIC:
+            entry[f"{name}_mean"], entry[f"{name}_std"] = _stats(m[name] for m in members)
+        margins = [m["min_distance_margin"] for m in members]
+        finite = [m for m in margins if m is not None]
+        entry["min_distance_margin_min"] = min(finite) if finite else None
+        result.append(entry)
+    return result
+
+
+def shield_summary(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per shield label, pooled over every scenario, policy and seed it ran: ``episodes``,
+    ``groups`` (scenario x policy combinations), the rates, and the means of intervention,
+    violation steps, fallback steps, requests and shield ms/step."""
+    pooled: dict[str, list[dict[str, Any]]] = {}
+    for row in rows:
+        pooled.setdefault(row["shield"], []).append(row)
+    result = []
+    for shield, members in pooled.items():
+        entry: dict[str, Any] = {
+            "shield": shield, "episodes": len(members),
+            "groups": len({(m["scenario"], m["policy"]) for m in members})}
+        for rate, flag in RATES.items():
+            entry[rate] = sum(bool(m[flag]) for m in members) / len(members)
+        for name in ("intervention", "violation_steps", "fallback_steps", "requests",
+                     "ms_per_step"):
+            entry[f"{name}_mean"] = _stats(m[name] for m in members)[0]
+        result.append(entry)
+    return result
+
+
+# -- tables --------------------------------------------------------------------------------------
+
+def _rate(entry: dict[str, Any], rate: str) -> str:
+    return f"{100 * entry[rate]:.0f}% ({entry[RATES[rate]]}/{entry['episodes']})"
+
+
+def _plus_minus(mean: float | None, std: float | None, fmt: str) -> str:
+    if mean is None:
+        return "-"
+    if not std:
+        return format(mean, fmt)
+    return f"{format(mean, fmt)} ± {format(std, fmt)}"
+
+
+def shield_table(summary: Sequence[dict[str, Any]]) -> str:
+    """The per-shield summary as a markdown table."""
+    lines = ["| shield | episodes | groups | safe rate | finish rate | success rate | "
+             "intervention [N] | violation steps | fallback steps | requests | shield ms/step |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for e in summary:
+        lines.append(
+            f"| `{e['shield']}` | {e['episodes']} | {e['groups']} | {100 * e['safe_rate']:.0f}% | "
+            f"{100 * e['finish_rate']:.0f}% | {100 * e['success_rate']:.0f}% | "
+            f"{e['intervention_mean']:.2f} | {e['violation_steps_mean']:.1f} | "
+            f"{e['fallback_steps_mean']:.1f} | {e['requests_mean']:.0f} | "
+            f"{e['ms_per_step_mean']:.2f} |")
+    return "\n".join(lines)
+
+
+def group_table(groups: Sequence[dict[str, Any]]) -> str:
+    """Groups of one scenario as a markdown table (rows: shield x policy)."""
+    header = ["shield", "policy", "n", "safe", "finish", "success", *(c[0] for c in _COLUMNS)]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for g in groups:
+        cells = [f"`{g['shield']}`", f"`{g['policy']}`", str(g["episodes"]),
+                 *(_rate(g, rate) for rate in RATES)]
+        for _, key, fmt in _COLUMNS:
+            cell = _plus_minus(g[f"{key}_mean"], g[f"{key}_std"], fmt)
+            if key == "min_distance_margin" and g["min_distance_margin_min"] is not None:
+                cell += f" ({g['min_distance_margin_min']:{fmt}})"
+            cells.append(cell)
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_markdown(results: dict[str, Any], path: Path) -> None:
+    """``results.md``: the run's metadata, the per-shield summary and one table per scenario."""
+    meta = results["meta"]
+    machine = meta["machine"]
+    intro = [
+        "# ccbf eval results",
+        f"Command: `{meta.get('command', 'training.evaluate.evaluate(...)')}`  \n"
+        f"ccbf-env {meta['version']}; {meta['episodes']} episodes in {meta['wall_s']:.0f} s "
+        f"wall time with {meta['workers']} worker(s) on {machine['cpus']} CPUs "
+        f"({machine['platform']}, Python {machine['python']}).",
+    ]
+    if meta.get("suite_description"):
+        intro.append(f"Suite `{meta['suite']}`: {meta['suite_description']}")
+    intro.append(
+        "Rates as GCBF+ reports them: *safe* = no contact and no distance below its safety "
+        "distance minus 1e-3 m; *finish* = the formation's centroid reached the goal; "
+        "*success* = finished without any contact. Other columns: mean ± sample standard "
+        "deviation over the seeds; `min margin` is the smallest distance minus safety distance "
+        "(robot-obstacle and robot-robot), with the worst seed in brackets; `intervention` the "
+        "mean norm of the shield's correction; `certified` the share of robot-steps whose "
+        "certificate holds; `rounds` the mean negotiation rounds per step; `shield ms/step` "
+        "the shield's wall time per step (machine-dependent, the only numbers that change "
+        "between runs); `violation steps` steps with a distance below the safety distance "
+        "minus 1e-3 m; `fallback steps` steps with a robot in a fallback stage; `capped "
+        f"steps` steps where the negotiation hit the round cap. Seeds jitter the start by "
+        f"±{meta['default_init_noise_m']:g} m (scenarios with a fixed layout) or pick the "
+        "generated field (`random`, `dense_field`).")
+    parts = ["\n\n".join(intro), "## Per shield, pooled over scenarios, policies and seeds",
+             shield_table(results["shields"])]
+    by_scenario: dict[str, list[dict[str, Any]]] = {}
+    for g in results["groups"]:
+        by_scenario.setdefault(g["scenario"], []).append(g)
+    for scenario, groups in by_scenario.items():
+        parts += [f"## `{scenario}`", group_table(groups)]
+    path.write_text("\n\n".join(parts) + "\n", encoding="utf-8")
+
+
+# -- plots ---------------------------------------------------------------------------------------
+
+def check_plotting() -> None:
+    """Raise :class:`DependencyNotInstalled` if matplotlib is missing."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError as exc:
+        raise DependencyNotInstalled(f"the plots need matplotlib: {PLOT_INSTALL}") from exc
+
+
+def _figure(**kwargs: Any) -> Any:
+    """A matplotlib Figure on an Agg canvas (no pyplot, no global backend change)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(**kwargs)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _file_name(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9]+", "_", text).strip("_")
+
+
+def plot_safety_vs_intervention(rows: Sequence[dict[str, Any]], path: Path) -> None:
+    """Per episode: min distance margin against mean correction, one colour per shield mode
+    (bare mode labels only); beside it the pooled safe rate against the pooled intervention."""
+    fig = _figure(figsize=(11, 4.2))
+    left, right = fig.subplots(1, 2)
+    for mode in SHIELD_MODES:
+        members = [r for r in rows if r["shield"] == mode and r["min_distance_margin"] is not None]
+        if not members:
+            continue
+        colour = SHIELD_COLOURS[mode]
+        marker, size = SHIELD_MARKERS[mode]
+        hollow = {"facecolors": "none", "edgecolors": colour} if mode == "collaborative" \
+            else {"color": colour}
+        left.scatter([r["intervention"] for r in members],
+                     [r["min_distance_margin"] for r in members], s=size / 4, alpha=0.7,
+                     marker=marker, label=mode, **hollow)
+        rate = np.mean([r["safe"] for r in members])
+        mean = np.mean([r["intervention"] for r in members])
+        right.scatter([mean], [100 * rate], s=size, marker=marker, linewidths=1.5,
+                      label=f"{mode}: {100 * rate:.0f}% safe, {mean:.2f} N ({len(members)} ep.)",
+                      **hollow)
+    left.axhline(-1e-3, color="k", lw=0.8, ls="--")
+    left.set_xlabel("intervention: mean |correction| per robot-step [N]")
+    left.set_ylabel("min distance - safety distance [m]")
+    left.set_title("per episode (dashed: -1e-3 m)", fontsize=10)
+    left.legend(fontsize=8)
+    right.set_xlabel("mean intervention [N]")
+    right.set_ylabel("safe rate [%]")
+    right.set_ylim(-5, 105)
+    right.set_title("pooled per shield", fontsize=10)
+    right.legend(fontsize=8, loc="center right")
+    for ax in (left, right):
+        ax.grid(alpha=0.3)
+    fig.suptitle("Safety vs intervention")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+
+
+def plot_rates(groups: Sequence[dict[str, Any]], policy: str, path: Path) -> None:
+    """Safe, finish and success rate per bare shield mode, one panel per scenario."""
+    mine = [g for g in groups if g["policy"] == policy and g["shield"] in SHIELD_MODES]
+    scenarios = list(dict.fromkeys(g["scenario"] for g in mine))
+    cols = min(4, len(scenarios))
+    rows = -(-len(scenarios) // cols)
+    fig = _figure(figsize=(3.2 * cols, 2.5 * rows + 0.6))
+    axes = np.atleast_1d(fig.subplots(rows, cols, squeeze=False)).ravel()
+    width = 0.27
+    for ax, scenario in zip(axes, scenarios, strict=False):
+        entries = [g for g in mine if g["scenario"] == scenario]
+        x = np.arange(len(entries))
+        for k, (rate, colour) in enumerate(RATE_COLOURS.items()):
+            ax.bar(x + (k - 1) * width, [100 * g[rate] for g in entries], width, color=colour,
+                   label=rate.replace("_rate", ""))
+        ax.set_xticks(x, [g["shield"][:6] for g in entries], fontsize=8)
+        ax.set_ylim(0, 105)
+        ax.set_title(scenario, fontsize=9)
+        ax.tick_params(axis="y", labelsize=8)
+    for ax in axes[len(scenarios):]:
+        ax.set_visible(False)
+    axes[0].legend(fontsize=7, loc="lower left")
+    fig.suptitle(f"Safe / finish / success rate [%] per scenario, policy {policy}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=72)
+
+
+def plot_tau_sweep(rows: Sequence[dict[str, Any]], path: Path) -> bool:
+    """Worst margin and mean fallback steps against tau, per scenario and mode, for shield
+    labels that set ``tau`` or ``neighbor_accel_scaling``; the paper's 1/tau at the right.
+    Returns False (and writes nothing) when no such label ran."""
+    sweep = [r for r in rows if "tau" in r["shield"].partition(":")[2]]
+    if not sweep:
+        return False
+    scenarios = list(dict.fromkeys(r["scenario"] for r in sweep))
+    fig = _figure(figsize=(3.6 * len(scenarios), 5.6))
+    axes = fig.subplots(2, len(scenarios), squeeze=False)
+    taus = sorted({r["tau"] for r in sweep if r["neighbor_accel_scaling"] == "kinematic_tau"})
+    inverse_x = 2.0 * max(taus) if taus else 1.0  # where the 1/tau points are drawn
+
+    def x_of(row: dict[str, Any]) -> float:
+        return row["tau"] if row["neighbor_accel_scaling"] == "kinematic_tau" else inverse_x
+
+    for col, scenario in enumerate(scenarios):
+        for mode in ("collaborative", "centralized"):
+            members = [r for r in sweep if r["scenario"] == scenario and r["shield_mode"] == mode]
+            points = sorted({x_of(r) for r in members})
+            worst = [min(r["min_distance_margin"] for r in members if x_of(r) == x)
+                     for x in points]
+            fallbacks = [np.mean([r["fallback_steps"] for r in members if x_of(r) == x])
+                         for x in points]
+            colour = SHIELD_COLOURS[mode]
+            for row, values in ((0, worst), (1, fallbacks)):
+                ax = axes[row, col]
+                pairs = [(x, v) for x, v in zip(points, values, strict=True) if x != inverse_x]
+                if pairs:
+                    ax.plot(*zip(*pairs, strict=True), "o-", color=colour, label=mode)
+                ax.plot([x for x in points if x == inverse_x],
+                        [v for x, v in zip(points, values, strict=True) if x == inverse_x],
+                        "s", color=colour, mfc="white", ms=8)
+        for row in range(2):
+            ax = axes[row, col]
+            ax.set_xscale("log")
+            ticks = [*taus, inverse_x]
+            ax.set_xticks(ticks, [f"{t:g}" for t in taus] + ["1/τ"], fontsize=7)
+            ax.minorticks_off()
+            ax.grid(alpha=0.3)
+        axes[0, col].axhline(-1e-3, color="k", lw=0.8, ls="--")
+        axes[0, col].set_title(scenario, fontsize=10)
+        axes[1, col].set_xlabel("look-ahead tau [s] (square: paper's 1/tau)")
+    axes[0, 0].set_ylabel("worst min margin [m]")
+    axes[1, 0].set_ylabel("fallback steps (mean)")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle("Neighbour look-ahead tau: safety of the collaborative and centralized shields")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    return True
+
+
+def write_plots(rows: Sequence[dict[str, Any]], groups: Sequence[dict[str, Any]],
+                out: Path) -> list[Path]:
+    """Write ``safety_vs_intervention.png``, ``rates_<policy>.png`` per policy and, if the run
+    swept tau, ``tau_sweep.png``; returns the paths written."""
+    written = [out / "safety_vs_intervention.png"]
+    plot_safety_vs_intervention(rows, written[0])
+    for policy in dict.fromkeys(g["policy"] for g in groups if g["shield"] in SHIELD_MODES):
+        path = out / f"rates_{_file_name(policy)}.png"
+        plot_rates(groups, policy, path)
+        written.append(path)
+    if plot_tau_sweep(rows, out / "tau_sweep.png"):
+        written.append(out / "tau_sweep.png")
+    return written

@@ -1,0 +1,83 @@
+"""Predefined ``ccbf eval`` suites: which scenarios, shields and policies run together.
+
+A suite is a list of blocks; each block is the cross product of its scenario, shield and policy
+specs (the syntax of :mod:`training.evaluate`), and every combination runs ``seeds`` seeds.
+
+``full`` = ``main`` + ``tau-sweep``, sized to run in about 15 minutes on 2 cores with
+``--workers 2``: episodes are capped by the scenarios' ``max_cycles`` (2000 steps = 20 s for the
+fields, 800 = 8 s for the stress scenarios), leader-only policies are left out where they cannot
+move the formation (20 robots), and the random policy runs on three scenarios only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+MODES = "none,independent,centralized,collaborative"
+TAUS = (0.01, 0.02, 0.05, 0.1, 0.2, 0.5)  # s, the look-ahead sweep (ccbf-math §8.5)
+INVERSE_TAU = "neighbor_accel_scaling=paper_inverse_tau"  # the paper's 1/tau (tau = 0.01 s)
+# The generator's default edge damping (1 N s/m) lets no formation of the random fields reach
+# the goal within 20 s (a 10-robot formation crawls at about 1 m/s): the suite uses 0.2.
+FIELD = "damping=0.2"
+
+
+@dataclass(frozen=True)
+class Suite:
+    """A named set of runs.
+
+    Attributes
+    ----------
+    summary : one line for ``--help``.
+    description : what the suite measures, for ``results.md``.
+    blocks : (scenarios, shields, policies) comma-separated spec lists.
+    seeds : default number of seeds.
+    """
+
+    summary: str
+    description: str
+    blocks: tuple[tuple[str, str, str], ...]
+    seeds: int = 3
+
+
+def _tau_shields(mode: str) -> str:
+    return ",".join([*(f"{mode}:tau={tau:g}" for tau in TAUS), f"{mode}:{INVERSE_TAU}"])
+
+
+MAIN_BLOCKS: tuple[tuple[str, str, str], ...] = (
+    (f"random:N=20:{FIELD}", MODES, "consensus"),
+    (f"random:N=10:{FIELD},random:N=3:{FIELD}", MODES, "goal_seeking,consensus"),
+    (f"random:N=5:{FIELD},dense_field:N=5:{FIELD},paper:max_cycles=2000", MODES,
+     "goal_seeking,consensus,random"),
+    ("paper:max_cycles=2000", MODES, "constant_leader"),
+    ("corridor:max_cycles=2000", MODES, "goal_seeking,consensus"),
+    ("crossing,tow_help,tow_limit,gate", MODES, "constant_leader,goal_seeking,consensus"),
+)
+TAU_BLOCKS: tuple[tuple[str, str, str], ...] = (
+    ("tow_help,tow_limit,gate", f"{_tau_shields('collaborative')},{_tau_shields('centralized')}",
+     "constant_leader"),
+)
+
+SUITES: dict[str, Suite] = {
+    "quick": Suite(
+        summary="the paper field, 200 steps, every shield, one seed (seconds)",
+        description="Smoke test: the first 2 s of the paper's field under every shield with "
+                    "the goal-seeking leader.",
+        blocks=(("paper:max_cycles=200", MODES, "goal_seeking"),), seeds=1),
+    "main": Suite(
+        summary="11 scenarios x 4 shields x the hand-written policies",
+        description="The paper field, random fields of 3, 5, 10 and 20 robots, a dense field, "
+                    "a corridor, robots crossing each other and the stress scenarios "
+                    "S-TOW-HELP, S-TOW-LIMIT and S-GATE (ccbf-math §8.9), under every shield.",
+        blocks=MAIN_BLOCKS),
+    "tau-sweep": Suite(
+        summary="look-ahead tau 0.01-0.5 s and the paper's 1/tau on the stress scenarios",
+        description="The collaborative and centralized shields with the neighbour look-ahead "
+                    f"tau in {', '.join(f'{t:g}' for t in TAUS)} s (kinematic scaling) and the "
+                    "paper's 1/tau scaling (tau = 0.01 s), on S-TOW-HELP, S-TOW-LIMIT and "
+                    "S-GATE with the paper's constant-leader policy (ccbf-math §8.5, §8.9).",
+        blocks=TAU_BLOCKS),
+}
+SUITES["full"] = Suite(
+    summary="main + tau-sweep (about 15 min on 2 cores with --workers 2)",
+    description=SUITES["main"].description + " Then: " + SUITES["tau-sweep"].description,
+    blocks=MAIN_BLOCKS + TAU_BLOCKS)
