@@ -218,3 +218,20 @@ def test_cli_trains_a_gymnasium_view(sb3: Any, tmp_path: Path,
     config = json.loads((out / "config.json").read_text())
     assert config["env"] == "ccbf_env/LeaderFormation-v0"
     assert config["correction_feedback"] is False
+
+
+def test_summary_rates_are_ccbf_evals(sb3: Any) -> None:
+    from training.callbacks import summarize
+
+    base = {"return": 1.0, "length": 10, "certified_fraction": 1.0, "intervention_rate": 0.5,
+            "mean_correction": 0.1}
+    episodes = [
+        {**base, "finished": True, "contacts": 0, "min_margin": 0.2},  # safe, success
+        {**base, "finished": True, "contacts": 0, "min_margin": -0.0005},  # within 1e-3 m
+        {**base, "finished": True, "contacts": 0, "min_margin": -0.01},  # unsafe, success
+        {**base, "finished": True, "contacts": 2, "min_margin": -0.2},  # finished only
+        {**base, "finished": False, "contacts": 0, "min_margin": None},  # safe, not finished
+    ]
+    s = summarize(episodes)
+    assert (s["safe_rate"], s["finish_rate"], s["success_rate"]) == (0.6, 0.8, 0.6)
+    assert s["contacts"] == 2 and s["min_margin"] == -0.2

@@ -6,10 +6,11 @@ parameter-shared adapter (:class:`training.sb3_vec_env.FormationVecEnv`) and the
 entries at episode ends, so they work with either VecEnv.
 
 Per-episode record (``EpisodeStats.as_dict``): ``return``, ``length`` (control periods),
-``success`` (goal reached), ``contacts`` (contact events), ``min_margin`` [m] (smallest distance
+``finished`` (goal reached), ``contacts`` (contact events), ``min_margin`` [m] (smallest distance
 minus safety distance; < 0 is a violation), ``certified_fraction`` (steps on which every robot was
 certified), ``intervention_rate`` (steps on which the shield changed some command) and
-``mean_correction`` (mean |correction| / u_max).
+``mean_correction`` (mean |correction| / u_max). :func:`summarize` rates them as ``ccbf eval``
+does (:func:`ccbf_env.rollout.episode_metrics`, the GCBF+ rates): safe, finished, success.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv
 
+from ccbf_env.rollout import SAFETY_TOLERANCE
 from training.safety import SAFETY_KEY
 
 
@@ -83,7 +85,7 @@ class EpisodeTracker:
             stats.update(info[SAFETY_KEY])
             if dones[slot] and "episode" in info:
                 record = {"return": float(info["episode"]["r"]),
-                          "success": bool(info.get("is_success", False)), **stats.as_dict()}
+                          "finished": bool(info.get("is_success", False)), **stats.as_dict()}
                 ended.append(record)
                 del self.running[slot]
         self.episodes.extend(ended)
@@ -93,19 +95,23 @@ class EpisodeTracker:
 def summarize(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Aggregates over episodes: means, rates and the worst margin.
 
-    ``safe_rate`` is the fraction of episodes in which no safety distance was violated
-    (``min_margin >= 0``, which also rules out contacts).
+    The rates are ``ccbf eval``'s: ``safe_rate``, no contact and no margin below
+    ``-SAFETY_TOLERANCE`` (1e-3 m); ``finish_rate``, goal reached; ``success_rate``, goal
+    reached without contact.
     """
     if not episodes:
         return {"episodes": 0}
     margins = [e["min_margin"] for e in episodes if e["min_margin"] is not None]
+    safe = [e["contacts"] == 0 and (e["min_margin"] is None
+                                    or e["min_margin"] >= -SAFETY_TOLERANCE) for e in episodes]
     return {
         "episodes": len(episodes),
         "mean_return": float(np.mean([e["return"] for e in episodes])),
         "mean_length": float(np.mean([e["length"] for e in episodes])),
-        "success_rate": float(np.mean([e["success"] for e in episodes])),
-        "safe_rate": float(np.mean([e["min_margin"] is None or e["min_margin"] >= 0
-                                    for e in episodes])),
+        "safe_rate": float(np.mean(safe)),
+        "finish_rate": float(np.mean([e["finished"] for e in episodes])),
+        "success_rate": float(np.mean([e["finished"] and e["contacts"] == 0
+                                       for e in episodes])),
         "contacts": int(sum(e["contacts"] for e in episodes)),
         "min_margin": float(min(margins)) if margins else None,
         "certified_fraction": float(np.mean([e["certified_fraction"] for e in episodes])),
@@ -198,7 +204,8 @@ class TrainingSafetyRecorder(BaseCallback):
 class SafetyEvalCallback(BaseCallback):
     """Every ``eval_freq`` agent-steps, evaluate the policy and log returns with safety metrics.
 
-    Logs ``eval/mean_return``, ``eval/success_rate``, ``eval/safe_rate``, ``eval/contacts``,
+    Logs ``eval/mean_return``, ``eval/safe_rate``, ``eval/finish_rate``, ``eval/success_rate``,
+    ``eval/contacts``,
     ``eval/min_margin``, ``eval/certified_fraction``, ``eval/intervention_rate`` and
     ``eval/mean_correction`` (see :func:`summarize`); ``history`` keeps each evaluation with its
     ``timesteps``. SB3 calls callbacks while it collects a rollout, so a periodic evaluation sees
@@ -250,6 +257,6 @@ class SafetyEvalCallback(BaseCallback):
         self.logger.dump(self.num_timesteps)
         self.history.append(summary)
         if self.verbose:
-            print(f"eval at {self.num_timesteps}: return {summary['mean_return']:.2f}, success "
-                  f"{summary['success_rate']:.2f}, contacts {summary['contacts']}")
+            print(f"eval at {self.num_timesteps}: return {summary['mean_return']:.2f}, finished "
+                  f"{summary['finish_rate']:.2f}, contacts {summary['contacts']}")
         return summary

@@ -245,7 +245,7 @@ def train_command(args: argparse.Namespace) -> int:
           f"{metrics['wall_s']:.1f} s, {metrics['agent_steps_per_s']:.0f} agent-steps/s; "
           f"contacts during training: {metrics['contacts_during_training']}")
     print(f"final evaluation ({final['episodes']} episodes): return {final['mean_return']:.2f}, "
-          f"success {final['success_rate']:.2f}, safe {final['safe_rate']:.2f}, contacts "
-          f"{final['contacts']}")
+          f"safe {final['safe_rate']:.2f}, finished {final['finish_rate']:.2f}, success "
+          f"{final['success_rate']:.2f}, contacts {final['contacts']}")
     print(f"wrote model.zip, train_metrics.json, learning_curve.png, config.json in {out}")
     return 0

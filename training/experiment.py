@@ -42,7 +42,7 @@ COLORS = {"collaborative": "tab:blue", "none": "tab:red"}
 
 
 def run_experiment(out: str | Path, seed: int = 0, timesteps: int | None = None,
-                   eval_episodes: int = 20) -> dict[str, Any]:
+                   eval_episodes: int = 20, reuse: bool = False) -> dict[str, Any]:
     """Train with and without the shield, cross-evaluate, write the outputs; their content.
 
     Parameters
@@ -51,6 +51,8 @@ def run_experiment(out: str | Path, seed: int = 0, timesteps: int | None = None,
     seed : the seed of both runs.
     timesteps : agent-steps per run (None: the config file's).
     eval_episodes : episodes of each final evaluation.
+    reuse : keep the runs already trained in ``out`` (their ``config.json``, ``model.zip`` and
+        ``train_metrics.json``) and only evaluate and report again.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -59,13 +61,17 @@ def run_experiment(out: str | Path, seed: int = 0, timesteps: int | None = None,
     runs: dict[str, dict[str, Any]] = {}
     curves: dict[str, dict[str, Any]] = {}
     for shield in SHIELDS:
-        config = resolve_config(EXPERIMENT_CONFIG, shield=shield, seed=seed,
-                                timesteps=timesteps, progress_bar=False)
+        if reuse:
+            config = resolve_config(out / shield / "config.json")
+            metrics = json.loads((out / shield / "train_metrics.json").read_text())
+        else:
+            config = resolve_config(EXPERIMENT_CONFIG, shield=shield, seed=seed,
+                                    timesteps=timesteps, progress_bar=False)
+            metrics = train(config, out / shield)
         configs[shield] = config
-        metrics = train(config, out / shield)
         runs[shield] = {key: metrics[key] for key in (
             "timesteps", "env_steps", "episodes", "contacts_during_training",
-            "mean_return_last", "success_rate_last", "wall_s", "agent_steps_per_s",
+            "mean_return_last", "finish_rate_last", "wall_s", "agent_steps_per_s",
             "env_steps_per_s", "training_safety")}
         episodes = json.loads((out / shield / "episodes.json").read_text())
         curves[shield] = {"episodes": episodes, "eval": metrics["eval"]}
@@ -96,23 +102,25 @@ def run_experiment(out: str | Path, seed: int = 0, timesteps: int | None = None,
 def summary_markdown(result: dict[str, Any]) -> str:
     """The experiment's two tables (training, final evaluation) as Markdown."""
     lines = ["| training shield | agent-steps | episodes | contacts in training | "
-             "min margin [m] | goal reached (last 20) | return (last 20) | wall [s] | "
+             "min margin [m] | finished (last 20) | return (last 20) | wall [s] | "
              "agent-steps/s |", "|---|---|---|---|---|---|---|---|---|"]
     for shield, run in result["runs"].items():
         margin = run["training_safety"]["min_margin"]
         lines.append(
             f"| {shield} | {run['timesteps']} | {run['episodes']} | "
             f"{run['contacts_during_training']} | {_fmt(margin, 4)} | "
-            f"{_fmt(run['success_rate_last'], 2)} | {_fmt(run['mean_return_last'], 1)} | "
+            f"{_fmt(run['finish_rate_last'], 2)} | {_fmt(run['mean_return_last'], 1)} | "
             f"{run['wall_s']:.0f} | {run['agent_steps_per_s']:.0f} |")
     lines += ["", f"Final evaluation, {result['eval_episodes']} episodes per row, deterministic "
               "actions, the same seeded starts:", "",
-              "| trained with | evaluated with | safe | success | contacts | min margin [m] | "
-              "return | certified | intervention |", "|---|---|---|---|---|---|---|---|---|"]
+              "| trained with | evaluated with | safe | finished | success | contacts | "
+              "min margin [m] | return | certified | intervention |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     for key, s in result["final_evaluation"].items():
         trained, deployed = key.removeprefix("trained_").split("__eval_")
         lines.append(
-            f"| {trained} | {deployed} | {s['safe_rate']:.2f} | {s['success_rate']:.2f} | "
+            f"| {trained} | {deployed} | {s['safe_rate']:.2f} | {s['finish_rate']:.2f} | "
+            f"{s['success_rate']:.2f} | "
             f"{s['contacts']} | {_fmt(s['min_margin'], 4)} | {s['mean_return']:.1f} | "
             f"{s['certified_fraction']:.2f} | {s['intervention_rate']:.2f} |")
     return "\n".join(lines) + "\n"
@@ -123,12 +131,14 @@ def _fmt(value: float | None, digits: int) -> str:
 
 
 def run_feedback_study(out: str | Path, seeds: Sequence[int] = (0, 1),
-                       timesteps: int = 120_000, eval_episodes: int = 20) -> dict[str, Any]:
+                       timesteps: int = 120_000, eval_episodes: int = 20,
+                       reuse: bool = False) -> dict[str, Any]:
     """Collaborative-shield runs with and without the correction feedback, per seed.
 
     Each run uses the shield experiment's settings; its final policy is evaluated with the
     shield on the final-evaluation starts. Writes ``feedback.json``, ``summary.md`` and
-    ``feedback.png`` to ``out``; returns the content of ``feedback.json``.
+    ``feedback.png`` to ``out``; returns the content of ``feedback.json``. ``reuse`` keeps the
+    runs already trained in ``out`` and only evaluates and reports again.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -138,11 +148,15 @@ def run_feedback_study(out: str | Path, seeds: Sequence[int] = (0, 1),
     for seed in seeds:
         for feedback in (True, False):
             label = f"feedback {'on' if feedback else 'off'}, seed {seed}"
-            config = resolve_config(EXPERIMENT_CONFIG, shield="collaborative", seed=seed,
-                                    timesteps=timesteps, correction_feedback=feedback,
-                                    checkpoint_freq=0, progress_bar=False)
             run_dir = out / f"{'on' if feedback else 'off'}-seed{seed}"
-            metrics = train(config, run_dir)
+            if reuse:
+                config = resolve_config(run_dir / "config.json")
+                metrics = json.loads((run_dir / "train_metrics.json").read_text())
+            else:
+                config = resolve_config(EXPERIMENT_CONFIG, shield="collaborative", seed=seed,
+                                        timesteps=timesteps, correction_feedback=feedback,
+                                        checkpoint_freq=0, progress_bar=False)
+                metrics = train(config, run_dir)
             episodes = json.loads((run_dir / "episodes.json").read_text())
             curves[label] = {"episodes": episodes, "eval": metrics["eval"]}
             env = make_vec_env(config, 1)
@@ -168,8 +182,8 @@ def run_feedback_study(out: str | Path, seeds: Sequence[int] = (0, 1),
 
 def feedback_markdown(result: dict[str, Any]) -> str:
     """The feedback study's table as Markdown."""
-    lines = ["| seed | feedback | training (last 20): intervention, mean correction, success | "
-             "final eval: intervention, mean correction, success, return | "
+    lines = ["| seed | feedback | training (last 20): intervention, mean correction, finished | "
+             "final eval: intervention, mean correction, finished, return | "
              "contacts (training + final eval) |",
              "|---|---|---|---|---|"]
     for row in result["runs"]:
@@ -177,8 +191,8 @@ def feedback_markdown(result: dict[str, Any]) -> str:
         lines.append(
             f"| {row['seed']} | {'on' if row['correction_feedback'] else 'off'} | "
             f"{_fmt(t.get('intervention_rate'), 2)}, {_fmt(t.get('mean_correction'), 3)}, "
-            f"{_fmt(t.get('success_rate'), 2)} | {f['intervention_rate']:.2f}, "
-            f"{f['mean_correction']:.3f}, {f['success_rate']:.2f}, {f['mean_return']:.1f} | "
+            f"{_fmt(t.get('finish_rate'), 2)} | {f['intervention_rate']:.2f}, "
+            f"{f['mean_correction']:.3f}, {f['finish_rate']:.2f}, {f['mean_return']:.1f} | "
             f"{row['contacts_during_training']} + {f['contacts']} |")
     return "\n".join(lines) + "\n"
 
@@ -194,19 +208,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     shield.add_argument("--timesteps", type=int, default=None,
                         help="agent-steps per run (default: the config file's)")
     shield.add_argument("--eval-episodes", type=int, default=20)
+    shield.add_argument("--reuse", action="store_true",
+                        help="evaluate and report the runs already in --out, no training")
     feedback = studies.add_parser("feedback", help="correction feedback on vs off")
     feedback.add_argument("--out", type=Path, default=Path("runs/feedback-study"))
     feedback.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     feedback.add_argument("--timesteps", type=int, default=120_000)
     feedback.add_argument("--eval-episodes", type=int, default=20)
+    feedback.add_argument("--reuse", action="store_true",
+                          help="evaluate and report the runs already in --out, no training")
     args = parser.parse_args(argv)
     if args.study == "shield":
         result = run_experiment(args.out, seed=args.seed, timesteps=args.timesteps,
-                                eval_episodes=args.eval_episodes)
+                                eval_episodes=args.eval_episodes, reuse=args.reuse)
         print(summary_markdown(result))
     else:
         result = run_feedback_study(args.out, seeds=args.seeds, timesteps=args.timesteps,
-                                    eval_episodes=args.eval_episodes)
+                                    eval_episodes=args.eval_episodes, reuse=args.reuse)
         print(feedback_markdown(result))
     print(f"wrote {args.out} in {result['wall_s']:.0f} s")
     return 0

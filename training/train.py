@@ -7,7 +7,7 @@
 ``model.zip``           the final SB3 model (``PPO.load``)
 ``train_metrics.json``  ``timesteps`` (agent-steps), ``env_steps``, ``episodes``,
                         ``contacts_during_training``, ``mean_return_last`` (mean over the last
-                        ``LAST_EPISODES`` training episodes), ``success_rate_last``,
+                        ``LAST_EPISODES`` training episodes), ``finish_rate_last``,
                         ``wall_s``, ``agent_steps_per_s``, ``env_steps_per_s``,
                         ``training_safety`` (totals over every training step), ``eval``
                         (each evaluation), ``final_eval`` and the library versions
@@ -136,7 +136,7 @@ def train(config: TrainConfig, out: str | Path,
         "episodes": len(episodes),
         "contacts_during_training": recorder.totals.contacts,
         "mean_return_last": float(np.mean([e["return"] for e in last])) if last else None,
-        "success_rate_last": float(np.mean([e["success"] for e in last])) if last else None,
+        "finish_rate_last": float(np.mean([e["finished"] for e in last])) if last else None,
         "wall_s": wall_s,
         "agent_steps_per_s": model.num_timesteps / wall_s,
         "env_steps_per_s": env_steps / wall_s,
