@@ -47,8 +47,8 @@ from ccbf_env.cbf.config import ShieldConfig
 from ccbf_env.errors import ConfigError, DependencyNotInstalled
 from ccbf_env.formation_v0 import parallel_env
 from ccbf_env.render import robot_colour, view_bounds
+from ccbf_env.rollout import EpisodeRecord, run_episode
 from ccbf_env.scenarios import Scenario, make_scenario
-from ccbf_env.shield import ShieldOutput
 from ccbf_env.sim import obstacle_distances, robot_distances
 
 FloatArray = NDArray[np.float64]
@@ -78,64 +78,64 @@ RENDER_INSTALL = 'pip install "ccbf-env[render]"'
 
 @dataclass
 class RunRecord:
-    """Everything recorded in one demo run (T control periods, N robots).
+    """One demo run: the episode as :func:`ccbf_env.rollout.run_episode` recorded it, plus the
+    run's name, its shield preset, the GIF frames and the wall time.
 
     Attributes
     ----------
     name : run name (a key of :data:`DEMO_RUNS`).
-    shield, shield_config : the env's ``shield`` and ``shield_config`` arguments.
-    positions : (T + 1, N, 2) robot centres [m], the initial state first.
-    u_nominal, u_applied, corrections : (T, N, 2) commands [N]; applied = nominal - correction.
-    certified, converged, fallback : (T, N) bool, the certificate's ``certified`` and
-        ``converged`` flags and whether a fallback stage was used.
-    rounds, rounds_checked : (T,) int, the largest certificate value over the robots.
-    requests, compromises : (T,) int, requests sent and compromises made, summed over robots.
-    contacts : robot-obstacle plus robot-robot contacts of the episode (Pymunk).
-    shield_ms : (T,) wall time of each shield call [ms].
+    shield_config : the env's ``shield_config`` argument (a preset name or None).
+    episode : the :class:`~ccbf_env.rollout.EpisodeRecord`; its arrays (``positions``,
+        ``corrections``, ``certified``, ``rounds``, ``termination``, ``shield_ms``, ...) are
+        also read directly from the run record, e.g. ``record.positions``.
     wall_s : wall time of the whole run, rendering included [s].
     frames : rendered (H, W, 3) uint8 frames, one every :data:`GIF_EVERY` steps (if asked for),
         cropped to :func:`gif_rows`.
     """
 
     name: str
-    shield: str
     shield_config: str | None
-    positions: FloatArray
-    u_nominal: FloatArray
-    u_applied: FloatArray
-    corrections: FloatArray
-    certified: NDArray[np.bool_]
-    converged: NDArray[np.bool_]
-    termination: NDArray[np.str_]
-    fallback: NDArray[np.bool_]
-    rounds: NDArray[np.int64]
-    rounds_checked: NDArray[np.int64]
-    requests: NDArray[np.int64]
-    compromises: NDArray[np.int64]
-    contacts: int
-    shield_ms: FloatArray
+    episode: EpisodeRecord
     wall_s: float
     frames: list[NDArray[np.uint8]] = field(default_factory=list)
 
+    def __getattr__(self, attribute: str) -> Any:
+        if attribute == "episode":  # not set yet (copy, pickle): no recursion
+            raise AttributeError(attribute)
+        return getattr(self.episode, attribute)
+
     @property
-    def steps(self) -> int:
-        """Control periods simulated."""
-        return int(self.u_applied.shape[0])
+    def contacts(self) -> int:
+        """Robot-obstacle plus robot-robot contacts of the episode (Pymunk)."""
+        return int(self.episode.contacts.sum())
 
 
-class _TimedFilter:
-    """Wraps a shield's ``filter`` to record the wall time of every call [ms]."""
+class _LeaderWithFrames:
+    """The paper's policy (``leader_command / u_max`` for agent 0, else 0) that also keeps an
+    ``rgb_array`` frame of the env every :data:`GIF_EVERY` steps when ``render`` is set."""
 
-    def __init__(self, filter_: Callable[..., ShieldOutput]) -> None:
-        self._filter = filter_
-        self.ms: list[float] = []
+    def __init__(self, env: Any, render: bool) -> None:
+        self.env, self.render = env, render
+        agents = env.possible_agents
+        self.actions = dict(zip(agents, leader_actions(env.scenario), strict=True))
+        self.frames: list[NDArray[np.uint8]] = []
+        self.rows = slice(None)
+        self.steps = 0
 
-    def __call__(self, positions: FloatArray, velocities: FloatArray,
-                 u_nominal: FloatArray) -> ShieldOutput:
-        start = time.perf_counter()
-        out = self._filter(positions, velocities, u_nominal)
-        self.ms.append(1e3 * (time.perf_counter() - start))
-        return out
+    def reset(self, seed: int | None = None) -> None:
+        self.steps = 0
+        if self.render:
+            first = self.env.render()
+            self.rows = gif_rows(self.env.scenario, first.shape[0])
+            self.frames = [first[self.rows].copy()]
+
+    def __call__(self, observations: Any) -> dict[str, NDArray[np.float32]]:
+        return self.actions
+
+    def after_step(self) -> None:
+        self.steps += 1
+        if self.render and self.steps % GIF_EVERY == 0:
+            self.frames.append(self.env.render()[self.rows].copy())
 
 
 def leader_actions(scenario: Scenario) -> NDArray[np.float32]:
@@ -147,7 +147,7 @@ def leader_actions(scenario: Scenario) -> NDArray[np.float32]:
 
 def run_one(name: str, max_cycles: int | None = None, render: bool = False,
             on_step: Callable[[], None] | None = None) -> RunRecord:
-    """Run one demo episode in the PettingZoo environment.
+    """Run one demo episode in the PettingZoo environment (reset seed 0).
 
     Parameters
     ----------
@@ -168,60 +168,17 @@ def run_one(name: str, max_cycles: int | None = None, render: bool = False,
     start = time.perf_counter()
     env = parallel_env(scenario=SCENARIO, shield=shield, shield_config=shield_config,
                        max_cycles=max_cycles, render_mode="rgb_array" if render else None)
-    timer = _TimedFilter(env.shield.filter)
-    env.shield.filter = timer  # type: ignore[method-assign]  # time the shield alone
-    _, infos = env.reset(seed=0)
-    agents = list(env.possible_agents)
-    actions = leader_actions(env.scenario)
-    positions = [np.array([infos[a]["position"] for a in agents])]
-    frames: list[NDArray[np.uint8]] = []
-    rows = slice(None)
-    if render:
-        first = env.render()
-        rows = gif_rows(env.scenario, first.shape[0])
-        frames.append(first[rows].copy())
-    per_step: dict[str, list[Any]] = {key: [] for key in (
-        "u_nominal", "u_applied", "certified", "converged", "fallback", "rounds", "rounds_checked",
-        "requests", "compromises", "termination")}
-    steps = 0
-    while env.agents:
-        _, _, _, _, infos = env.step({a: actions[i] for i, a in enumerate(agents)})
-        certificates = [infos[a]["certificate"] for a in agents]
-        positions.append(np.array([infos[a]["position"] for a in agents]))
-        per_step["u_nominal"].append([infos[a]["u_nominal"] for a in agents])
-        per_step["u_applied"].append([infos[a]["u_applied"] for a in agents])
-        per_step["certified"].append([c["certified"] for c in certificates])
-        per_step["converged"].append([c["converged"] for c in certificates])
-        per_step["fallback"].append([c["fallback"] is not None for c in certificates])
-        per_step["rounds"].append(max(c["rounds"] for c in certificates))
-        per_step["rounds_checked"].append(max(c["rounds_checked"] for c in certificates))
-        per_step["requests"].append(sum(c["requests_sent"] for c in certificates))
-        per_step["compromises"].append(sum(c["compromises"] for c in certificates))
-        per_step["termination"].append(certificates[0]["termination"])
-        steps += 1
-        if render and steps % GIF_EVERY == 0:
-            frames.append(env.render()[rows].copy())
+    policy = _LeaderWithFrames(env, render)
+
+    def after_step() -> None:
+        policy.after_step()
         if on_step is not None:
             on_step()
-    contacts = env.contacts_total
+
+    episode = run_episode(env, policy, seed=0, on_step=after_step)
     env.close()
-    u_nominal = np.asarray(per_step["u_nominal"], dtype=np.float64)
-    u_applied = np.asarray(per_step["u_applied"], dtype=np.float64)
-    return RunRecord(
-        name=name, shield=shield, shield_config=shield_config,
-        positions=np.asarray(positions, dtype=np.float64),
-        u_nominal=u_nominal, u_applied=u_applied, corrections=u_nominal - u_applied,
-        certified=np.asarray(per_step["certified"], dtype=bool),
-        converged=np.asarray(per_step["converged"], dtype=bool),
-        termination=np.asarray(per_step["termination"], dtype=str),
-        fallback=np.asarray(per_step["fallback"], dtype=bool),
-        rounds=np.asarray(per_step["rounds"], dtype=np.int64),
-        rounds_checked=np.asarray(per_step["rounds_checked"], dtype=np.int64),
-        requests=np.asarray(per_step["requests"], dtype=np.int64),
-        compromises=np.asarray(per_step["compromises"], dtype=np.int64),
-        contacts=int(contacts), shield_ms=np.asarray(timer.ms), frames=frames,
-        wall_s=time.perf_counter() - start,
-    )
+    return RunRecord(name=name, shield_config=shield_config, episode=episode,
+                     wall_s=time.perf_counter() - start, frames=policy.frames)
 
 
 # -- metrics ------------------------------------------------------------------------------------

@@ -64,7 +64,8 @@ class EpisodeRecord:
     u_nominal, u_applied, corrections : (T, N, 2) commands [N]; applied = nominal - correction.
     certified, converged, fallback : (T, N) bool, per robot and step: the certificate holds,
         the negotiation ended before the round cap, a fallback stage was used.
-    rounds : (T,) int, the largest certificate ``rounds`` over the robots.
+    rounds, rounds_checked : (T,) int, the largest certificate ``rounds`` and
+        ``rounds_checked`` over the robots.
     requests, compromises : (T,) int, requests sent and compromises made, summed over robots.
     messages_sent, messages_lost : (T,) int, negotiation messages sent, and of those lost by a
         faulty bus (``ShieldConfig.message_loss``), summed over robots.
@@ -88,6 +89,7 @@ class EpisodeRecord:
     converged: BoolArray
     fallback: BoolArray
     rounds: IntArray
+    rounds_checked: IntArray
     requests: IntArray
     compromises: IntArray
     messages_sent: IntArray
@@ -149,8 +151,8 @@ def run_episode(env: Any, policy: EpisodePolicy, seed: int | None = None,
         positions = [np.array([infos[a]["position"] for a in agents])]
         columns: dict[str, list[Any]] = {key: [] for key in (
             "u_nominal", "u_applied", "certified", "converged", "fallback", "rounds",
-            "requests", "compromises", "messages_sent", "messages_lost", "termination",
-            "contacts", "step_ms")}
+            "rounds_checked", "requests", "compromises", "messages_sent", "messages_lost",
+            "termination", "contacts", "step_ms")}
         terminated = truncated = False
         contacts_before = base.contacts_total
         while env.agents:
@@ -166,6 +168,8 @@ def run_episode(env: Any, policy: EpisodePolicy, seed: int | None = None,
             columns["converged"].append([c["converged"] for c in certificates])
             columns["fallback"].append([c["fallback"] is not None for c in certificates])
             columns["rounds"].append(max(c["rounds"] for c in certificates))
+            columns["rounds_checked"].append(
+                max(c["rounds_checked"] for c in certificates))
             columns["requests"].append(sum(c["requests_sent"] for c in certificates))
             columns["compromises"].append(sum(c["compromises"] for c in certificates))
             columns["messages_sent"].append(sum(c["messages_sent"] for c in certificates))
@@ -191,6 +195,7 @@ def run_episode(env: Any, policy: EpisodePolicy, seed: int | None = None,
         converged=np.asarray(columns["converged"], dtype=bool).reshape(-1, n),
         fallback=np.asarray(columns["fallback"], dtype=bool).reshape(-1, n),
         rounds=np.asarray(columns["rounds"], dtype=np.int64),
+        rounds_checked=np.asarray(columns["rounds_checked"], dtype=np.int64),
         requests=np.asarray(columns["requests"], dtype=np.int64),
         compromises=np.asarray(columns["compromises"], dtype=np.int64),
         messages_sent=np.asarray(columns["messages_sent"], dtype=np.int64),
