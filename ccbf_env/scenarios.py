@@ -505,6 +505,32 @@ def gate(**overrides: Any) -> Scenario:
     return _tow(10.0, [(6.0, 2.3), (6.0, -2.3)], "gate", **overrides)
 
 
+def scattered_state(rng: np.random.Generator, n_agents: int | None = None, speed: float = 3.0,
+                    max_stiffness: float = 30.0) -> tuple[Scenario, FloatArray]:
+    """A random hard state for property tests and studies of the shield, and nominal forces.
+
+    3-6 robots (or ``n_agents``) and 6 obstacles in an 8 x 8 m square, every robot at least
+    1.1 m from every obstacle and robot, velocities N(0, speed^2) per axis, one spring constant
+    k ~ U(1, max_stiffness) with rest lengths 0.8 x the start distances (the springs pull), gains
+    alpha = 5, and nominal forces uniform in the box. Returns (scenario, u_nominal (N, 2) [N]).
+    """
+    n = n_agents or int(rng.integers(3, 7))
+    while True:
+        pos = rng.uniform(-4, 4, size=(n, 2))
+        obs = np.column_stack([rng.uniform(-5, 5, size=(6, 2)), np.ones(6)])
+        d_ag = _pairwise(pos) + 10 * np.eye(n)
+        d_ob = np.linalg.norm(pos[:, None] - obs[None, :, :2], axis=-1)
+        if d_ag.min() > 1.1 and d_ob.min() > 1.1:
+            break
+    scen = Scenario(
+        name="scattered", initial_positions=pos,
+        initial_velocities=rng.normal(size=(n, 2)) * speed, obstacles=obs,
+        rest_length=_pairwise(pos) * 0.8, spring_constant=rng.uniform(1, max_stiffness),
+        alpha0=5.0, alpha1=5.0, alpha2=5.0, goal=None,
+    )
+    return scen, rng.uniform(-1, 1, size=(n, 2)) * scen.u_max
+
+
 SCENARIOS: dict[str, Callable[..., Scenario]] = {
     "paper": paper,
     "random": random_field,

@@ -12,28 +12,14 @@ from hypothesis import strategies as st
 from ccbf_env import ConfigError, SafetyShield, Scenario, ShieldConfig, make_scenario
 from ccbf_env.cbf.centralized import joint_rows
 from ccbf_env.cbf.constraints import build_local_problems
+from ccbf_env.scenarios import scattered_state
 
 MODES = ("independent", "centralized", "collaborative")
 
 
 def random_state(seed: int, n_agents: int | None = None):
     """A valid random scenario with robots close to obstacles and each other, moving fast."""
-    rng = np.random.default_rng(seed)
-    n = n_agents or int(rng.integers(3, 7))
-    while True:
-        pos = rng.uniform(-4, 4, size=(n, 2))
-        obs = np.column_stack([rng.uniform(-5, 5, size=(6, 2)), np.ones(6)])
-        d_ag = np.linalg.norm(pos[:, None] - pos[None], axis=-1) + 10 * np.eye(n)
-        d_ob = np.linalg.norm(pos[:, None] - obs[None, :, :2], axis=-1)
-        if d_ag.min() > 1.1 and d_ob.min() > 1.1:
-            break
-    scen = Scenario(
-        initial_positions=pos, initial_velocities=rng.normal(size=(n, 2)) * 3.0,
-        obstacles=obs, rest_length=np.linalg.norm(pos[:, None] - pos[None], axis=-1) * 0.8,
-        spring_constant=rng.uniform(1, 30), alpha0=5.0, alpha1=5.0, alpha2=5.0, goal=None,
-    )
-    u_nom = rng.uniform(-1, 1, size=(n, 2)) * scen.u_max
-    return scen, u_nom
+    return scattered_state(np.random.default_rng(seed), n_agents)
 
 
 def corrections_in_accel(scen, out):
