@@ -12,9 +12,8 @@ import numpy as np
 import pytest
 
 from ccbf_env import formation_v0
-from ccbf_env.sim import obstacle_distances, robot_distances
-
-SAFETY_TOLERANCE = 1e-3
+from ccbf_env.rollout import SAFETY_TOLERANCE, episode_metrics, run_episode
+from policies import ConstantLeaderPolicy
 
 
 @dataclass
@@ -30,32 +29,14 @@ class Rollout:
 
 
 def rollout(scenario, shield, shield_config=None, **overrides) -> Rollout:
+    """One episode of the paper's policy (constant leader pull) through the env."""
     env = formation_v0.parallel_env(scenario=scenario, shield=shield,
                                     shield_config=shield_config, **overrides)
-    env.reset(seed=0)
-    scen = env.unwrapped.scenario
-    lead = scen.leader_command / scen.u_max
-    actions = {a: np.zeros(2, np.float32) for a in env.possible_agents}
-    actions["agent_0"] = lead.astype(np.float32)
-    margins, violation_steps, fallback_steps, requests, capped = [], 0, 0, 0, 0
-    steps = 0
-    while env.agents:
-        _, _, _, _, infos = env.step(actions)
-        steps += 1
-        pos = np.array([infos[a]["position"] for a in env.possible_agents])
-        margin = np.inf
-        if scen.n_obstacles:
-            margin = (obstacle_distances(pos, scen.obstacles) - scen.obstacles[:, 2]).min()
-        if scen.n_agents > 1:
-            margin = min(margin, robot_distances(pos).min() - scen.agent_safety_distance)
-        margins.append(margin)
-        violation_steps += margin < -SAFETY_TOLERANCE
-        certs = [infos[a]["certificate"] for a in env.possible_agents]
-        fallback_steps += any(c["fallback"] for c in certs)
-        requests += sum(c["requests_sent"] for c in certs)
-        capped += not certs[0]["converged"] and shield == "collaborative"
-    return Rollout(float(min(margins)), violation_steps, env.unwrapped.contacts_total,
-                   fallback_steps, requests, capped, steps, pos)
+    record = run_episode(env, ConstantLeaderPolicy(env.unwrapped.scenario), seed=0)
+    m = episode_metrics(record)
+    return Rollout(m["min_distance_margin"], m["violation_steps"], m["contacts"],
+                   m["fallback_steps"], m["requests"], m["capped_steps"], m["steps"],
+                   record.positions[-1])
 
 
 def test_paper_unfiltered_run_is_unsafe():
