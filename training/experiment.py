@@ -87,9 +87,10 @@ def run_experiment(out: str | Path, seed: int = 0, timesteps: int | None = None,
                                              seed=FINAL_EVAL_SEED + seed)
             env.close()
             evaluations[f"trained_{trained}__eval_{deployed}"] = summarize(episodes)
+    field = configs["none"].scenario_kwargs
     plot_learning_curves(curves, out / "shield_vs_none.png", colors=COLORS,
-                         title=f"PPO on {configs['none'].scenario} "
-                               f"{configs['none'].scenario_kwargs}, seed {seed}: "
+                         title=f"PPO, {configs['none'].scenario} field ({field.get('n_agents')} "
+                               f"robots, {field.get('n_obstacles')} obstacles), seed {seed}: "
                                f"collaborative shield vs none")
     result = {"seed": seed, "config_file": EXPERIMENT_CONFIG.name, "runs": runs,
               "final_evaluation": evaluations, "eval_episodes": eval_episodes,

@@ -180,6 +180,7 @@ def plot_learning_curves(runs: Mapping[str, Mapping[str, Any]], path: str | Path
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
 
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), constrained_layout=True)
     for k, (label, run) in enumerate(runs.items()):
@@ -206,6 +207,7 @@ def plot_learning_curves(runs: Mapping[str, Mapping[str, Any]], path: str | Path
                 title="shield interventions in training")
     for ax in axes:
         ax.grid(alpha=0.3)
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:.0f}k"))
     for ax in axes[:2]:
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7)
