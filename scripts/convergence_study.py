@@ -29,6 +29,10 @@ CONFIGS = {
     "paper 1/tau, own rows not in base set": ShieldConfig(
         neighbor_accel_scaling="paper_inverse_tau", own_rows_in_base_set=False),
     "default, per-row deficit split": ShieldConfig(deficit_split="per_row"),
+    "default, responders protect their own capability": ShieldConfig(protect_own_capability=True),
+    "negotiation_plus (per-row split + protected capability)": ShieldConfig.negotiation_plus(),
+    "paper 1/tau, own rows not in base set, negotiation_plus": ShieldConfig.negotiation_plus(
+        neighbor_accel_scaling="paper_inverse_tau", own_rows_in_base_set=False),
     "paper 1/tau, own rows not in base set, per-row split": ShieldConfig(
         neighbor_accel_scaling="paper_inverse_tau", own_rows_in_base_set=False,
         deficit_split="per_row"),

@@ -161,3 +161,35 @@ def test_message_faults_are_reproducible_from_the_seed():
 
     assert run(3) == run(3)
     assert len({str(run(s)) for s in range(8)}) > 1
+
+
+def test_protected_responder_does_not_give_away_its_own_capability():
+    # Responder 1 has a row of its own (B_1 = [0, 1], q_1 = 0.2): u_1y >= -0.2 keeps it safe.
+    # Requester 0 asks for u_1y <= -0.4; unprotected, 1 accepts and opens a deficit of its own,
+    # so it becomes a requester in turn.
+    probs = [toy(0, [1], B=[[1.0, 0.0]], q=[-5.0], A=[[[0.0, -10.0]]]),
+             toy(1, [0], B=[[0.0, 1.0]], q=[0.2], A=[[[0.0, 0.0]]])]
+    plain = negotiate(probs, ShieldConfig(max_rounds=2)).agents[1]
+    assert 0 in plain.commitments and plain.gamma is not None and plain.gamma < 0
+    assert plain.requests_sent >= 1
+    probs = [toy(0, [1], B=[[1.0, 0.0]], q=[-5.0], A=[[[0.0, -10.0]]]),
+             toy(1, [0], B=[[0.0, 1.0]], q=[0.2], A=[[[0.0, 0.0]]])]
+    kept = negotiate(probs, ShieldConfig(max_rounds=2, protect_own_capability=True)).agents[1]
+    assert kept.singleton is not None
+    assert kept.problem.B[0] @ kept.singleton + 0.2 >= -1e-9  # its own row stays >= 0
+    np.testing.assert_allclose(kept.singleton[1], -0.2, atol=1e-7)  # as far as it can go
+
+
+def test_per_row_split_asks_each_neighbour_only_for_rows_it_can_change():
+    # Neighbour 1 influences only row 0, neighbour 2 only row 1.
+    A = [[[0.0, 10.0], [0.0, 0.0]], [[0.0, 0.0], [0.0, 10.0]]]
+    probs = [toy(0, [1, 2], B=[[1.0, 0.0], [1.0, 0.0]], q=[-5.0, -5.0], A=A),
+             toy(1, [0]), toy(2, [0])]
+    res = negotiate(probs, ShieldConfig(deficit_split="per_row"))
+    assert res.converged and res.rounds == 1
+    np.testing.assert_allclose(res.agents[0].shares[1], [-4.0, 0.0])
+    np.testing.assert_allclose(res.agents[0].shares[2], [0.0, -4.0])
+    # The authors' mean weights split both rows in half: neither neighbour can meet its share.
+    probs = [toy(0, [1, 2], B=[[1.0, 0.0], [1.0, 0.0]], q=[-5.0, -5.0], A=A),
+             toy(1, [0]), toy(2, [0])]
+    assert not negotiate(probs, ShieldConfig()).converged

@@ -37,6 +37,10 @@ class ShieldConfig:
     own_rows_in_base_set : U_i^s = box ∩ own first-order rows for the capability LP, the
         acceptance test and the compromise (§8.3 P2), default on.
     retain_share_row : add B_i u + q_i >= sum_j c_bar_ij to the final QP (§3.3 optional).
+    protect_own_capability : a responder keeps the rows B_j u + q_j >= min(c_bar_j,
+        sum_k c_bar_jk) hard when it tests and compromises on requests, so helping never opens
+        a deficit of its own, nor deepens one (not in the paper; measured in
+        ``scripts/convergence_study.py``).
     safety_margin : added to every safety distance inside the shield only [m] (§8.6), so the
         semi-implicit Euler physics stays above r - 1e-3.
     max_rounds : negotiation round cap R_max (authors' code: 12).
@@ -60,6 +64,7 @@ class ShieldConfig:
     inter_agent_rows: bool = True
     own_rows_in_base_set: bool = True
     retain_share_row: bool = False
+    protect_own_capability: bool = False
     safety_margin: float = 0.005
     max_rounds: int = 12
     final_fallback: Literal["box_only", "least_violation"] = "box_only"
@@ -103,6 +108,13 @@ class ShieldConfig:
         return cls(capability_lp="paper_literal", neighbor_accel_scaling="paper_inverse_tau",
                    **changes)
 
+    @classmethod
+    def negotiation_plus(cls, **changes: Any) -> ShieldConfig:
+        """Defaults plus this project's two negotiation changes (not in the paper): a per-row
+        deficit split and responders that protect their own capability. Measured in
+        docs/shield.md: far more negotiations converge; the paper demo is unchanged."""
+        return cls(deficit_split="per_row", protect_own_capability=True, **changes)
+
     def replace(self, **changes: Any) -> ShieldConfig:
         """A validated copy with ``changes`` applied."""
         names = {f.name for f in dataclasses.fields(self)}
@@ -112,4 +124,5 @@ class ShieldConfig:
         return dataclasses.replace(self, **changes)
 
 
-PRESETS = {"default": ShieldConfig, "paper_literal": ShieldConfig.paper_literal}
+PRESETS = {"default": ShieldConfig, "paper_literal": ShieldConfig.paper_literal,
+           "negotiation_plus": ShieldConfig.negotiation_plus}

@@ -162,6 +162,7 @@ class NegotiatingAgent:
     commitments: dict[int, tuple[FloatArray, FloatArray]] = field(default_factory=dict)
     singleton: FloatArray | None = None
     gamma: float | None = None
+    c_bar: FloatArray | None = None  # capability at the agent's current point (last round)
     requests_sent: int = 0
     requests_received: int = 0
     compromises: int = 0
@@ -194,13 +195,13 @@ class NegotiatingAgent:
         G, h = self.constraint_rows()
         zero = np.zeros(2)
         if self.singleton is not None:
-            u_star = self.singleton
-            c_bar = p.B @ u_star + p.q
-            self.gamma = float(c_bar.min())
-            return c_bar
+            self.c_bar = p.B @ self.singleton + p.q
+            self.gamma = float(self.c_bar.min())
+            return self.c_bar
         # Shortcut (§8.8): with the recommended LP, gamma* >= min q when u = 0 is admissible.
         if (cfg.capability_lp == "recommended" and not self.shares and p.q.min() >= 0.0
                 and _satisfies(G, h, p.lb, p.ub, zero)):
+            self.c_bar = p.q  # at u = 0, which is admissible
             return None
         q_lp = p.q if cfg.capability_lp == "recommended" else np.zeros_like(p.q)
         res, gamma = max_min_lp(p.B, q_lp, G, h, p.lb, p.ub, cfg.solver)
@@ -208,9 +209,9 @@ class NegotiatingAgent:
             # The agent cannot meet its own set: it sends nothing and its final QP falls back.
             return None
         assert res.x is not None
-        c_bar = p.B @ res.x + p.q
+        self.c_bar = p.B @ res.x + p.q
         self.gamma = gamma
-        return c_bar
+        return self.c_bar
 
     def make_requests(self, c_bar: FloatArray | None) -> list[Request]:
         """Step S: split a deficit over the unconstrained neighbours by influence weight."""
@@ -249,6 +250,8 @@ class NegotiatingAgent:
         self.requests_received += len(requests)
         senders = frozenset(r.sender for r in requests)
         kept_G, kept_h = self.constraint_rows(exclude=senders)
+        if cfg.protect_own_capability and p.n_rows:
+            kept_G, kept_h = self._with_own_capability(kept_G, kept_h)
         new_G = np.vstack([-r.A_ij for r in requests])
         new_h = np.concatenate([r.s_ij for r in requests])
         all_G, all_h = np.vstack([kept_G, new_G]), np.concatenate([kept_h, new_h])
@@ -272,6 +275,20 @@ class NegotiatingAgent:
             self.commitments[r.sender] = (r.A_ij, committed)
             out.append(Adjustment(p.agent, r.sender, unmet, committed))
         return out
+
+    def _with_own_capability(self, G: FloatArray, h: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Add rows B_j u + q_j >= min(c_bar_j, sum_k c_bar_jk) to (G, h): what the responder
+        gives its neighbours never takes a row below what it retains, nor below what its own
+        current point achieves where it has a deficit itself. Its current point satisfies
+        them, so they are dropped only if a solver says otherwise."""
+        p = self.problem
+        committed = sum(self.shares.values(), np.zeros(p.n_rows))
+        floor = committed if self.c_bar is None else np.minimum(self.c_bar, committed)
+        G_cap = np.vstack([G, -p.B])
+        h_cap = np.concatenate([h, p.q - floor])
+        if min_norm_point(G_cap, h_cap, p.lb, p.ub, self.config.solver).found:
+            return G_cap, h_cap
+        return G, h
 
     def _compromise(self, new_G: FloatArray, new_h: FloatArray, kept_G: FloatArray,
                     kept_h: FloatArray) -> FloatArray:
