@@ -43,7 +43,7 @@ def study(n_states: int, seed: int, max_rounds: int, speed: float = 3.0,
           max_stiffness: float = 30.0, only: str | None = None) -> list[dict]:
     rows = []
     for label, base in CONFIGS.items():
-        if only is not None and only not in label:
+        if only is not None and not any(part in label for part in only.split(",")):
             continue
         cfg = base.replace(max_rounds=max_rounds)
         rng = np.random.default_rng(seed)
@@ -90,7 +90,8 @@ def main() -> None:
     ap.add_argument("--max-rounds", type=int, default=12)
     ap.add_argument("--speed", type=float, default=3.0, help="velocity std per axis [m/s]")
     ap.add_argument("--max-stiffness", type=float, default=30.0, help="k ~ U(1, this) [N/m]")
-    ap.add_argument("--only", default=None, help="run the configurations whose label has this")
+    ap.add_argument("--only", default=None,
+                    help="comma-separated: run the configurations whose label has one of these")
     ap.add_argument("--out", default=None, help="also write the table to this file")
     args = ap.parse_args()
     warnings.simplefilter("ignore", ShieldWarning)  # uncertified centralized solves are sampled
