@@ -35,6 +35,7 @@ import argparse
 import json
 import sys
 import time
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,7 +45,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ccbf_env.cbf.config import ShieldConfig
-from ccbf_env.errors import ConfigError, DependencyNotInstalled
+from ccbf_env.errors import ConfigError, DependencyNotInstalled, ShieldWarning
 from ccbf_env.formation_v0 import parallel_env
 from ccbf_env.render import robot_colour, view_bounds
 from ccbf_env.rollout import EpisodeRecord, run_episode
@@ -701,10 +702,14 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, shields: Sequence[str] = tuple(D
     bar = _Progress(scenario.max_cycles * len(names), progress)
     records: dict[str, RunRecord] = {}
     try:
-        for name in names:
-            bar.label(name)
-            render = gif and name in (MAIN_RUN, COMPARISON_RUN, names[0])
-            records[name] = run_one(name, max_cycles, render=render, on_step=bar.update)
+        with warnings.catch_warnings():
+            # Uncertified steps (the paper-literal preset hits the round cap) are reported in
+            # metrics.json and summary.md; no mid-run warning.
+            warnings.simplefilter("ignore", ShieldWarning)
+            for name in names:
+                bar.label(name)
+                render = gif and name in (MAIN_RUN, COMPARISON_RUN, names[0])
+                records[name] = run_one(name, max_cycles, render=render, on_step=bar.update)
     finally:
         bar.close()
 

@@ -126,8 +126,9 @@ class StepProblems:
         box_ok = np.all(lb <= 0.0, axis=1) & np.all(ub >= 0.0, axis=1)
         self.zero_admissible = box_ok & (np.bincount(owner, arrays["h1"] < 0.0, n) == 0)
         self.q_nonnegative = np.bincount(owner, arrays["q"] < 0.0, n) == 0
-        self.min_h = np.full(n, np.inf)
-        np.minimum.at(self.min_h, owner, arrays["h"])
+        # Segment minima; the appended inf closes the last segment and fills empty ones.
+        minima = np.minimum.reduceat(np.append(arrays["h"], np.inf), bounds[:-1])
+        self.min_h = np.where(self.n_rows > 0, minima, np.inf)
         self._cache: dict[int, LocalProblem] = {}
 
     def __len__(self) -> int:
@@ -203,8 +204,10 @@ class ConstraintBuilder:
                                              scen.agent_damping, scen.mass)
                  + u_nominal * inv_m[:, None])
         S_e = edge_stiffness_blocks(P, self.ei, self.ej, self.k_e, self.R_e)
-        SV = np.zeros_like(P)
-        np.add.at(SV, self.ei, np.einsum("eab,eb->ea", S_e, V[self.ej] - V[self.ei]))
+        SV_e = np.einsum("eab,eb->ea", S_e, V[self.ej] - V[self.ei])
+        n = P.shape[0]
+        SV = np.column_stack([np.bincount(self.ei, SV_e[:, 0], n),
+                              np.bincount(self.ei, SV_e[:, 1], n)])
         lb, ub = correction_box(u_nominal, a_bar, scen, self.config.box)
 
         where = np.concatenate([scen.obstacles[:, :2], P])

@@ -50,9 +50,10 @@ def edge_formation_acceleration(P: FloatArray, V: FloatArray, ei: NDArray[np.int
     L = np.sqrt(offset[:, 0] ** 2 + offset[:, 1] ** 2)
     ok = L > COINCIDENT_EPS
     coeff = np.where(ok, k * (1.0 - R / np.where(ok, L, 1.0)), 0.0)
-    force = -b[:, None] * V
-    np.add.at(force, ei, coeff[:, None] * offset)
-    return force / m[:, None]
+    n = P.shape[0]
+    spring = np.column_stack([np.bincount(ei, coeff * offset[:, 0], n),  # scatter-add by i:
+                              np.bincount(ei, coeff * offset[:, 1], n)])  # faster than add.at
+    return (spring - b[:, None] * V) / m[:, None]
 
 
 def edge_stiffness_blocks(P: FloatArray, ei: NDArray[np.intp], ej: NDArray[np.intp],
