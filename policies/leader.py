@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from ccbf_env.env import NEIGHBOR_FEATURES
 from ccbf_env.scenarios import Scenario
 from policies.base import (
     GOAL_VECTOR,
@@ -43,21 +44,25 @@ class ConstantLeaderPolicy(PerAgentPolicy):
 
 
 class GoalSeekingLeaderPolicy(PerAgentPolicy):
-    """A saturated PD pull of the leader toward the goal; the followers idle (spring-towed).
+    """A saturated PD pull of the leader that drives the group's centroid to the goal; the
+    followers idle (spring-towed).
 
     The leader commands the force
 
-        u_0 = sat_{F}( k_p (g + o - p_0) - k_d v_0 ),   o = p_0(0) - mean_i p_i(0),
+        u_0 = sat_F( k_p (g - c) - k_d v_c ),
 
-    where sat_F scales a vector down along its direction to norm F (``max_force``). The offset o
-    (the leader's place in the starting formation relative to its centroid) makes the leader
-    aim where it stands when the formation's centroid is on the goal g, which ends the episode
-    (the env terminates on the centroid); this assumes the springs keep the starting shape and
-    heading, and is approximate otherwise. Every follower commands 0.
+    where c and v_c are the centroid and mean velocity of the leader and the neighbours in its
+    observation, g the goal, and sat_F scales a vector down along its direction to norm F
+    (``max_force``). The env ends the episode when the centroid of all robots reaches the goal,
+    which is where this law drives c: exactly when the leader observes every robot (N - 1 <=
+    ``n_obs_neighbors`` and all within the sensing radius), approximately otherwise. Every
+    follower commands 0.
 
-    Assumes the observation layout of :class:`ccbf_env.env.FormationEnv`: it reads the leader's
-    own velocity (indices 0-1) and its vector to the goal (2-3), nothing else; the scenario is
-    read once, at construction, for the goal, the start, the masses, the damping and ``u_max``.
+    Assumes the observation layout of :class:`ccbf_env.env.FormationEnv` with
+    ``n_obs_neighbors`` neighbour slots: it reads the leader's own velocity (indices 0-1), its
+    vector to the goal (2-3) and the neighbour slots (relative positions, relative velocities,
+    masks). The scenario is read once, at construction, for the goal, the masses, the damping
+    and ``u_max``.
 
     Gains (defaults tuned to the scenario): the pull saturates beyond ``slow_radius`` metres,
     k_p = F / slow_radius [N/m]; k_d [N s/m] critically damps the formation moved as one rigid
@@ -67,9 +72,10 @@ class GoalSeekingLeaderPolicy(PerAgentPolicy):
     Parameters
     ----------
     scenario : the formation; must have a goal.
-    slow_radius : distance to the target [m] inside which the pull is proportional.
+    slow_radius : distance to the goal [m] inside which the pull is proportional.
     max_force : saturation F [N]; default ``scenario.u_max``.
     kd : derivative gain [N s/m]; default the critical value above.
+    n_obs_neighbors : neighbour slots of the env's observations (the env's default is 4).
 
     Raises
     ------
@@ -78,10 +84,10 @@ class GoalSeekingLeaderPolicy(PerAgentPolicy):
     """
 
     def __init__(self, scenario: Scenario, slow_radius: float = 5.0,
-                 max_force: float | None = None, kd: float | None = None) -> None:
+                 max_force: float | None = None, kd: float | None = None,
+                 n_obs_neighbors: int = 4) -> None:
         require_goal(scenario, "GoalSeekingLeaderPolicy")
-        start = scenario.initial_positions
-        self.offset = start[0] - start.mean(axis=0)  # o [m]
+        self.n_obs_neighbors = int(n_obs_neighbors)
         self.u_max = float(scenario.u_max)
         self.max_force = self.u_max if max_force is None else float(max_force)
         self.kp = self.max_force / float(slow_radius)
@@ -95,6 +101,11 @@ class GoalSeekingLeaderPolicy(PerAgentPolicy):
         if agent != "agent_0":
             return np.zeros(2, dtype=np.float32)
         obs = np.asarray(observation, dtype=np.float64)
-        error = obs[GOAL_VECTOR] + self.offset  # g + o - p_0
-        force = saturate(self.kp * error - self.kd * obs[VELOCITY], self.max_force)
+        slots = obs[4:4 + NEIGHBOR_FEATURES * self.n_obs_neighbors].reshape(-1, NEIGHBOR_FEATURES)
+        seen = slots[slots[:, 4] > 0.5]  # p_j - p_0, v_j - v_0, mask
+        count = 1 + seen.shape[0]  # the leader and the robots it observes
+        to_centroid = seen[:, 0:2].sum(axis=0) / count  # c - p_0
+        group_velocity = obs[VELOCITY] + seen[:, 2:4].sum(axis=0) / count  # v_c
+        error = obs[GOAL_VECTOR] - to_centroid  # g - c
+        force = saturate(self.kp * error - self.kd * group_velocity, self.max_force)
         return to_action(force, self.u_max)

@@ -70,17 +70,20 @@ def test_goal_seeking_pulls_the_leader_only_and_saturates() -> None:
     np.testing.assert_array_equal(actions["agent_1"], 0.0)
     np.testing.assert_array_equal(actions["agent_2"], 0.0)
     lead = actions["agent_0"].astype(np.float64)
-    target = scen.goal + scen.initial_positions[0] - scen.initial_positions.mean(axis=0)
-    direction = target - scen.initial_positions[0]
+    direction = scen.goal - scen.initial_positions.mean(axis=0)  # at rest: pull g - c
     np.testing.assert_allclose(lead / np.linalg.norm(lead), direction / np.linalg.norm(direction),
                                atol=1e-6)
     assert np.linalg.norm(lead) == pytest.approx(1.0, abs=1e-6)  # 34 m away: saturated
 
 
-def test_goal_seeking_brings_the_centroid_to_the_goal() -> None:
-    env = formation_v0.parallel_env(scenario="paper", max_cycles=2500, **FREE_PAPER)
+@pytest.mark.parametrize(("scenario", "overrides"), [
+    ("paper", {"max_cycles": 2500, **FREE_PAPER}), ("crossing", {})])
+def test_goal_seeking_brings_the_centroid_to_the_goal(scenario: str,
+                                                      overrides: dict[str, Any]) -> None:
+    # crossing: the towed formation turns round, the centroid still ends on the goal.
+    env = formation_v0.parallel_env(scenario=scenario, **overrides)
     record = run_episode(env, GoalSeekingLeaderPolicy(env.scenario), seed=0)
-    assert record.terminated and record.steps < 2500
+    assert record.terminated and record.steps < env.scenario.max_cycles
 
 
 @pytest.mark.parametrize("n", range(1, 9))
