@@ -135,8 +135,7 @@ def test_tiny_evaluation_end_to_end(tmp_path: Path) -> None:
     assert "## `tow_help:max_cycles=25`" in markdown and "| `collaborative` | `random` | 2 |" \
         in markdown and "Command: `test`" in markdown
     pngs = {p.name for p in tmp_path.glob("*.png")}
-    assert pngs == {"safety_vs_intervention.png", "rates_constant_leader.png",
-                    "rates_random.png"}
+    assert pngs == {"safety_vs_intervention.png", "rates.png"}
 
 
 def test_workers_give_the_same_rows(tmp_path: Path) -> None:

@@ -287,7 +287,7 @@ def evaluate(jobs: Sequence[Job], out_dir: str | Path = DEFAULT_OUT, workers: in
     (out / "results.json").write_text(json.dumps(results, indent=1) + "\n", encoding="utf-8")
     write_markdown(results, out / "results.md")
     if plots:
-        write_plots(rows, groups, out)
+        write_plots(rows, out)
     return results
 
 

@@ -9,7 +9,6 @@ deviation as the spread; ``min margin`` also gives the worst episode.
 
 from __future__ import annotations
 
-import re
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -29,7 +28,6 @@ SHIELD_COLOURS = {"none": "0.45", "independent": "tab:orange", "centralized": "t
                   "collaborative": "tab:red"}
 SHIELD_MARKERS = {"none": ("o", 60), "independent": ("s", 70), "centralized": ("^", 70),
                   "collaborative": ("D", 150)}  # collaborative hollow and large: others show
-RATE_COLOURS = {"safe_rate": "tab:blue", "finish_rate": "0.6", "success_rate": "tab:green"}
 
 # columns of the per-scenario tables: (header, key of the group, format)
 _COLUMNS: tuple[tuple[str, str, str], ...] = (
@@ -201,10 +199,6 @@ def _figure(**kwargs: Any) -> Any:
     return fig
 
 
-def _file_name(text: str) -> str:
-    return re.sub(r"[^A-Za-z0-9]+", "_", text).strip("_")
-
-
 def plot_safety_vs_intervention(rows: Sequence[dict[str, Any]], path: Path) -> None:
     """Per episode: min distance margin against mean correction, one colour per shield mode
     (bare mode labels only); beside it the pooled safe rate against the pooled intervention."""
@@ -243,29 +237,29 @@ def plot_safety_vs_intervention(rows: Sequence[dict[str, Any]], path: Path) -> N
     fig.savefig(path, dpi=80)
 
 
-def plot_rates(groups: Sequence[dict[str, Any]], policy: str, path: Path) -> None:
-    """Safe, finish and success rate per bare shield mode, one panel per scenario."""
-    mine = [g for g in groups if g["policy"] == policy and g["shield"] in SHIELD_MODES]
-    scenarios = list(dict.fromkeys(g["scenario"] for g in mine))
-    cols = min(4, len(scenarios))
-    rows = -(-len(scenarios) // cols)
-    fig = _figure(figsize=(3.2 * cols, 2.5 * rows + 0.6))
-    axes = np.atleast_1d(fig.subplots(rows, cols, squeeze=False)).ravel()
-    width = 0.27
-    for ax, scenario in zip(axes, scenarios, strict=False):
-        entries = [g for g in mine if g["scenario"] == scenario]
-        x = np.arange(len(entries))
-        for k, (rate, colour) in enumerate(RATE_COLOURS.items()):
-            ax.bar(x + (k - 1) * width, [100 * g[rate] for g in entries], width, color=colour,
-                   label=rate.replace("_rate", ""))
-        ax.set_xticks(x, [g["shield"][:6] for g in entries], fontsize=8)
+def plot_rates(rows: Sequence[dict[str, Any]], path: Path) -> None:
+    """Safe, finish and success rate (one panel each) per scenario, one bar per bare shield
+    mode, pooled over the scenario's policies and seeds."""
+    mine = [r for r in rows if r["shield"] in SHIELD_MODES]
+    scenarios = list(dict.fromkeys(r["scenario"] for r in mine))
+    modes = [m for m in SHIELD_MODES if any(r["shield"] == m for r in mine)]
+    fig = _figure(figsize=(max(8.0, 1.1 * len(scenarios) + 2), 8.4))
+    axes = fig.subplots(len(RATES), 1, sharex=True)
+    x = np.arange(len(scenarios))
+    width = 0.8 / max(len(modes), 1)
+    for ax, (rate, flag) in zip(axes, RATES.items(), strict=True):
+        for k, mode in enumerate(modes):
+            values = [100 * np.mean([r[flag] for r in mine
+                                     if r["scenario"] == s and r["shield"] == mode])
+                      for s in scenarios]
+            ax.bar(x + (k - (len(modes) - 1) / 2) * width, values, width,
+                   color=SHIELD_COLOURS[mode], label=mode)
+        ax.set_ylabel(f"{rate.replace('_rate', '')} rate [%]")
         ax.set_ylim(0, 105)
-        ax.set_title(scenario, fontsize=9)
-        ax.tick_params(axis="y", labelsize=8)
-    for ax in axes[len(scenarios):]:
-        ax.set_visible(False)
-    axes[0].legend(fontsize=7, loc="lower left")
-    fig.suptitle(f"Safe / finish / success rate [%] per scenario, policy {policy}")
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].legend(fontsize=8, ncol=len(modes), loc="lower left")
+    axes[-1].set_xticks(x, scenarios, rotation=30, ha="right", fontsize=8)
+    fig.suptitle("Rates per scenario and shield (pooled over the scenario's policies and seeds)")
     fig.tight_layout()
     fig.savefig(path, dpi=72)
 
@@ -322,16 +316,12 @@ def plot_tau_sweep(rows: Sequence[dict[str, Any]], path: Path) -> bool:
     return True
 
 
-def write_plots(rows: Sequence[dict[str, Any]], groups: Sequence[dict[str, Any]],
-                out: Path) -> list[Path]:
-    """Write ``safety_vs_intervention.png``, ``rates_<policy>.png`` per policy and, if the run
-    swept tau, ``tau_sweep.png``; returns the paths written."""
-    written = [out / "safety_vs_intervention.png"]
+def write_plots(rows: Sequence[dict[str, Any]], out: Path) -> list[Path]:
+    """Write ``safety_vs_intervention.png``, ``rates.png`` and, if the run swept tau,
+    ``tau_sweep.png``; returns the paths written."""
+    written = [out / "safety_vs_intervention.png", out / "rates.png"]
     plot_safety_vs_intervention(rows, written[0])
-    for policy in dict.fromkeys(g["policy"] for g in groups if g["shield"] in SHIELD_MODES):
-        path = out / f"rates_{_file_name(policy)}.png"
-        plot_rates(groups, policy, path)
-        written.append(path)
+    plot_rates(rows, written[1])
     if plot_tau_sweep(rows, out / "tau_sweep.png"):
         written.append(out / "tau_sweep.png")
     return written

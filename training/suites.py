@@ -49,8 +49,9 @@ MAIN_BLOCKS: tuple[tuple[str, str, str], ...] = (
     (f"random:N=5:{FIELD},dense_field:N=5:{FIELD},paper:max_cycles=2000", MODES,
      "goal_seeking,consensus,random"),
     ("paper:max_cycles=2000", MODES, "constant_leader"),
-    ("corridor:max_cycles=2000", MODES, "goal_seeking,consensus"),
-    ("crossing,tow_help,tow_limit,gate", MODES, "constant_leader,goal_seeking,consensus"),
+    ("corridor:gap=3:max_cycles=2000", MODES, "goal_seeking,consensus:shape=line"),
+    ("crossing", MODES, "constant_leader,goal_seeking,consensus:shape=wedge:assign=index"),
+    ("tow_help,tow_limit,gate", MODES, "constant_leader,goal_seeking,consensus"),
 )
 TAU_BLOCKS: tuple[tuple[str, str, str], ...] = (
     ("tow_help,tow_limit,gate", f"{_tau_shields('collaborative')},{_tau_shields('centralized')}",
