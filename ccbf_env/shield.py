@@ -187,10 +187,9 @@ class SafetyShield:
             arr = np.asarray(value, dtype=np.float64)
             if arr.shape != (n, 2):
                 raise ConfigError(f"{name} must have shape ({n}, 2), got {arr.shape}")
-            bad = ~np.all(np.isfinite(arr), axis=1)
-            if bad.any():
-                raise ConfigError(f"{name} of agent_{int(np.argmax(bad))} is not finite: "
-                                  f"{arr[int(np.argmax(bad))]}")
+            if not np.isfinite(arr).all():
+                bad = int(np.argmax(~np.isfinite(arr).all(axis=1)))
+                raise ConfigError(f"{name} of agent_{bad} is not finite: {arr[bad]}")
             arrays[name] = arr
         P, V, W = arrays["positions"], arrays["velocities"], arrays["u_nominal"]
         if self.mode == "none":
