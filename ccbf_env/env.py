@@ -72,7 +72,13 @@ def _nearest_slots(dist_sq: FloatArray, sensing_radius: float | None,
     sensed = np.isfinite(dist_sq)
     if sensing_radius is not None:
         sensed &= dist_sq <= sensing_radius * sensing_radius
-    order = np.argsort(np.where(sensed, dist_sq, np.inf), axis=1, kind="stable")[:, :k]
+    keys = np.where(sensed, dist_sq, np.inf)
+    if k < keys.shape[1]:  # the k smallest in O(columns), then sorted among themselves
+        part = np.argpartition(keys, k - 1, axis=1)[:, :k]
+        rows = np.arange(keys.shape[0])[:, None]
+        order = part[rows, np.argsort(keys[rows, part], axis=1, kind="stable")]
+    else:
+        order = np.argsort(keys, axis=1, kind="stable")
     return order, sensed[np.arange(dist_sq.shape[0])[:, None], order]
 
 
@@ -96,25 +102,29 @@ def agent_observations(positions: FloatArray, velocities: FloatArray, scenario: 
     rows = np.arange(n)[:, None]
     start = 4
     if n_neighbors:
-        rel = positions[None, :, :] - positions[:, None, :]  # rel[i, j] = p_j - p_i
-        dist_sq = rel[..., 0] ** 2 + rel[..., 1] ** 2
+        # Per-axis (N, N) offsets p_j - p_i: cheaper than an (N, N, 2) broadcast.
+        dx = positions[None, :, 0] - positions[:, 0:1]
+        dy = positions[None, :, 1] - positions[:, 1:2]
+        dist_sq = dx * dx + dy * dy
         np.fill_diagonal(dist_sq, np.inf)
         order, mask = _nearest_slots(dist_sq, scenario.sensing_radius, n_neighbors)
         slots, on = order.shape[1], mask[..., None]
         block = obs[:, start:start + NEIGHBOR_FEATURES * n_neighbors].reshape(
             n, n_neighbors, NEIGHBOR_FEATURES)
-        block[:, :slots, 0:2] = np.where(on, rel[rows, order], 0.0)
+        block[:, :slots, 0:2] = np.where(on, np.stack([dx[rows, order], dy[rows, order]], -1),
+                                         0.0)
         block[:, :slots, 2:4] = np.where(on, velocities[order] - velocities[:, None, :], 0.0)
         block[:, :slots, 4] = mask
     start += NEIGHBOR_FEATURES * n_neighbors
     if n_obstacles and scenario.n_obstacles:
-        rel = scenario.obstacles[None, :, :2] - positions[:, None, :]  # p_o - p_i
-        order, mask = _nearest_slots(rel[..., 0] ** 2 + rel[..., 1] ** 2,
-                                     scenario.sensing_radius, n_obstacles)
+        dx = scenario.obstacles[None, :, 0] - positions[:, 0:1]  # p_o - p_i, per axis
+        dy = scenario.obstacles[None, :, 1] - positions[:, 1:2]
+        order, mask = _nearest_slots(dx * dx + dy * dy, scenario.sensing_radius, n_obstacles)
         slots, on = order.shape[1], mask[..., None]
         block = obs[:, start:start + OBSTACLE_FEATURES * n_obstacles].reshape(
             n, n_obstacles, OBSTACLE_FEATURES)
-        block[:, :slots, 0:2] = np.where(on, rel[rows, order], 0.0)
+        block[:, :slots, 0:2] = np.where(on, np.stack([dx[rows, order], dy[rows, order]], -1),
+                                         0.0)
         block[:, :slots, 2] = np.where(mask, scenario.obstacles[order, 2], 0.0)
         block[:, :slots, 3] = mask
     obs[:, -2:] = scaled_corrections

@@ -212,10 +212,12 @@ class ConstraintBuilder:
 
         where = np.concatenate([scen.obstacles[:, :2], P])
         if self.fixed_pairs is None:
-            diff = P[:, None, :] - where[None, :, :]
-            sensed = self.candidate & (diff[..., 0] ** 2 + diff[..., 1] ** 2 <= self.radius_sq)
+            # Per-axis (N, M + N) differences: much cheaper than one (N, M + N, 2) broadcast.
+            dx = P[:, 0:1] - where[None, :, 0]
+            dy = P[:, 1:2] - where[None, :, 1]
+            sensed = self.candidate & (dx * dx + dy * dy <= self.radius_sq)
             rows, cols, bounds, talks = self._pairs(sensed)
-            d = diff[rows, cols]
+            d = np.column_stack([dx[rows, cols], dy[rows, cols]])
         else:
             rows, cols, bounds, talks = self.fixed_pairs
             d = P[rows] - where[cols]
