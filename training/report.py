@@ -221,15 +221,16 @@ def plot_safety_vs_intervention(rows: Sequence[dict[str, Any]], path: Path) -> N
                       label=f"{mode}: {100 * rate:.0f}% safe, {mean:.2f} N ({len(members)} ep.)",
                       **hollow)
     left.axhline(-1e-3, color="k", lw=0.8, ls="--")
+    left.set_yscale("symlog", linthresh=0.05)  # linear within +-5 cm, where safety is decided
     left.set_xlabel("intervention: mean |correction| per robot-step [N]")
     left.set_ylabel("min distance - safety distance [m]")
-    left.set_title("per episode (dashed: -1e-3 m)", fontsize=10)
+    left.set_title("per episode (dashed: -1e-3 m; linear within ±0.05 m)", fontsize=10)
     left.legend(fontsize=8)
     right.set_xlabel("mean intervention [N]")
     right.set_ylabel("safe rate [%]")
     right.set_ylim(-5, 105)
     right.set_title("pooled per shield", fontsize=10)
-    right.legend(fontsize=8, loc="center right")
+    right.legend(fontsize=8, loc="lower right")
     for ax in (left, right):
         ax.grid(alpha=0.3)
     fig.suptitle("Safety vs intervention")
