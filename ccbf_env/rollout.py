@@ -266,11 +266,14 @@ def intervention(corrections: FloatArray) -> float:
     return float(np.linalg.norm(corrections, axis=-1).mean())
 
 
-def capped_steps(converged: BoolArray, shield: str) -> int:
-    """Steps where some robot's negotiation hit the round cap (0 without a shield)."""
-    if shield == "none":
-        return 0
-    return int(np.count_nonzero(~np.asarray(converged, dtype=bool).all(axis=1)))
+def capped_steps(termination: NDArray[np.str_]) -> int:
+    """Steps whose negotiation hit the round cap (``termination`` (T,), the certificates')."""
+    return int(np.count_nonzero(np.asarray(termination) == "round_cap"))
+
+
+def stalled_steps(termination: NDArray[np.str_]) -> int:
+    """Steps whose negotiation stopped at a fixed point with a deficit left (``"stalled"``)."""
+    return int(np.count_nonzero(np.asarray(termination) == "stalled"))
 
 
 def episode_metrics(record: EpisodeRecord) -> dict[str, Any]:
@@ -283,8 +286,9 @@ def episode_metrics(record: EpisodeRecord) -> dict[str, Any]:
     ``rounds_mean`` (mean over steps of the largest rounds), ``ms_per_step`` (mean shield wall
     time per step [ms]), ``env_ms_per_step`` (mean wall time of ``env.step``, physics and
     observations included [ms]), ``steps``, ``violation_steps``, ``fallback_steps`` (steps with
-    any robot in a fallback stage), ``requests``, ``compromises``, ``capped_steps`` and
-    ``final_goal_distance`` (centroid to goal at the end [m], None without a goal).
+    any robot in a fallback stage), ``requests``, ``compromises``, ``capped_steps`` (the
+    negotiation hit the round cap), ``stalled_steps`` (it stopped at a fixed point with a deficit
+    left) and ``final_goal_distance`` (centroid to goal at the end [m], None without a goal).
     """
     scen = record.scenario
     margins = distance_margins(record.positions, scen.obstacles, scen.agent_safety_distance)
@@ -311,6 +315,7 @@ def episode_metrics(record: EpisodeRecord) -> dict[str, Any]:
         "fallback_steps": int(np.count_nonzero(record.fallback.any(axis=1))),
         "requests": int(record.requests.sum()),
         "compromises": int(record.compromises.sum()),
-        "capped_steps": capped_steps(record.converged, record.shield),
+        "capped_steps": capped_steps(record.termination),
+        "stalled_steps": stalled_steps(record.termination),
         "final_goal_distance": final_goal,
     }

@@ -30,7 +30,7 @@ from training.suites import SUITES
 ROW_KEYS = {"scenario", "shield", "policy", "seed", "success", "safe", "finished", "contacts",
             "min_distance_margin", "formation_error", "intervention", "certified_fraction",
             "rounds_mean", "ms_per_step", "steps", "violation_steps", "fallback_steps",
-            "requests", "compromises", "capped_steps"}
+            "requests", "compromises", "capped_steps", "stalled_steps"}
 TINY = (parse_list("paper:max_cycles=25,tow_help:max_cycles=25", "scenarios"),
         parse_list("none,collaborative", "shields"),
         parse_list("constant_leader,random", "policies"))
@@ -153,7 +153,7 @@ def test_aggregate_rates_and_spread() -> None:
             **{k: 0 for k in ("contacts", "formation_error", "intervention",
                               "certified_fraction", "rounds_mean", "ms_per_step", "steps",
                               "violation_steps", "fallback_steps", "requests", "compromises",
-                              "capped_steps")}}
+                              "capped_steps", "stalled_steps")}}
     rows = [{**base, "safe": True, "min_distance_margin": 0.5, "contacts": 0},
             {**base, "safe": False, "min_distance_margin": -0.1, "contacts": 2},
             {**base, "safe": True, "min_distance_margin": None, "contacts": 1}]

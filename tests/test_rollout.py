@@ -15,6 +15,7 @@ from ccbf_env.rollout import (
     intervention,
     is_safe,
     run_episode,
+    stalled_steps,
     violation_steps,
 )
 from policies import ConsensusFormationPolicy, ConstantLeaderPolicy
@@ -87,9 +88,9 @@ def test_intervention_and_capped_steps() -> None:
     corrections[1, 2] = (3.0, 4.0)
     assert intervention(corrections) == pytest.approx(5.0 / 6.0)
     assert intervention(np.zeros((0, 3, 2))) == 0.0
-    converged = np.array([[True, True], [False, True], [False, False]])
-    assert capped_steps(converged, "collaborative") == 2
-    assert capped_steps(converged, "none") == 0
+    termination = np.array(["converged", "round_cap", "stalled", "round_cap"])
+    assert capped_steps(termination) == 2 and stalled_steps(termination) == 1
+    assert capped_steps(np.array(["none", "none"])) == 0
 
 
 def test_episode_metrics_on_a_known_contact_and_margin() -> None:
@@ -101,7 +102,8 @@ def test_episode_metrics_on_a_known_contact_and_margin() -> None:
     assert row["certified_fraction"] == pytest.approx(3.0 / 6.0)
     assert row["rounds_mean"] == pytest.approx(4.0 / 3.0)
     assert (row["fallback_steps"], row["requests"], row["compromises"]) == (2, 2, 1)
-    assert row["capped_steps"] == 1 and row["ms_per_step"] == pytest.approx(2.0)
+    assert row["capped_steps"] == 1 and row["stalled_steps"] == 0
+    assert row["ms_per_step"] == pytest.approx(2.0)
     assert row["env_ms_per_step"] == pytest.approx(3.0)
     # edge lengths 3.0, 3.0, 2.9005, 2.1 against the rest length 3
     expected = np.sqrt(np.mean(np.square([0.0, 0.0, -0.0995, -0.9])))

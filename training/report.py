@@ -21,7 +21,7 @@ from ccbf_env.shield import SHIELD_MODES
 RATES = {"safe_rate": "safe", "finish_rate": "finished", "success_rate": "success"}
 NUMERIC = ("contacts", "min_distance_margin", "formation_error", "intervention",
            "certified_fraction", "rounds_mean", "ms_per_step", "steps", "violation_steps",
-           "fallback_steps", "requests", "compromises", "capped_steps")
+           "fallback_steps", "requests", "compromises", "capped_steps", "stalled_steps")
 GROUP_KEYS = ("scenario", "shield", "policy")
 PLOT_INSTALL = 'pip install "ccbf-env[render]" (or pass --no-plots)'
 SHIELD_COLOURS = {"none": "0.45", "independent": "tab:orange", "centralized": "tab:green",
@@ -37,7 +37,7 @@ _COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("shield ms/step", "ms_per_step", ".2f"), ("steps", "steps", ".0f"),
     ("violation steps", "violation_steps", ".1f"), ("fallback steps", "fallback_steps", ".1f"),
     ("requests", "requests", ".0f"), ("compromises", "compromises", ".0f"),
-    ("capped steps", "capped_steps", ".1f"),
+    ("capped steps", "capped_steps", ".1f"), ("stalled steps", "stalled_steps", ".1f"),
 )
 
 
@@ -166,7 +166,8 @@ def write_markdown(results: dict[str, Any], path: Path) -> None:
         "the shield's wall time per step (machine-dependent, the only numbers that change "
         "between runs); `violation steps` steps with a distance below the safety distance "
         "minus 1e-3 m; `fallback steps` steps with a robot in a fallback stage; `capped "
-        f"steps` steps where the negotiation hit the round cap. Seeds jitter the start by "
+        "steps` steps where the negotiation hit the round cap, `stalled steps` those where it "
+        f"stopped at a fixed point with a deficit left. Seeds jitter the start by "
         f"±{meta['default_init_noise_m']:g} m (scenarios with a fixed layout) or pick the "
         "generated field (`random`, `dense_field`).")
     parts = ["\n\n".join(intro), "## Per shield, pooled over scenarios, policies and seeds",
