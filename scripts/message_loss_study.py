@@ -50,7 +50,8 @@ def study(loss_rates: tuple[float, ...], delay: int, seeds: int) -> list[dict]:
                 "violation_steps": sum(m["violation_steps"] for m in metrics),
                 "certified": sum(m["certified_fraction"] for m in metrics) / seeds,
                 "fallback_steps": sum(m["fallback_steps"] for m in metrics),
-                "capped_steps": sum(m["capped_steps"] for m in metrics),
+                "unconverged_steps": sum(m["capped_steps"] + m["stalled_steps"]
+                                         for m in metrics),
                 "requests": sum(m["requests"] for m in metrics),
                 "lost_share": lost / sent if sent else 0.0,
             })
@@ -66,7 +67,7 @@ def to_markdown(rows: list[dict], delay: int) -> str:
         lines.append(
             f"| {r['scenario']} | {r['loss']:.1f} | {r['contacts']} | {r['min_margin']:.3f} | "
             f"{r['violation_steps']} | {100 * r['certified']:.1f}% | {r['fallback_steps']} | "
-            f"{r['capped_steps']} | {r['requests']} | {100 * r['lost_share']:.0f}% |")
+            f"{r['unconverged_steps']} | {r['requests']} | {100 * r['lost_share']:.0f}% |")
     return "\n".join(lines)
 
 
