@@ -3,8 +3,9 @@
 A suite is a list of blocks; each block is the cross product of its scenario, shield and policy
 specs (the syntax of :mod:`training.evaluate`), and every combination runs ``seeds`` seeds.
 
-``full`` = ``main`` + ``tau-sweep``, sized to run in about 15 minutes on 2 cores with
-``--workers 2``: episodes are capped by the scenarios' ``max_cycles`` (2000 steps = 20 s for the
+``full`` = ``main`` + ``tau-sweep``, sized to stay under 15 minutes on 2 cores with
+``--workers 2`` (measured: 4 min 44 s on 2 idle cores, 10-18 min on the same machine shared with
+other jobs): episodes are capped by the scenarios' ``max_cycles`` (2000 steps = 20 s for the
 fields, 800 = 8 s for the stress scenarios), leader-only policies are left out where they cannot
 move the formation (20 robots), and the random policy runs on three scenarios only.
 """
@@ -79,6 +80,6 @@ SUITES: dict[str, Suite] = {
         blocks=TAU_BLOCKS),
 }
 SUITES["full"] = Suite(
-    summary="main + tau-sweep (about 15 min on 2 cores with --workers 2)",
+    summary="main + tau-sweep (about 5 min on 2 idle cores with --workers 2)",
     description=SUITES["main"].description + " Then: " + SUITES["tau-sweep"].description,
     blocks=MAIN_BLOCKS + TAU_BLOCKS)
