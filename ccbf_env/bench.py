@@ -19,6 +19,7 @@ import argparse
 import json
 import os
 import platform
+import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -71,7 +72,7 @@ def _instrumented(env: Any) -> Iterator[dict[str, _Clock]]:
         del env.sim.step, env.shield.filter
 
 
-def _case_env(scenario: str, n_agents: int | None, shield: str, steps: int) -> Any:
+def _case_env(scenario: str, n_agents: int | None, shield: str) -> Any:
     overrides: dict[str, Any] = {"goal": None}  # never terminate inside a timed block
     if n_agents is not None:
         overrides.update(n_agents=n_agents, seed=0)
@@ -81,7 +82,7 @@ def _case_env(scenario: str, n_agents: int | None, shield: str, steps: int) -> A
 def run_case(scenario: str, n_agents: int | None, shield: str, steps: int, repeats: int,
              warmup: int) -> dict[str, Any]:
     """Measure one (scenario, N, shield) case; see the module docstring."""
-    env = _case_env(scenario, n_agents, shield, steps)
+    env = _case_env(scenario, n_agents, shield)
     env.reset(seed=0)
     scen = env.unwrapped.scenario
     actions = {a: np.zeros(2, np.float32) for a in env.possible_agents}
@@ -119,7 +120,6 @@ def run_case(scenario: str, n_agents: int | None, shield: str, steps: int, repea
 
 def machine_info() -> dict[str, Any]:
     """CPU model, cores and the versions that decide the numbers."""
-    import daqp  # noqa: F401  (version lookup below)
     import pymunk
     import qpsolvers
 
@@ -240,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m ccbf_env.bench")
     sub = parser.add_subparsers()
     add_bench_parser(sub)
-    args = parser.parse_args(["bench", *(argv if argv is not None else __import__("sys").argv[1:])])
+    args = parser.parse_args(["bench", *(sys.argv[1:] if argv is None else argv)])
     return int(args.handler(args))
 
 
