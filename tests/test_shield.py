@@ -211,3 +211,57 @@ def test_uninstalled_solver_is_refused_at_configuration():
     with pytest.raises(ConfigError, match="'piqp' is not installed"):
         ShieldConfig(solver="piqp")
     assert ShieldConfig(solver="quadprog").solver == "quadprog"
+
+
+def test_switch_box_total_centres_the_box_on_the_drift():
+    scen = make_scenario("tow_help")
+    P, V = scen.initial_positions + [[0.0, 0.3], [0.0, 0.0], [0.0, 0.0]], scen.initial_velocities
+    u_nom = np.zeros((3, 2))
+    add = build_local_problems(P, V, u_nom, scen, ShieldConfig(box="additive"))
+    tot = build_local_problems(P, V, u_nom, scen, ShieldConfig(box="total"))
+    half = scen.u_max / scen.mass[0]
+    np.testing.assert_allclose(add[0].ub - add[0].lb, [2 * half] * 2)
+    np.testing.assert_allclose(add[0].lb + half, [0.0, 0.0])  # centred on w/m = 0
+    assert not np.allclose(tot[0].lb + half, 0.0)  # centred on the spring's drift instead
+    np.testing.assert_allclose(tot[0].ub - tot[0].lb, [2 * half] * 2)
+
+
+def test_switch_inter_agent_rows_adds_one_row_per_sensed_robot():
+    scen = make_scenario("paper")
+    P, V, W = scen.initial_positions, scen.initial_velocities, np.zeros((3, 2))
+    on = build_local_problems(P, V, W, scen, ShieldConfig())
+    off = build_local_problems(P, V, W, scen, ShieldConfig(inter_agent_rows=False))
+    assert [p.n_rows for p in on] == [26] * 3 and [p.n_rows for p in off] == [24] * 3
+
+
+def test_switch_safety_margin_enlarges_every_safety_distance():
+    scen = Scenario(initial_positions=[[0.0, 0.0]], obstacles=[[2.0, 0.0, 1.0]], goal=None)
+    for margin in (0.0, 0.005, 0.1):
+        p = build_local_problems(scen.initial_positions, np.zeros((1, 2)), np.zeros((1, 2)),
+                                 scen, ShieldConfig(safety_margin=margin))[0]
+        assert p.h[0] == pytest.approx(4.0 - (1.0 + margin) ** 2)
+
+
+def test_switch_own_rows_in_base_set():
+    scen, u_nom = random_state(5)
+    problems = build_local_problems(scen.initial_positions, scen.initial_velocities, u_nom, scen,
+                                    ShieldConfig())
+    from ccbf_env.cbf.negotiation import NegotiatingAgent
+
+    with_rows = NegotiatingAgent(problems[0], ShieldConfig()).base_rows()
+    without = NegotiatingAgent(problems[0], ShieldConfig(own_rows_in_base_set=False)).base_rows()
+    assert with_rows[0].shape[0] == problems[0].n_rows and without[0].shape[0] == 0
+    # Either way the final command keeps the own first-order rows (P1).
+    out = SafetyShield(scen, "collaborative", ShieldConfig(own_rows_in_base_set=False)).filter(
+        scen.initial_positions, scen.initial_velocities, u_nom)
+    for p, cert in zip(problems, out.certificates, strict=True):
+        if cert.certified:
+            u_s = cert.correction / scen.mass[p.agent]
+            assert np.all(p.G1 @ u_s <= p.h1 + 1e-6 * (1 + np.abs(p.h1)))
+
+
+def test_switch_damping_convention():
+    edge_sum = make_scenario("paper")
+    single = make_scenario("paper", damping_convention="single")
+    np.testing.assert_allclose(edge_sum.agent_damping, [2.0, 2.0, 2.0])  # authors' code
+    np.testing.assert_allclose(single.agent_damping, [1.0, 1.0, 1.0])
