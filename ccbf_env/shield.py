@@ -43,20 +43,27 @@ class Certificate:
     Attributes
     ----------
     mode : the shield mode that produced it.
-    certified : converged, and the final QP was feasible with every constraint (no fallback).
+    certified : converged, the final QP was feasible with every constraint (no fallback), and
+        every neighbour that committed to this agent kept its commitment. With the default
+        ``retain_share_row=False`` the second-order rows hold at the agent's capability point
+        u_i*, not necessarily at the command applied (ccbf-math §3.3); the first-order rows and
+        the box always hold at the applied command.
     converged : the negotiation ended with no deficit left (always True without one).
     termination : how the negotiation ended: ``"converged"``, ``"stalled"`` (a fixed point
         with a deficit left: no round could change anything) or ``"round_cap"``.
     feasible : the final QP with every constraint had a solution.
     rounds : negotiation rounds in which messages were exchanged (§8.3 P5).
     rounds_checked : rounds evaluated, including the final check round.
-    gamma : capability gamma* of the max-min LP (None when no LP was needed or no rows).
+    gamma : capability gamma* of the agent's last max-min LP, or the smallest capability row at
+        its compromise point (None when no LP was needed or no rows).
     min_h : smallest barrier value h = d^2 - (r + safety_margin)^2 over the sensed obstacles and
         robots (None if none).
     correction : (2,) safety correction [N]; applied = nominal - correction.
     fallback : None, ``"drop_neighbor_constraints"``, ``"drop_second_order"`` (centralized),
         ``"box_only"`` or ``"least_violation"`` (see :class:`ShieldConfig`).
     messages : messages this agent sent and received this step.
+    requests_sent, requests_received : requests this agent sent to and got from neighbours.
+    compromises : times this agent answered requests with a compromise point.
     n_constraints : first-order rows the agent enforced (sensed obstacles and robots).
     messages_sent : negotiation messages this agent sent (requests and adjustments).
     messages_lost : messages this agent sent that the faulty bus dropped (fault injection).
@@ -221,21 +228,29 @@ class SafetyShield:
         else:
             result = negotiate(step.problems(), self.config, self._comm_rng)
             commands = [agent.final_command() for agent in result.agents]
+            # A responder in a fallback may not keep what it committed: its requesters' rows
+            # counted on it, so they are not certified either.
+            let_down = {k for agent, cmd in zip(result.agents, commands, strict=True)
+                        if cmd.fallback is not None for k in agent.commitments}
             termination = result.termination
             rounds, rounds_checked = result.rounds, result.rounds_checked
         converged = termination == "converged"
+        if result is None:
+            let_down = set()
         corrections = self.scenario.mass[:, None] * np.array([c.u for c in commands])
         certs = []
         for i, (cmd, corr) in enumerate(zip(commands, corrections, strict=True)):
             cert = Certificate(
                 mode=self.mode,
-                certified=bool(converged and cmd.feasible and cmd.fallback is None),
+                certified=bool(converged and cmd.feasible and cmd.fallback is None
+                               and i not in let_down),
                 converged=converged, termination=termination, feasible=cmd.feasible,
                 rounds=rounds,
                 rounds_checked=rounds_checked,
                 min_h=float(step.min_h[i]) if step.n_rows[i] else None,
                 correction=corr, fallback=cmd.fallback, n_constraints=int(step.n_rows[i]),
-                message=cmd.solver_message,
+                message=cmd.solver_message or ("a neighbour could not keep its commitment"
+                                                if i in let_down else ""),
             )
             if result is not None:
                 agent = result.agents[i]

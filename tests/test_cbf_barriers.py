@@ -208,3 +208,25 @@ def test_coincident_robots_give_finite_rows():
     for p in probs:
         for arr in (p.G1, p.h1, p.B, p.q, p.h, p.A):
             assert np.all(np.isfinite(arr))
+
+
+def test_neighbour_blocks_without_neighbours_and_for_strangers():
+    # An agent with no formation neighbour that senses a robot: no blocks, no crash.
+    P = np.array([[0.0, 0.0], [1.5, 0.0], [5.0, 0.0]])
+    graph = np.zeros((3, 3), dtype=bool)
+    graph[1, 2] = graph[2, 1] = True
+    scen = Scenario(initial_positions=P, obstacles=np.zeros((0, 3)), graph=graph, goal=None)
+    probs = build_local_problems(P, np.zeros((3, 2)), np.zeros((3, 2)), scen, ShieldConfig())
+    assert probs[0].A.shape == (probs[0].n_rows, 0, 2)
+    with pytest.raises(KeyError, match="agent_0 is not a formation neighbour of agent_1"):
+        probs[1].A_block(0)
+    assert probs[1].A_block(2).shape == (probs[1].n_rows, 2)
+
+
+def test_graph_edges_without_springs_still_negotiate():
+    # k = 0 on every edge: the robots are formation neighbours with no spring between them.
+    scen = Scenario(spring_constant=0.0)
+    probs = build_local_problems(scen.initial_positions, scen.initial_velocities,
+                                 np.zeros((3, 2)), scen, ShieldConfig())
+    assert [p.neighbors.tolist() for p in probs] == [[1, 2], [0, 2], [0, 1]]
+    np.testing.assert_allclose(probs[0]._S, 0.0)

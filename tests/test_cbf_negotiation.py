@@ -193,3 +193,13 @@ def test_per_row_split_asks_each_neighbour_only_for_rows_it_can_change():
     probs = [toy(0, [1, 2], B=[[1.0, 0.0], [1.0, 0.0]], q=[-5.0, -5.0], A=A),
              toy(1, [0]), toy(2, [0])]
     assert not negotiate(probs, ShieldConfig()).converged
+
+
+def test_singleton_breaking_a_commitment_is_not_applied():
+    # Review finding: a compromise point must also keep the commitments still held.
+    agent = negotiate([toy(1, [0])], ShieldConfig()).agents[0]
+    agent.commitments = {0: (np.array([[0.0, 10.0]]), np.array([-4.0]))}  # 10 u_y - 4 >= 0
+    agent.singleton = np.zeros(2)
+    cmd = agent.final_command()
+    assert cmd.feasible and cmd.fallback is None
+    np.testing.assert_allclose(cmd.u, [0.0, 0.4], atol=1e-7)

@@ -265,3 +265,23 @@ def test_switch_damping_convention():
     single = make_scenario("paper", damping_convention="single")
     np.testing.assert_allclose(edge_sum.agent_damping, [2.0, 2.0, 2.0])  # authors' code
     np.testing.assert_allclose(single.agent_damping, [1.0, 1.0, 1.0])
+
+
+def test_requesters_lose_their_certificate_when_a_responder_falls_back(monkeypatch):
+    from ccbf_env.cbf import negotiation
+
+    scen = make_scenario("tow_help")
+    P, V, u_nom = first_negotiating_state(scen)
+    real = negotiation.NegotiatingAgent.final_command
+
+    def responder_fails(agent):
+        if agent.commitments:  # pretend every responder had to drop its commitments
+            return negotiation.FinalCommand(np.zeros(2), False, "drop_neighbor_constraints")
+        return real(agent)
+
+    monkeypatch.setattr(negotiation.NegotiatingAgent, "final_command", responder_fails)
+    out = SafetyShield(scen, "collaborative").filter(P, V, u_nom)
+    requesters = [c for c in out.certificates if c.requests_sent and c.fallback is None]
+    assert requesters, "the state should have a requester that did not fall back itself"
+    for cert in requesters:
+        assert not cert.certified and "could not keep its commitment" in cert.message

@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from ccbf_env.cbf.barriers import Gains, agent_rows, neighbor_effect
 from ccbf_env.cbf.config import ShieldConfig
-from ccbf_env.cbf.model import edge_formation_acceleration, edge_stiffness_blocks, edges
+from ccbf_env.cbf.model import edge_formation_acceleration, edge_stiffness_blocks
 from ccbf_env.scenarios import Scenario
 
 FloatArray = NDArray[np.float64]
@@ -70,7 +70,7 @@ class LocalProblem:
         if self._A is None:
             A = self._scale * neighbor_effect(self._S, self._d, self._inv_m)
             robot_rows = np.nonzero(self.labels < 0)[0]
-            if robot_rows.size:
+            if robot_rows.size and self.neighbors.size:
                 others = -self.labels[robot_rows] - 1
                 pos = np.searchsorted(self.neighbors, others)
                 pos = np.minimum(pos, max(self.neighbors.size - 1, 0))
@@ -80,8 +80,10 @@ class LocalProblem:
         return self._A
 
     def A_block(self, neighbor: int) -> FloatArray:
-        """(K, 2) block A_ij for one neighbour j."""
+        """(K, 2) block A_ij for one neighbour j; KeyError if j is not a neighbour of i."""
         col = int(np.searchsorted(self.neighbors, neighbor))
+        if col >= self.neighbors.size or self.neighbors[col] != neighbor:
+            raise KeyError(f"agent_{neighbor} is not a formation neighbour of agent_{self.agent}")
         return self.A[:, col, :]
 
 
@@ -169,7 +171,9 @@ class ConstraintBuilder:
         self.n_obstacles = m
         self.inv_m = 1.0 / scenario.mass
         self.b_over_m = scenario.agent_damping * self.inv_m
-        self.ei, self.ej = edges(scenario.stiffness)
+        # Neighbours are the formation graph's edges (they talk); an edge with k = 0 has no
+        # spring, so its stiffness block is zero, but it still negotiates.
+        self.ei, self.ej = np.nonzero(scenario.graph)
         self.k_e = scenario.stiffness[self.ei, self.ej]
         self.R_e = scenario.rest_lengths[self.ei, self.ej]
         self.edge_bounds = np.searchsorted(self.ei, np.arange(n + 1))
@@ -183,6 +187,7 @@ class ConstraintBuilder:
             scenario.obstacles[:, 2], np.full(n, scenario.agent_safety_distance)]) + \
             config.safety_margin
         self.labels = np.concatenate([np.arange(m), -np.arange(n) - 1])
+        self.obstacle_xy = scenario.obstacles[:, :2].copy()
         candidate = np.ones((n, m + n), dtype=bool)
         candidate[:, m:] = config.inter_agent_rows & ~np.eye(n, dtype=bool)
         self.candidate = candidate
@@ -210,7 +215,7 @@ class ConstraintBuilder:
                               np.bincount(self.ei, SV_e[:, 1], n)])
         lb, ub = correction_box(u_nominal, a_bar, scen, self.config.box)
 
-        where = np.concatenate([scen.obstacles[:, :2], P])
+        where = np.concatenate([self.obstacle_xy, P])
         if self.fixed_pairs is None:
             # Per-axis (N, M + N) differences: much cheaper than one (N, M + N, 2) broadcast.
             dx = P[:, 0:1] - where[None, :, 0]

@@ -192,12 +192,12 @@ class NegotiatingAgent:
         p, cfg = self.problem, self.config
         if p.n_rows == 0:
             return None
-        G, h = self.constraint_rows()
-        zero = np.zeros(2)
         if self.singleton is not None:
             self.c_bar = p.B @ self.singleton + p.q
             self.gamma = float(self.c_bar.min())
             return self.c_bar
+        G, h = self.constraint_rows()
+        zero = np.zeros(2)
         # Shortcut (§8.8): with the recommended LP, gamma* >= min q when u = 0 is admissible.
         if (cfg.capability_lp == "recommended" and not self.shares and p.q.min() >= 0.0
                 and _satisfies(G, h, p.lb, p.ub, zero)):
@@ -319,7 +319,9 @@ class NegotiatingAgent:
         if cfg.retain_share_row and self.shares:
             committed = sum(self.shares.values())
             G, h = np.vstack([G, -p.B]), np.concatenate([h, p.q - committed])
-        if self.singleton is not None and _satisfies(p.G1, p.h1, p.lb, p.ub, self.singleton):
+        # A compromise point is applied only if it keeps the own rows (P1) and every
+        # commitment still held; otherwise the final QP and its fallback chain decide.
+        if self.singleton is not None and _satisfies(G, h, p.lb, p.ub, self.singleton):
             return FinalCommand(self.singleton, True, None)
         return solve_with_fallback(G, h, p.G1, p.h1, p.lb, p.ub, cfg)
 

@@ -145,7 +145,7 @@ def least_violation_lp(A: FloatArray, s: FloatArray, G: FloatArray, h: FloatArra
     """
     norms = np.sqrt((A * A).sum(axis=1))
     live = norms > 1e-12
-    if not np.any(live):
-        return min_norm_point(G, h, lb, ub, _lp_solver(solver)), 0.0
+    if not np.any(live):  # nothing to trade: the hard set's point, and the dead rows' slack
+        return min_norm_point(G, h, lb, ub, solver), float(min(s.min(initial=0.0), 0.0))
     return _epigraph_lp(A[live] / norms[live, None], s[live] / norms[live], G, h, lb, ub, 0.0,
                         solver)
