@@ -369,9 +369,11 @@ def negotiate(problems: list[LocalProblem], config: ShieldConfig,
     """
     agents = [NegotiatingAgent(p, config) for p in problems]
     bus = MessageBus(len(problems), config.message_loss, config.message_delay, rng)
+    # Under message faults a round can look idle while messages are in flight: no stall test.
+    detect_stall = config.message_loss == 0.0 and config.message_delay == 0
+    state = _fingerprint(agents) if detect_stall else None
     rounds = 0
     for r in range(1, config.max_rounds + 1):
-        before = _fingerprint(agents)
         requests = [req for a in agents for req in a.make_requests(a.capability())]
         if not requests:
             return NegotiationResult(agents, "converged", rounds, r, bus)
@@ -388,7 +390,10 @@ def negotiate(problems: list[LocalProblem], config: ShieldConfig,
         for req in requests:
             if (req.sender, req.receiver) not in answered:
                 agents[req.sender].constrained.add(req.receiver)
-        if config.message_loss == 0.0 and config.message_delay == 0 and \
-                _fingerprint(agents) == before:
-            return NegotiationResult(agents, "stalled", rounds, r, bus)
+        if detect_stall:
+            # The state a round ends in is the state the next one starts from.
+            after = _fingerprint(agents)
+            if after == state:
+                return NegotiationResult(agents, "stalled", rounds, r, bus)
+            state = after
     return NegotiationResult(agents, "round_cap", rounds, config.max_rounds, bus)
