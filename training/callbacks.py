@@ -5,61 +5,21 @@ parameter-shared adapter (:class:`training.sb3_vec_env.FormationVecEnv`) and the
 (:class:`training.safety.SafetyInfo`) write, and the ``info["episode"]`` / ``info["is_success"]``
 entries at episode ends, so they work with either VecEnv.
 
-Per-episode record (``EpisodeStats.as_dict``): ``return``, ``length`` (control periods),
-``finished`` (goal reached), ``contacts`` (contact events), ``min_margin`` [m] (smallest distance
-minus safety distance; < 0 is a violation), ``certified_fraction`` (steps on which every robot was
-certified), ``intervention_rate`` (steps on which the shield changed some command) and
-``mean_correction`` (mean |correction| / u_max). :func:`summarize` rates them as ``ccbf eval``
-does (:func:`ccbf_env.rollout.episode_metrics`, the GCBF+ rates): safe, finished, success.
+The per-episode records and their summary (:func:`training.safety.summarize`) are defined in
+:mod:`training.safety`, without SB3, so that the RLlib path (:mod:`training.rllib_train`) shares
+them.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv
 
-from ccbf_env.rollout import SAFETY_TOLERANCE
-from training.safety import SAFETY_KEY
-
-
-@dataclass
-class EpisodeStats:
-    """Running safety totals of one episode (or of any span of control periods)."""
-
-    steps: int = 0
-    contacts: int = 0
-    min_margin: float = math.inf
-    certified_steps: int = 0
-    intervened_steps: int = 0
-    correction_sum: float = 0.0
-
-    def update(self, safety: Mapping[str, Any]) -> None:
-        """Add one control period's ``info["safety"]``."""
-        self.steps += 1
-        self.contacts += int(safety["contact_events"])
-        self.min_margin = min(self.min_margin, float(safety["min_margin"]))
-        self.certified_steps += bool(safety["certified"])
-        self.intervened_steps += bool(safety["intervened"])
-        self.correction_sum += float(safety["correction"])
-
-    def as_dict(self) -> dict[str, Any]:
-        """Totals and fractions (the module docstring's keys without return/success)."""
-        steps = max(self.steps, 1)
-        return {
-            "length": self.steps,
-            "contacts": self.contacts,
-            "min_margin": self.min_margin if math.isfinite(self.min_margin) else None,
-            "certified_fraction": self.certified_steps / steps,
-            "intervention_rate": self.intervened_steps / steps,
-            "mean_correction": self.correction_sum / steps,
-        }
+from training.safety import SAFETY_KEY, EpisodeStats, summarize
 
 
 class EpisodeTracker:
@@ -90,34 +50,6 @@ class EpisodeTracker:
                 del self.running[slot]
         self.episodes.extend(ended)
         return ended
-
-
-def summarize(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """Aggregates over episodes: means, rates and the worst margin.
-
-    The rates are ``ccbf eval``'s: ``safe_rate``, no contact and no margin below
-    ``-SAFETY_TOLERANCE`` (1e-3 m); ``finish_rate``, goal reached; ``success_rate``, goal
-    reached without contact.
-    """
-    if not episodes:
-        return {"episodes": 0}
-    margins = [e["min_margin"] for e in episodes if e["min_margin"] is not None]
-    safe = [e["contacts"] == 0 and (e["min_margin"] is None
-                                    or e["min_margin"] >= -SAFETY_TOLERANCE) for e in episodes]
-    return {
-        "episodes": len(episodes),
-        "mean_return": float(np.mean([e["return"] for e in episodes])),
-        "mean_length": float(np.mean([e["length"] for e in episodes])),
-        "safe_rate": float(np.mean(safe)),
-        "finish_rate": float(np.mean([e["finished"] for e in episodes])),
-        "success_rate": float(np.mean([e["finished"] and e["contacts"] == 0
-                                       for e in episodes])),
-        "contacts": int(sum(e["contacts"] for e in episodes)),
-        "min_margin": float(min(margins)) if margins else None,
-        "certified_fraction": float(np.mean([e["certified_fraction"] for e in episodes])),
-        "intervention_rate": float(np.mean([e["intervention_rate"] for e in episodes])),
-        "mean_correction": float(np.mean([e["mean_correction"] for e in episodes])),
-    }
 
 
 def evaluate_episodes(model: BaseAlgorithm, env: VecEnv, n_episodes: int, seed: int | None,

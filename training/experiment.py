@@ -33,7 +33,8 @@ from typing import Any
 from ccbf_env.errors import ShieldWarning
 from training.callbacks import evaluate_episodes, summarize
 from training.config import TrainConfig, resolve_config
-from training.train import load_model, make_vec_env, plot_learning_curves, train
+from training.report import plot_learning_curves
+from training.train import load_model, make_vec_env, train
 
 EXPERIMENT_CONFIG = Path(__file__).parent / "hyperparams" / "shield_experiment.toml"
 SHIELDS = ("collaborative", "none")

@@ -1,4 +1,5 @@
-"""Aggregates, tables and plots of ``ccbf eval`` results (rows of ``training.evaluate.run_job``).
+"""Aggregates, tables and plots of ``ccbf eval`` results (rows of ``training.evaluate.run_job``),
+and the learning curves of ``ccbf train`` (:func:`plot_learning_curves`).
 
 Rates are as GCBF+ reports them: the *safe rate* is the share of episodes without any contact
 and without any distance below its safety distance minus 1e-3 m, the *finish rate* the share
@@ -9,7 +10,7 @@ deviation as the spread; ``min margin`` also gives the worst episode.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +24,7 @@ NUMERIC = ("contacts", "min_distance_margin", "formation_error", "intervention",
            "certified_fraction", "rounds_mean", "ms_per_step", "steps", "violation_steps",
            "fallback_steps", "requests", "compromises", "capped_steps", "stalled_steps")
 GROUP_KEYS = ("scenario", "shield", "policy")
+CURVE_WINDOW = 10  # episodes in the moving averages of learning_curve.png
 PLOT_INSTALL = 'pip install "ccbf-env[render]" (or pass --no-plots)'
 SHIELD_COLOURS = {"none": "0.45", "independent": "tab:orange", "centralized": "tab:green",
                   "collaborative": "tab:red"}
@@ -327,3 +329,63 @@ def write_plots(rows: Sequence[dict[str, Any]], out: Path) -> list[Path]:
     if plot_tau_sweep(rows, out / "tau_sweep.png"):
         written.append(out / "tau_sweep.png")
     return written
+
+
+def _moving_average(values: Sequence[float], window: int) -> np.ndarray:
+    values = np.asarray(values, dtype=float)
+    if values.size == 0:
+        return values
+    kernel = np.ones(min(window, values.size))
+    return np.convolve(values, kernel, mode="valid") / kernel.size
+
+
+def plot_learning_curves(runs: Mapping[str, Mapping[str, Any]], path: str | Path,
+                         title: str = "", colors: Mapping[str, str] | None = None) -> None:
+    """Three panels against agent-steps: return, cumulative contacts, shield interventions.
+
+    Parameters
+    ----------
+    runs : label -> ``{"episodes": training episode records, "eval": evaluation history}``.
+    path : the PNG to write.
+    title : figure title.
+    colors : label -> matplotlib colour (default: the colour cycle).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), constrained_layout=True)
+    for k, (label, run) in enumerate(runs.items()):
+        color = (colors or {}).get(label, f"C{k}")
+        episodes = run["episodes"]
+        steps = [e["timesteps"] for e in episodes]
+        if episodes:
+            smooth_steps = steps[min(CURVE_WINDOW, len(steps)) - 1:]
+            axes[0].plot(smooth_steps, _moving_average([e["return"] for e in episodes],
+                                                       CURVE_WINDOW),
+                         color=color, label=f"{label}: training (mean of {CURVE_WINDOW})")
+            axes[1].step(steps, np.cumsum([e["contacts"] for e in episodes]), where="post",
+                         color=color, label=label)
+            axes[2].plot(smooth_steps, _moving_average(
+                [e["intervention_rate"] for e in episodes], CURVE_WINDOW), color=color,
+                label=label)
+        history = run["eval"]
+        if history:
+            axes[0].plot([h["timesteps"] for h in history], [h["mean_return"] for h in history],
+                         "o--", color=color, label=f"{label}: evaluation")
+    axes[0].set(xlabel="agent-steps", ylabel="episode return", title="return")
+    axes[1].set(xlabel="agent-steps", ylabel="contacts", title="cumulative contacts in training")
+    axes[2].set(xlabel="agent-steps", ylabel="fraction of steps",
+                title="shield interventions in training")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:.0f}k"))
+    for ax in axes[:2]:
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -24,7 +24,7 @@ import json
 import platform
 import time
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -47,12 +47,12 @@ from training.callbacks import (
     TrainingSafetyRecorder,
 )
 from training.config import TrainConfig, save_config
+from training.report import plot_learning_curves
 from training.safety import MaskCorrection, SafetyInfo
 from training.sb3_vec_env import FormationVecEnv
 
 LAST_EPISODES = 20  # training episodes averaged into mean_return_last
 EVAL_SEED_OFFSET = 10_000  # evaluation starts are seeded away from the training copies'
-CURVE_WINDOW = 10  # episodes in the moving averages of learning_curve.png
 
 
 def make_vec_env(config: TrainConfig, n_copies: int) -> VecEnv:
@@ -155,66 +155,6 @@ def train(config: TrainConfig, out: str | Path,
     plot_learning_curves({config.shield: {"episodes": episodes, "eval": evaluator.history}},
                          out / "learning_curve.png", title=title)
     return metrics
-
-
-def _moving_average(values: Sequence[float], window: int) -> np.ndarray:
-    values = np.asarray(values, dtype=float)
-    if values.size == 0:
-        return values
-    kernel = np.ones(min(window, values.size))
-    return np.convolve(values, kernel, mode="valid") / kernel.size
-
-
-def plot_learning_curves(runs: Mapping[str, Mapping[str, Any]], path: str | Path,
-                         title: str = "", colors: Mapping[str, str] | None = None) -> None:
-    """Three panels against agent-steps: return, cumulative contacts, shield interventions.
-
-    Parameters
-    ----------
-    runs : label -> ``{"episodes": training episode records, "eval": evaluation history}``.
-    path : the PNG to write.
-    title : figure title.
-    colors : label -> matplotlib colour (default: the colour cycle).
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.ticker import FuncFormatter
-
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), constrained_layout=True)
-    for k, (label, run) in enumerate(runs.items()):
-        color = (colors or {}).get(label, f"C{k}")
-        episodes = run["episodes"]
-        steps = [e["timesteps"] for e in episodes]
-        if episodes:
-            smooth_steps = steps[min(CURVE_WINDOW, len(steps)) - 1:]
-            axes[0].plot(smooth_steps, _moving_average([e["return"] for e in episodes],
-                                                       CURVE_WINDOW),
-                         color=color, label=f"{label}: training (mean of {CURVE_WINDOW})")
-            axes[1].step(steps, np.cumsum([e["contacts"] for e in episodes]), where="post",
-                         color=color, label=label)
-            axes[2].plot(smooth_steps, _moving_average(
-                [e["intervention_rate"] for e in episodes], CURVE_WINDOW), color=color,
-                label=label)
-        history = run["eval"]
-        if history:
-            axes[0].plot([h["timesteps"] for h in history], [h["mean_return"] for h in history],
-                         "o--", color=color, label=f"{label}: evaluation")
-    axes[0].set(xlabel="agent-steps", ylabel="episode return", title="return")
-    axes[1].set(xlabel="agent-steps", ylabel="contacts", title="cumulative contacts in training")
-    axes[2].set(xlabel="agent-steps", ylabel="fraction of steps",
-                title="shield interventions in training")
-    for ax in axes:
-        ax.grid(alpha=0.3)
-        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:.0f}k"))
-    for ax in axes[:2]:
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=7)
-    if title:
-        fig.suptitle(title)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def load_model(path: str | Path, env: VecEnv | None = None) -> PPO:
