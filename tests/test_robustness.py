@@ -6,7 +6,7 @@ import tracemalloc
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from ccbf_env import SHIELD_MODES, ShieldConfig, formation_v0, make_scenario
@@ -44,6 +44,8 @@ def test_coincident_robots_on_an_obstacle_at_huge_speed_stay_finite(shield):
 @given(n_agents=st.integers(2, 6), field_seed=st.integers(0, 50),
        shield=st.sampled_from(SHIELDS), action_seed=st.integers(0, 2**31 - 1),
        sensing=st.sampled_from([None, 4.0]))
+# daqp's solution lay 1.05e-7 past the box until solutions were clipped into it (qp._solve).
+@example(n_agents=4, field_seed=20, shield="centralized", action_seed=73, sensing=None)
 def test_fuzzed_episodes_never_raise_and_certified_steps_hold_every_row(
         n_agents, field_seed, shield, action_seed, sensing):
     env = formation_v0.parallel_env(scenario="random", n_agents=n_agents, seed=field_seed,

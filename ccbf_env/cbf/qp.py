@@ -81,7 +81,8 @@ def _solve(P: FloatArray, c: FloatArray, G: FloatArray, h: FloatArray, lb: Float
         viol = max(viol, float(((G @ x - h) / (1.0 + np.abs(h))).max()))
     if viol > FEASIBILITY_TOL:
         return QpResult("error", message=f"{solver} returned a point violating a row by {viol:.2e}")
-    return QpResult("optimal", x=x)
+    # The box is the actuator limit: a solver's tolerance must not push a command past it.
+    return QpResult("optimal", x=np.clip(x, lb, ub))
 
 
 def _epigraph_lp(A: FloatArray, s: FloatArray, G: FloatArray, h: FloatArray, lb: FloatArray,
