@@ -4,7 +4,8 @@ A policy maps the parallel env's observation dict to its action dict and has ``r
 (:class:`Policy`). ``policies`` is a generic top-level name: import from it explicitly
 (``from policies import ConstantLeaderPolicy``) so a clash with another distribution's
 ``policies`` package shows at once. Importing it never loads torch (:mod:`policies.sb3` imports
-stable-baselines3 only when a model is loaded).
+stable-baselines3 only when a model is loaded, :mod:`policies.rllib` Ray only when a
+checkpoint is loaded).
 
 =====================  ============================================================  ========
 name                   policy                                                        reads
@@ -16,6 +17,8 @@ name                   policy                                                   
                        slot in a line, column, wedge or circle
 ``random``             :class:`RandomPolicy`: uniform actions                         nothing
 ``sb3``                :func:`load_sb3_policy`: a trained SB3 model, shared           own obs
+``rllib``              :func:`load_rllib_policy`: an RLlib checkpoint, shared or      own obs
+                       leader / follower
 =====================  ============================================================  ========
 
 >>> from ccbf_env import make_scenario
@@ -37,12 +40,13 @@ from policies.base import PerAgentPolicy, Policy
 from policies.consensus import SHAPES, ConsensusFormationPolicy, formation_shape
 from policies.leader import ConstantLeaderPolicy, GoalSeekingLeaderPolicy
 from policies.random_policy import RandomPolicy
+from policies.rllib import RLlibPolicy, load_rllib_policy
 from policies.sb3 import SB3Policy, load_sb3_policy
 
 __all__ = [
     "POLICIES", "SHAPES", "ConsensusFormationPolicy", "ConstantLeaderPolicy",
-    "GoalSeekingLeaderPolicy", "PerAgentPolicy", "Policy", "RandomPolicy", "SB3Policy",
-    "formation_shape", "load_sb3_policy", "make_policy",
+    "GoalSeekingLeaderPolicy", "PerAgentPolicy", "Policy", "RLlibPolicy", "RandomPolicy",
+    "SB3Policy", "formation_shape", "load_rllib_policy", "load_sb3_policy", "make_policy",
 ]
 
 POLICIES: dict[str, Callable[..., Policy]] = {
@@ -51,6 +55,7 @@ POLICIES: dict[str, Callable[..., Policy]] = {
     "consensus": ConsensusFormationPolicy,
     "random": lambda scenario, **params: RandomPolicy(**params),
     "sb3": lambda scenario, path, **params: load_sb3_policy(path, **params),
+    "rllib": lambda scenario, path, **params: load_rllib_policy(path, **params),
 }
 """Policy name -> factory ``(scenario, **params) -> Policy``."""
 

@@ -220,8 +220,8 @@ def test_cli_trains_a_gymnasium_view(sb3: Any, tmp_path: Path,
     assert config["correction_feedback"] is False
 
 
-def test_summary_rates_are_ccbf_evals(sb3: Any) -> None:
-    from training.callbacks import summarize
+def test_summary_rates_are_ccbf_evals() -> None:
+    from training.safety import summarize
 
     base = {"return": 1.0, "length": 10, "certified_fraction": 1.0, "intervention_rate": 0.5,
             "mean_correction": 0.1}
@@ -235,3 +235,22 @@ def test_summary_rates_are_ccbf_evals(sb3: Any) -> None:
     s = summarize(episodes)
     assert (s["safe_rate"], s["finish_rate"], s["success_rate"]) == (0.6, 0.8, 0.6)
     assert s["contacts"] == 2 and s["min_margin"] == -0.2
+
+
+def test_policy_episodes_match_the_vec_env_evaluation(sb3: Any) -> None:
+    """The RLlib backend's evaluation loop gives the SB3 backend's records for the same seed."""
+    from training.callbacks import evaluate_episodes
+    from training.safety import policy_episodes
+
+    class Push:  # an SB3-like model: every slot pushes +x
+        def predict(self, observations: Any, deterministic: bool = True) -> tuple[Any, None]:
+            return np.tile(PUSH, (len(observations), 1)), None
+
+    kwargs = {"scenario": "paper", "shield": "collaborative", "max_cycles": 80,
+              "init_noise": 0.05}
+    vec_records = evaluate_episodes(Push(), _vec_env(1, mask_correction=True, **kwargs), 2,
+                                    seed=7)
+    loop_records = policy_episodes(FormationEnv(**kwargs), lambda obs: dict.fromkeys(obs, PUSH),
+                                   2, seed=7, masked=True)
+    assert loop_records == vec_records
+    assert loop_records[0] != loop_records[1]  # the second episode starts elsewhere

@@ -20,9 +20,14 @@ from ccbf_env.scenarios import SCENARIOS
 from ccbf_env.shield import SHIELD_MODES
 
 ALGOS = ("ppo",)
+BACKENDS = ("sb3", "rllib")
+POLICY_MAPPINGS = ("shared", "per_role")
+RLLIB_ONLY = ("env_runners", "policy_mapping", "ray_address")  # fields the SB3 backend refuses
 ENV_IDS = (PETTINGZOO_ID, *GYMNASIUM_IDS)
 REWARD_KEYS = ("progress_weight", "formation_weight", "effort_weight", "correction_weight",
                "contact_penalty", "goal_bonus")
+LAST_EPISODES = 20  # training episodes averaged into mean_return_last
+EVAL_SEED_OFFSET = 10_000  # evaluation starts are seeded away from the training copies'
 INSTALL_HINT = 'pip install torch==2.13.0 && pip install "ccbf-env[train]"'
 PPO_DEFAULTS: dict[str, Any] = {
     "n_steps": 256,  # control periods per slot and rollout
@@ -43,7 +48,9 @@ class TrainConfig:
 
     Attributes
     ----------
-    algo : the SB3 algorithm; ``"ppo"``.
+    algo : the algorithm; ``"ppo"``.
+    backend : ``"sb3"`` (stable-baselines3, :mod:`training.train`) or ``"rllib"`` (Ray RLlib,
+        :mod:`training.rllib_train`; PettingZoo env only).
     env : ``"ccbf_env/formation-v0"`` (PettingZoo, one policy shared by every robot through
         :class:`training.sb3_vec_env.FormationVecEnv`) or a Gymnasium id,
         ``"ccbf_env/LeaderFormation-v0"`` or ``"ccbf_env/CentralFormation-v0"`` (plain SB3
@@ -61,7 +68,7 @@ class TrainConfig:
         entries and sets ``correction_weight = 0`` (whatever ``reward`` says).
     timesteps : agent-steps to train for (SB3's ``total_timesteps``; one control period of K
         env copies of N robots is K * N agent-steps; the Gymnasium views count one per copy).
-    n_envs : env copies K.
+    n_envs : env copies K (RLlib: env copies per env runner).
     seed : ``PPO(seed=...)``: torch, numpy, the action space and env copy c (seed + c).
     eval_freq : agent-steps between safety evaluations (0: only at the end).
     eval_episodes : episodes per evaluation (one separate env copy, deterministic actions).
@@ -70,6 +77,12 @@ class TrainConfig:
     torch_threads : ``torch.set_num_threads``; one thread is as fast as two for this MLP.
     device : torch device.
     progress_bar : show a tqdm progress bar.
+    env_runners : RLlib only: env runner processes, each with ``n_envs`` env copies and their
+        shields (0: sample in the driver; None: ``training.rllib_train.DEFAULT_ENV_RUNNERS``).
+    policy_mapping : RLlib only: ``"shared"`` (one policy for every robot, the default) or
+        ``"per_role"`` (a ``leader`` policy for agent_0 and a ``follower`` policy for the rest).
+    ray_address : RLlib only: the Ray cluster (``auto``, ``HOST:6379``, ``ray://HOST:10001``;
+        None: ``RAY_ADDRESS`` or a new local instance).
     """
 
     algo: str = "ppo"
@@ -92,10 +105,14 @@ class TrainConfig:
     torch_threads: int = 1
     device: str = "cpu"
     progress_bar: bool = True
+    backend: str = "sb3"
+    env_runners: int | None = None
+    policy_mapping: str | None = None
+    ray_address: str | None = None
 
     def __post_init__(self) -> None:
         choices = {"algo": ALGOS, "env": ENV_IDS, "scenario": tuple(SCENARIOS),
-                   "shield": SHIELD_MODES}
+                   "shield": SHIELD_MODES, "backend": BACKENDS}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"{name} must be one of {list(allowed)}, "
@@ -108,6 +125,22 @@ class TrainConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 raise ConfigError(f"{name} must be an integer >= 0, got {value!r}")
+        if self.backend == "sb3":
+            given = [name for name in RLLIB_ONLY if getattr(self, name) is not None]
+            if given:
+                raise ConfigError(f"{', '.join(given)} need backend 'rllib' (the SB3 backend "
+                                  f"trains one shared policy in this process)")
+        else:
+            if self.env != PETTINGZOO_ID:
+                raise ConfigError(f"backend 'rllib' trains on {PETTINGZOO_ID} (multi-agent); "
+                                  f"got env {self.env!r}")
+            runners = self.env_runners
+            if runners is not None and (not isinstance(runners, int) or isinstance(runners, bool)
+                                        or runners < 0):
+                raise ConfigError(f"env_runners must be an integer >= 0, got {runners!r}")
+            if self.policy_mapping not in (None, *POLICY_MAPPINGS):
+                raise ConfigError(f"policy_mapping must be one of {list(POLICY_MAPPINGS)}, got "
+                                  f"{self.policy_mapping!r}")
         unknown = sorted(set(self.reward) - set(REWARD_KEYS))
         if unknown:
             raise ConfigError(f"unknown reward key(s) {unknown}; valid: {list(REWARD_KEYS)}")
@@ -195,6 +228,10 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
                     "learning_curve.png, config.json, TensorBoard logs and checkpoints to "
                     "--out. Needs the train extra: " + INSTALL_HINT)
     parser.add_argument("--algo", choices=ALGOS, default=None, help="algorithm (default: ppo)")
+    parser.add_argument("--backend", choices=BACKENDS, default=None,
+                        help="sb3: stable-baselines3 in this process; rllib: Ray RLlib, the "
+                             "shield inside every env runner (needs the ray extra: "
+                             "pip install \"ccbf-env[ray]\") (default: sb3)")
     parser.add_argument("--env", choices=ENV_IDS, default=None,
                         help=f"environment (default: {PETTINGZOO_ID}, parameter-shared)")
     parser.add_argument("--scenario", choices=sorted(SCENARIOS), default=None,
@@ -222,23 +259,43 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
                         help="output folder (default: runs/train/<shield>-seed<S>)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--env-runners", type=int, default=None, metavar="R",
+                        help="rllib: env runner processes, each with --n-envs env copies; 0 "
+                             "samples in the driver (default: 1)")
+    parser.add_argument("--policy-mapping", choices=POLICY_MAPPINGS, default=None,
+                        help="rllib: one policy shared by every robot, or leader / follower "
+                             "policies (default: shared)")
+    parser.add_argument("--ray-address", default=None, metavar="ADDRESS",
+                        help="rllib: Ray cluster (auto, HOST:6379, ray://HOST:10001; default: "
+                             "RAY_ADDRESS, else a local Ray instance)")
     return parser
 
 
 def train_command(args: argparse.Namespace) -> int:
     """Run ``ccbf train`` from parsed arguments; print the metrics summary; return 0."""
     config = resolve_config(
-        args.config, algo=args.algo, env=args.env, scenario=args.scenario, shield=args.shield,
-        timesteps=args.timesteps, n_envs=args.n_envs, seed=args.seed,
+        args.config, algo=args.algo, backend=args.backend, env=args.env, scenario=args.scenario,
+        shield=args.shield, timesteps=args.timesteps, n_envs=args.n_envs, seed=args.seed,
         max_cycles=args.max_cycles, correction_feedback=args.correction_feedback,
         eval_freq=args.eval_freq, eval_episodes=args.eval_episodes,
-        checkpoint_freq=args.checkpoint_freq, progress_bar=False if args.no_progress else None)
-    try:
-        from training.train import train
-    except ImportError as exc:
-        raise DependencyNotInstalled(f"ccbf train needs torch and stable-baselines3 "
-                                     f"({exc.name} is missing): {INSTALL_HINT}") from exc
-    out = args.out or Path("runs/train") / f"{config.shield}-seed{config.seed}"
+        checkpoint_freq=args.checkpoint_freq, progress_bar=False if args.no_progress else None,
+        env_runners=args.env_runners, policy_mapping=args.policy_mapping,
+        ray_address=args.ray_address)
+    out = args.out or Path("runs/train") / (
+        f"{config.shield}-seed{config.seed}{'-rllib' if config.backend == 'rllib' else ''}")
+    if config.backend == "rllib":
+        from training.ray_backend import RAY_INSTALL
+        try:
+            from training.rllib_train import train_rllib as train
+        except ImportError as exc:
+            raise DependencyNotInstalled(f"ccbf train --backend rllib needs ray[rllib] and torch "
+                                         f"({exc.name} is missing): {RAY_INSTALL}") from exc
+    else:
+        try:
+            from training.train import train
+        except ImportError as exc:
+            raise DependencyNotInstalled(f"ccbf train needs torch and stable-baselines3 "
+                                         f"({exc.name} is missing): {INSTALL_HINT}") from exc
     metrics = train(config, out)
     final = metrics["final_eval"]
     print(f"trained {metrics['timesteps']} agent-steps ({metrics['episodes']} episodes) in "
@@ -247,5 +304,6 @@ def train_command(args: argparse.Namespace) -> int:
     print(f"final evaluation ({final['episodes']} episodes): return {final['mean_return']:.2f}, "
           f"safe {final['safe_rate']:.2f}, finished {final['finish_rate']:.2f}, success "
           f"{final['success_rate']:.2f}, contacts {final['contacts']}")
-    print(f"wrote model.zip, train_metrics.json, learning_curve.png, config.json in {out}")
+    model = "checkpoint/" if config.backend == "rllib" else "model.zip"
+    print(f"wrote {model}, train_metrics.json, learning_curve.png, config.json in {out}")
     return 0

@@ -26,7 +26,13 @@ seed picks the field (the generator's ``seed``) and the start is not jittered; f
 seeds the env's ``init_noise`` jitter of the start (:data:`DEFAULT_INIT_NOISE` m unless the spec
 sets ``init_noise``). The reset seed, and with it the random policy, is the seed in both cases.
 Every number of a row is a function of its specification and seed, except the timings
-(:data:`TIMING_KEYS`): ``--workers`` changes nothing else.
+(:data:`TIMING_KEYS`): ``--workers`` and ``--backend`` change nothing else.
+
+Backends
+--------
+``local`` (default) runs the episodes in this process, or in ``--workers`` spawned processes;
+``ray`` runs each episode as a Ray task (:mod:`training.ray_backend`, the ``ray`` extra) on a
+local Ray instance or on the cluster at ``--ray-address``.
 """
 
 from __future__ import annotations
@@ -69,6 +75,7 @@ KEY_ALIASES = {"N": "n_agents"}
 TIMING_KEYS = ("ms_per_step", "env_ms_per_step", "wall_s")
 DEFAULT_OUT = "runs/eval"
 DEFAULTS = {"scenarios": "paper", "shields": ",".join(SHIELD_MODES), "policies": "goal_seeking"}
+BACKENDS = ("local", "ray")
 
 
 @dataclass(frozen=True)
@@ -219,13 +226,23 @@ def validate(jobs: Sequence[Job]) -> None:
                               f"{job.policy.label}: {exc}") from exc
 
 
-def run_jobs(jobs: Sequence[Job], workers: int = 1, progress: bool = True) -> list[dict[str, Any]]:
-    """Rows of ``jobs`` in job order; ``workers > 1`` runs them in spawned processes."""
-    _check_workers(workers)
+def run_jobs(jobs: Sequence[Job], workers: int = 1, progress: bool = True,
+             backend: str = "local", ray_address: str | None = None) -> list[dict[str, Any]]:
+    """Rows of ``jobs`` in job order.
+
+    ``backend="local"``: in this process, or in ``workers`` spawned processes;
+    ``backend="ray"``: one Ray task per job on the cluster at ``ray_address`` (None: a local
+    instance); ``workers`` must then be 1.
+    """
+    _check_backend(backend, workers, ray_address)
     bar = _progress_bar(len(jobs), progress)
     rows: list[dict[str, Any] | None] = [None] * len(jobs)
     try:
-        if workers == 1:
+        if backend == "ray":
+            from training.ray_backend import run_tasks
+
+            rows = list(run_tasks(run_job, jobs, ray_address, on_result=bar))
+        elif workers == 1:
             for job in jobs:
                 rows[job.index] = run_job(job)
                 bar()
@@ -243,17 +260,20 @@ def run_jobs(jobs: Sequence[Job], workers: int = 1, progress: bool = True) -> li
 
 def evaluate(jobs: Sequence[Job], out_dir: str | Path = DEFAULT_OUT, workers: int = 1,
              progress: bool = True, plots: bool = True,
-             meta: dict[str, Any] | None = None) -> dict[str, Any]:
+             meta: dict[str, Any] | None = None, backend: str = "local",
+             ray_address: str | None = None) -> dict[str, Any]:
     """Run ``jobs`` and write ``results.json``, ``results.md`` and (with ``plots``) the plots.
 
     Parameters
     ----------
     jobs : from :func:`expand`.
     out_dir : output folder, created if needed; files of the same names are replaced.
-    workers : processes (1: in this process).
+    workers : processes of the local backend (1: in this process).
     progress : show a progress bar (tqdm if installed) on stderr.
     plots : write the PNG plots (needs matplotlib, the ``render`` extra).
     meta : extra metadata for ``results.json`` and ``results.md`` (the command, the suite).
+    backend : ``"local"`` or ``"ray"`` (:func:`run_jobs`).
+    ray_address : the Ray cluster of the ``ray`` backend (None: a local instance).
 
     Returns
     -------
@@ -266,21 +286,26 @@ def evaluate(jobs: Sequence[Job], out_dir: str | Path = DEFAULT_OUT, workers: in
     ConfigError
         If a spec is invalid (before anything runs).
     DependencyNotInstalled
-        If ``plots`` and matplotlib is missing (before anything runs).
+        If ``plots`` and matplotlib is missing, or the ``ray`` backend and Ray (before anything
+        runs).
     """
-    _check_workers(workers)
+    _check_backend(backend, workers, ray_address)
+    if backend == "ray":
+        from training.ray_backend import import_ray
+
+        import_ray()
     if plots:
         check_plotting()
     validate(jobs)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    rows = run_jobs(jobs, workers, progress)
+    rows = run_jobs(jobs, workers, progress, backend, ray_address)
     wall = time.perf_counter() - start
     groups = aggregate(rows)
     results = {
         "meta": {**(meta or {}), "version": __version__, "episodes": len(rows),
-                 "workers": workers, "wall_s": wall, "machine": _machine(),
+                 "workers": workers, "backend": backend, "wall_s": wall, "machine": _machine(),
                  "default_init_noise_m": DEFAULT_INIT_NOISE},
         "episodes": rows, "groups": groups, "shields": shield_summary(rows),
     }
@@ -291,9 +316,16 @@ def evaluate(jobs: Sequence[Job], out_dir: str | Path = DEFAULT_OUT, workers: in
     return results
 
 
-def _check_workers(workers: int) -> None:
+def _check_backend(backend: str, workers: int, ray_address: str | None) -> None:
+    if backend not in BACKENDS:
+        raise ConfigError(f"--backend must be one of {list(BACKENDS)}, got {backend!r}")
     if not isinstance(workers, int) or workers < 1:
         raise ConfigError(f"--workers must be an integer >= 1, got {workers!r}")
+    if backend == "ray" and workers != 1:
+        raise ConfigError("--workers is for the local backend; with --backend ray every CPU of "
+                          "the Ray cluster runs episodes")
+    if backend == "local" and ray_address is not None:
+        raise ConfigError("--ray-address needs --backend ray")
 
 
 def _machine() -> dict[str, Any]:
@@ -356,7 +388,13 @@ def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
                         help=f"output folder (default: ./{DEFAULT_OUT})")
     parser.add_argument("--workers", type=int, default=1, metavar="W",
-                        help="worker processes (default: 1)")
+                        help="worker processes of the local backend (default: 1)")
+    parser.add_argument("--backend", choices=BACKENDS, default="local",
+                        help="local: this machine's processes; ray: one Ray task per episode "
+                             "(needs the ray extra) (default: local)")
+    parser.add_argument("--ray-address", default=None, metavar="ADDRESS",
+                        help="Ray cluster for --backend ray: auto, HOST:6379 or ray://HOST:10001 "
+                             "(default: RAY_ADDRESS, else a local Ray instance)")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
@@ -392,6 +430,10 @@ def jobs_from_args(args: argparse.Namespace) -> tuple[list[Job], dict[str, Any]]
     for name in given:
         argv += [f"--{name}", getattr(args, name)]
     argv += ["--seeds", str(seeds), "--workers", str(args.workers), "--out", str(args.out)]
+    if args.backend != "local":
+        argv += ["--backend", args.backend]
+    if args.ray_address is not None:
+        argv += ["--ray-address", args.ray_address]
     meta = {"command": " ".join(argv), "suite": args.suite, "seeds": seeds,
             "suite_description": None if suite is None else suite.description}
     return expand(blocks, seeds), meta
@@ -401,7 +443,8 @@ def eval_command(args: argparse.Namespace) -> int:
     """Run ``ccbf eval`` from parsed arguments; print the per-shield summary; return 0."""
     jobs, meta = jobs_from_args(args)
     results = evaluate(jobs, args.out, workers=args.workers, progress=not args.no_progress,
-                       plots=not args.no_plots, meta=meta)
+                       plots=not args.no_plots, meta=meta, backend=args.backend,
+                       ray_address=args.ray_address)
     print(shield_table(results["shields"]))
     print(f"\n{len(jobs)} episodes in {results['meta']['wall_s']:.0f} s; wrote results.json, "
           f"results.md{'' if args.no_plots else ' and plots'} in {args.out}")

@@ -142,6 +142,64 @@ def summarize(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     }
 
 
+class EpisodeRecorder:
+    """Builds the record of one episode (module docstring) from its steps."""
+
+    def __init__(self) -> None:
+        self.stats = EpisodeStats()
+        self.total_return = 0.0
+
+    def step(self, safety: Mapping[str, Any], reward: float) -> None:
+        """Add one control period: its ``info["safety"]`` and the shared reward."""
+        self.stats.update(safety)
+        self.total_return += float(reward)
+
+    def record(self, finished: bool) -> dict[str, Any]:
+        """The episode's record; ``finished``: the goal was reached."""
+        return {"return": self.total_return, "finished": bool(finished),
+                **self.stats.as_dict()}
+
+
+def mask_correction(observation: NDArray[np.float32]) -> NDArray[np.float32]:
+    """A copy of one agent's ``observation`` with the correction entries set to 0."""
+    masked = observation.copy()
+    masked[-CORRECTION_FEATURES:] = 0.0
+    return masked
+
+
+def policy_episodes(env: FormationEnv, policy: Any, n_episodes: int, seed: int | None,
+                    masked: bool = False) -> list[dict[str, Any]]:
+    """Records of ``n_episodes`` episodes of ``policy`` in the parallel ``env``.
+
+    The first reset is seeded with ``seed`` and the later ones continue the env's generator, as
+    :func:`training.callbacks.evaluate_episodes` does on a one-copy VecEnv, so both give the
+    same starts for the same seed.
+
+    Parameters
+    ----------
+    env : the parallel env (its own instance; it is reset).
+    policy : maps the observation dict to the action dict (a :class:`policies.Policy`).
+    n_episodes : episodes to run.
+    seed : seed of the first reset.
+    masked : zero the correction entries of the observations the policy sees.
+    """
+    records = []
+    for episode in range(n_episodes):
+        observations, _ = env.reset(seed=seed if episode == 0 else None)
+        recorder = EpisodeRecorder()
+        terminated = False
+        while env.agents:
+            if masked:
+                observations = {a: mask_correction(o) for a, o in observations.items()}
+            observations, rewards, terminations, _, infos = env.step(policy(observations))
+            agents = env.possible_agents
+            recorder.step(step_safety(env, [infos[a]["certificate"] for a in agents]),
+                          rewards[agents[0]])
+            terminated = terminations[agents[0]]
+        records.append(recorder.record(finished=terminated))
+    return records
+
+
 def correction_mask(observation_size: int, agent_observation_size: int) -> NDArray[np.bool_]:
     """True at the correction entries of an observation made of whole agent observations.
 

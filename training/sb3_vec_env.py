@@ -38,7 +38,7 @@ from stable_baselines3.common.vec_env.base_vec_env import (
 )
 
 from ccbf_env.env import FormationEnv
-from training.safety import CORRECTION_FEATURES, SAFETY_KEY, step_safety
+from training.safety import SAFETY_KEY, mask_correction, step_safety
 
 
 class FormationVecEnv(VecEnv):
@@ -222,11 +222,7 @@ class FormationVecEnv(VecEnv):
         return [slot // self.n_agents for slot in slots]
 
     def _masked(self, observation: NDArray[np.float32]) -> NDArray[np.float32]:
-        if not self.mask_correction:
-            return observation
-        masked = observation.copy()
-        masked[-CORRECTION_FEATURES:] = 0.0
-        return masked
+        return mask_correction(observation) if self.mask_correction else observation
 
     def _store(self, copy: int, observations: dict[str, NDArray[np.float32]],
                infos: dict[str, dict[str, Any]] | None) -> None:

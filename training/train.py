@@ -46,13 +46,10 @@ from training.callbacks import (
     TqdmProgressBar,
     TrainingSafetyRecorder,
 )
-from training.config import TrainConfig, save_config
+from training.config import EVAL_SEED_OFFSET, LAST_EPISODES, TrainConfig, save_config
 from training.report import plot_learning_curves
 from training.safety import MaskCorrection, SafetyInfo
 from training.sb3_vec_env import FormationVecEnv
-
-LAST_EPISODES = 20  # training episodes averaged into mean_return_last
-EVAL_SEED_OFFSET = 10_000  # evaluation starts are seeded away from the training copies'
 
 
 def make_vec_env(config: TrainConfig, n_copies: int) -> VecEnv:

@@ -1,0 +1,164 @@
+"""Training throughput, agent-steps/s, of the SB3 and RLlib backends with the same PPO settings.
+
+    python scripts/train_throughput.py [--iterations 3] [--rounds 3] [--out docs/bench]
+
+Every configuration trains PPO on the paper scenario with the collaborative shield and the
+defaults of ``training.config`` (256 control periods x 4 env copies x 3 robots = 3,072
+agent-steps per rollout, 5 epochs of minibatches of 512): SB3 in this process, and RLlib with 0,
+1 and 2 env runners (4 env copies in all). After one warm-up rollout, ``--iterations`` rollouts
+(SB3 ``learn``, RLlib ``algo.train()``) are timed; the rounds are interleaved and the medians
+reported. For RLlib the env-runner sampling time and the learner update time of each iteration
+are kept too: they give the estimate for K env runners on a cluster (the shield runs per env
+copy, so sampling scales with K; the learner does not):
+
+    throughput(K) = 1 / (1 / (K * sampling rate of one runner) + 1 / learner rate)
+
+Writes ``train_throughput.json`` and ``train_throughput.md`` to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+from ccbf_env import ShieldWarning
+
+N_AGENTS = 3  # the paper scenario's robots
+COPIES = 4  # env copies in every configuration
+CLUSTER_SIZES = (1, 2, 4, 8, 16, 32, 64)
+
+
+def sb3_round(iterations: int) -> dict[str, float]:
+    """Agent-steps/s of ``iterations`` SB3 PPO rollouts after one warm-up rollout."""
+    from training.config import TrainConfig
+    from training.train import build_model, make_vec_env
+
+    config = TrainConfig(n_envs=COPIES, progress_bar=False)
+    env = make_vec_env(config, config.n_envs)
+    model = build_model(config, env)
+    rollout = config.ppo_kwargs["n_steps"] * env.num_envs
+    model.learn(rollout)
+    start = time.perf_counter()
+    model.learn(rollout * iterations, reset_num_timesteps=False)
+    wall = time.perf_counter() - start
+    env.close()
+    return {"agent_steps_per_s": rollout * iterations / wall}
+
+
+def rllib_round(iterations: int, runners: int) -> dict[str, float]:
+    """Agent-steps/s of ``iterations`` RLlib PPO iterations, and the sampling/learner rates."""
+    from ray.tune.registry import register_env
+
+    from training.config import TrainConfig
+    from training.rllib_train import ENV_NAME, algorithm_config, make_env
+
+    config = TrainConfig(backend="rllib", env_runners=runners,
+                         n_envs=COPIES // max(runners, 1), progress_bar=False)
+    register_env(ENV_NAME, make_env)
+    algo = algorithm_config(config).build_algo()
+    try:
+        first = algo.train()
+        steps0 = first["num_env_steps_sampled_lifetime"]
+        sampling = learning = 0.0
+        start = time.perf_counter()
+        for _ in range(iterations):
+            result = algo.train()
+            sampling += result["timers"]["env_runner_sampling_timer"]
+            learning += result["timers"]["learner_update_timer"]
+        wall = time.perf_counter() - start
+        agent_steps = (result["num_env_steps_sampled_lifetime"] - steps0) * N_AGENTS
+    finally:
+        algo.stop()
+    # The timers are moving averages; per iteration they are close to the last iteration's.
+    per_iteration = agent_steps / iterations
+    return {"agent_steps_per_s": agent_steps / wall,
+            "sampling_agent_steps_per_s": per_iteration / (sampling / iterations),
+            "learner_agent_steps_per_s": per_iteration / (learning / iterations)}
+
+
+def cluster_estimate(sampling_per_runner: float, learner: float) -> list[dict[str, float]]:
+    """Agent-steps/s with K env runners: sampling in parallel, one learner update after it."""
+    return [{"env_runners": k,
+             "agent_steps_per_s": 1.0 / (1.0 / (k * sampling_per_runner) + 1.0 / learner)}
+            for k in CLUSTER_SIZES]
+
+
+def markdown(report: dict[str, Any]) -> str:
+    """The tables of ``docs/training.md``'s throughput section."""
+    lines = ["| backend | env runners | env copies | agent-steps/s (median) | runs |",
+             "|---|---|---|---|---|"]
+    for entry in report["configurations"].values():
+        lines.append(f"| {entry['backend']} | {entry['env_runners']} | {COPIES} | "
+                     f"{entry['median_agent_steps_per_s']:.0f} | "
+                     f"{', '.join(f'{v:.0f}' for v in entry['agent_steps_per_s'])} |")
+    one = report["configurations"]["rllib-1"]
+    lines += ["", f"RLlib with one env runner: sampling {one['median_sampling']:.0f} "
+              f"agent-steps/s, learner update {one['median_learner']:.0f} agent-steps/s "
+              f"(medians). Estimate for K env runners, "
+              f"1 / (1 / (K x {one['median_sampling']:.0f}) + 1 / {one['median_learner']:.0f}):",
+              "", "| K | agent-steps/s (estimate) |", "|---|---|"]
+    lines += [f"| {row['env_runners']} | {row['agent_steps_per_s']:.0f} |"
+              for row in report["cluster_estimate"]]
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--iterations", type=int, default=3)
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--out", type=Path, default=Path("docs/bench"))
+    args = parser.parse_args()
+    import ray
+    import torch
+
+    torch.set_num_threads(1)
+    warnings.simplefilter("ignore", ShieldWarning)
+    warnings.filterwarnings("ignore", message=".*Overriding environment rllib-multi-agent")
+    ray.init(address="local", include_dashboard=False, logging_level="WARNING")
+    runs: dict[str, list[dict[str, float]]] = {}
+    for _ in range(args.rounds):
+        runs.setdefault("sb3", []).append(sb3_round(args.iterations))
+        for runners in (0, 1, 2):
+            runs.setdefault(f"rllib-{runners}", []).append(rllib_round(args.iterations, runners))
+        print({name: round(r[-1]["agent_steps_per_s"]) for name, r in runs.items()}, flush=True)
+    ray.shutdown()
+    configurations = {}
+    for name, rounds in runs.items():
+        backend, _, runners = name.partition("-")
+        entry: dict[str, Any] = {
+            "backend": backend, "env_runners": int(runners) if runners else None,
+            "agent_steps_per_s": [r["agent_steps_per_s"] for r in rounds],
+            "median_agent_steps_per_s": statistics.median(r["agent_steps_per_s"]
+                                                          for r in rounds)}
+        if backend == "rllib":
+            entry["median_sampling"] = statistics.median(r["sampling_agent_steps_per_s"]
+                                                         for r in rounds)
+            entry["median_learner"] = statistics.median(r["learner_agent_steps_per_s"]
+                                                        for r in rounds)
+        configurations[name] = entry
+    one = configurations["rllib-1"]
+    report = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
+                          "python": platform.python_version(), "ray": ray.__version__,
+                          "torch": torch.__version__},
+              "iterations": args.iterations, "rounds": args.rounds,
+              "agent_steps_per_iteration": 256 * COPIES * N_AGENTS,
+              "configurations": configurations,
+              "ratio_rllib1_to_sb3": one["median_agent_steps_per_s"]
+              / configurations["sb3"]["median_agent_steps_per_s"],
+              "cluster_estimate": cluster_estimate(one["median_sampling"],
+                                                   one["median_learner"])}
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "train_throughput.json").write_text(json.dumps(report, indent=1) + "\n")
+    (args.out / "train_throughput.md").write_text(markdown(report))
+    print(markdown(report))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,250 @@
+"""The Ray backends: ``ccbf eval --backend ray`` and ``ccbf train --backend rllib``.
+
+They need the ``ray`` extra (``pip install -e ".[ray]"``) and skip without it; CI installs it
+after the default test run and runs ``pytest -m ray``. The configuration and missing-dependency
+tests at the end run everywhere.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from ccbf_env import ConfigError, DependencyNotInstalled
+from ccbf_env.cli import main
+from ccbf_env.env import FormationEnv
+from policies import ConstantLeaderPolicy
+from training.config import TrainConfig
+from training.evaluate import TIMING_KEYS, expand, parse_list, run_jobs
+
+pytestmark = pytest.mark.ray
+
+TINY_PPO = '[ppo]\nn_steps = 64\nbatch_size = 128\nn_epochs = 2\n'
+
+
+@pytest.fixture(scope="module")
+def ray_local() -> Any:
+    """One local Ray instance (2 CPUs) for the module's tests; the backends reuse it."""
+    ray = pytest.importorskip("ray")
+    pytest.importorskip("ray.rllib")
+    ray.init(address="local", num_cpus=2, include_dashboard=False, logging_level="WARNING")
+    yield ray
+    ray.shutdown()
+
+
+def _jobs() -> list[Any]:
+    scenarios = parse_list("paper:max_cycles=60,random:N=4:max_cycles=60", "scenarios")
+    shields = parse_list("independent,collaborative", "shields")
+    return expand([(scenarios, shields, parse_list("goal_seeking", "policies"))], 2)
+
+
+def _without_timings(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    return [{k: v for k, v in row.items() if k not in TIMING_KEYS} for row in rows]
+
+
+def _tiny_train(tmp_path: Path, name: str, *flags: str) -> tuple[Path, dict[str, Any]]:
+    config = tmp_path / "tiny.toml"
+    config.write_text(TINY_PPO)
+    out = tmp_path / name
+    argv = ["train", "--backend", "rllib", "--config", str(config), "--timesteps", "1000",
+            "--n-envs", "2", "--max-cycles", "100", "--eval-episodes", "1", "--no-progress",
+            "--out", str(out), *flags]
+    assert main(argv) == 0
+    return out, json.loads((out / "train_metrics.json").read_text())
+
+
+# -- ccbf eval --backend ray ---------------------------------------------------------------------
+def test_ray_eval_rows_equal_the_local_backend(ray_local: Any, tmp_path: Path) -> None:
+    local = run_jobs(_jobs(), progress=False)
+    argv = ["eval", "--backend", "ray", "--scenarios", "paper:max_cycles=60,random:N=4:"
+            "max_cycles=60", "--shields", "independent,collaborative", "--seeds", "2",
+            "--no-plots", "--no-progress", "--out", str(tmp_path)]
+    assert main(argv) == 0
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert results["meta"]["backend"] == "ray" and "--backend ray" in results["meta"]["command"]
+    assert len(local) == 8
+    assert _without_timings(results["episodes"]) == _without_timings(local)
+    assert len({row["min_distance_margin"] for row in local}) > 1  # the rows differ
+
+
+def test_ray_eval_against_a_cluster_address(tmp_path: Path) -> None:
+    """``--ray-address`` connects to a running cluster: one started by another process here."""
+    pytest.importorskip("ray")
+    host = subprocess.Popen(
+        [sys.executable, "-c", "import ray, sys; ray.init(address='local', num_cpus=1, "
+         "include_dashboard=False); print(ray.get_runtime_context().gcs_address, flush=True); "
+         "sys.stdin.read()"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        address = host.stdout.readline().strip()
+        assert address, "the Ray host process did not start"
+        argv = [str(Path(sys.executable).with_name("ccbf")), "eval", "--backend", "ray",
+                "--ray-address", address, "--scenarios", "paper:max_cycles=40", "--shields",
+                "collaborative", "--seeds", "2", "--no-plots", "--no-progress",
+                "--out", str(tmp_path)]
+        done = subprocess.run(argv, capture_output=True, text=True, timeout=180)
+        assert done.returncode == 0, done.stderr[-2000:]
+    finally:
+        host.communicate("", timeout=60)  # closing stdin ends the host and its cluster
+    rows = json.loads((tmp_path / "results.json").read_text())["episodes"]
+    assert [row["seed"] for row in rows] == [0, 1]
+    jobs = expand([(parse_list("paper:max_cycles=40", "s"), parse_list("collaborative", "h"),
+                    parse_list("goal_seeking", "p"))], 2)
+    assert _without_timings(rows) == _without_timings(run_jobs(jobs, progress=False))
+
+
+# -- the RLlib env -------------------------------------------------------------------------------
+def test_rllib_env_records_the_episode_as_the_evaluation_does(ray_local: Any) -> None:
+    from training.rllib_train import EPISODE_KEY, RLlibFormationEnv
+    from training.safety import SAFETY_KEY, policy_episodes
+
+    kwargs = {"scenario": "paper", "shield": "collaborative", "max_cycles": 50}
+    env = RLlibFormationEnv({**kwargs, "mask_correction": True})
+    assert env.agents == ["agent_0", "agent_1", "agent_2"]
+    policy = ConstantLeaderPolicy(env.par_env.scenario)
+    observations, _ = env.reset(seed=3)
+    done = False
+    while not done:
+        observations, _, terminations, truncations, infos = env.step(policy(observations))
+        assert SAFETY_KEY in infos["agent_0"]
+        assert all(np.all(obs[-2:] == 0.0) for obs in observations.values())  # masked
+        done = terminations["__all__"] or truncations["__all__"]
+    expected = policy_episodes(FormationEnv(**kwargs), policy, 1, seed=3, masked=True)[0]
+    assert infos["agent_0"][EPISODE_KEY] == expected
+    assert expected["length"] == 50 and expected["certified_fraction"] == 1.0
+
+
+# -- ccbf train --backend rllib ------------------------------------------------------------------
+def test_rllib_training_outputs_and_safety_record(ray_local: Any, tmp_path: Path) -> None:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from policies import load_rllib_policy
+    from training.config import EVAL_SEED_OFFSET
+    from training.safety import policy_episodes, summarize
+
+    out, metrics = _tiny_train(tmp_path, "shared", "--eval-freq", "384",
+                               "--checkpoint-freq", "768")
+    for name in ("train_metrics.json", "learning_curve.png", "config.json", "episodes.json"):
+        assert (out / name).is_file(), name
+    # one iteration = 64 control periods x 2 copies x 3 robots = 384 agent-steps
+    assert metrics["timesteps"] == 3 * 384 and metrics["iterations"] == 3
+    assert metrics["env_steps"] == 3 * 128  # the shield's per-step log covers every step
+    assert metrics["training_safety"]["length"] == metrics["env_steps"]
+    assert metrics["slots"] == 6 and metrics["backend"] == "rllib"
+    episodes = json.loads((out / "episodes.json").read_text())
+    assert len(episodes) == metrics["episodes"] == 2  # 2 copies x one 100-step episode
+    assert sum(e["contacts"] for e in episodes) <= metrics["contacts_during_training"]
+    assert [(h["timesteps"], h["final"]) for h in metrics["eval"]] == [
+        (384, False), (768, False), (1152, False), (1152, True)]
+    assert [p.name for p in (out / "checkpoints").iterdir()] == ["checkpoint_768_steps"]
+    events = EventAccumulator(str(next((out / "tb").rglob("events.out.tfevents.*")).parent))
+    events.Reload()
+    tags = set(events.Tags()["scalars"])
+    assert {"safety/contacts_total", "safety/rollout_certified_fraction", "eval/mean_return",
+            "rollout/ep_rew_mean", "train/shared/policy_loss"} <= tags
+    # The saved checkpoint is the evaluated policy: the same records from the same seed.
+    config = TrainConfig(**{k: v for k, v in json.loads((out / "config.json").read_text())
+                            .items() if k != "version"})
+    records = policy_episodes(FormationEnv(**config.env_kwargs),
+                              load_rllib_policy(out / "checkpoint"), 1,
+                              seed=config.seed + EVAL_SEED_OFFSET)
+    assert summarize(records) == {k: v for k, v in metrics["final_eval"].items()
+                                  if k not in ("timesteps", "final")}
+
+
+def test_rllib_train_metrics_have_the_sb3_fields(ray_local: Any, tmp_path: Path) -> None:
+    pytest.importorskip("stable_baselines3")
+    _, rllib = _tiny_train(tmp_path, "rllib", "--eval-freq", "0", "--checkpoint-freq", "0",
+                           "--env-runners", "0")
+    config = tmp_path / "tiny.toml"
+    assert main(["train", "--config", str(config), "--timesteps", "384", "--n-envs", "2",
+                 "--max-cycles", "100", "--eval-freq", "0", "--eval-episodes", "1",
+                 "--checkpoint-freq", "0", "--no-progress", "--out", str(tmp_path / "sb3")]) == 0
+    sb3 = json.loads((tmp_path / "sb3" / "train_metrics.json").read_text())
+    assert set(sb3) - {"backend"} <= set(rllib)
+    assert set(sb3["training_safety"]) == set(rllib["training_safety"])
+    assert set(sb3["final_eval"]) == set(rllib["final_eval"])
+    assert rllib["env_runners"] == 0
+
+
+def test_rllib_per_role_policies(ray_local: Any, tmp_path: Path) -> None:
+    import torch
+    from ray.rllib.core.columns import Columns
+
+    from policies import load_rllib_policy
+
+    out, metrics = _tiny_train(tmp_path, "roles", "--policy-mapping", "per_role",
+                               "--eval-freq", "0", "--checkpoint-freq", "0")
+    assert metrics["policy_mapping"] == "per_role"
+    policy = load_rllib_policy(out / "checkpoint")
+    assert set(policy.modules) == {"leader", "follower"}
+    env = FormationEnv(scenario="paper", max_cycles=100)
+    observations, _ = env.reset(seed=0)
+    actions = policy(observations)
+    for agent, module_id in (("agent_0", "leader"), ("agent_1", "follower")):
+        module = policy.modules[module_id]
+        with torch.no_grad():
+            logits = module.forward_inference(
+                {Columns.OBS: torch.from_numpy(observations[agent][None])})[
+                Columns.ACTION_DIST_INPUTS]
+        mean = np.clip(logits.numpy()[0, :2], -1, 1)
+        np.testing.assert_allclose(actions[agent], mean, rtol=1e-6)
+    leader, follower = (policy.modules[i].state_dict() for i in ("leader", "follower"))
+    assert any(not torch.equal(leader[k], follower[k]) for k in leader)  # two policies
+
+
+def test_eval_takes_an_rllib_checkpoint(ray_local: Any, tmp_path: Path) -> None:
+    out, _ = _tiny_train(tmp_path, "ckpt", "--eval-freq", "0", "--checkpoint-freq", "0",
+                         "--env-runners", "0")
+    argv = ["eval", "--scenarios", "paper:max_cycles=50", "--shields", "collaborative",
+            "--policies", f"rllib:path={out / 'checkpoint'}", "--seeds", "1", "--no-plots",
+            "--no-progress", "--out", str(tmp_path / "eval")]
+    assert main(argv) == 0
+    row = json.loads((tmp_path / "eval" / "results.json").read_text())["episodes"][0]
+    assert row["steps"] == 50 and row["policy"].startswith("rllib:path=")
+
+
+# -- everywhere: configuration and missing Ray ---------------------------------------------------
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"env_runners": 2}, "need backend 'rllib'"),
+    ({"policy_mapping": "per_role"}, "need backend 'rllib'"),
+    ({"backend": "rllib", "env": "ccbf_env/LeaderFormation-v0"}, "multi-agent"),
+    ({"backend": "rllib", "env_runners": -1}, "env_runners must be an integer >= 0"),
+    ({"backend": "rllib", "policy_mapping": "per_robot"}, "policy_mapping must be one of"),
+    ({"backend": "mpi"}, "backend must be one of"),
+])
+def test_backend_options_are_checked(kwargs: dict[str, Any], message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        TrainConfig(**kwargs)
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--backend", "ray", "--workers", "2"], "--workers is for the local backend"),
+    (["--ray-address", "auto"], "--ray-address needs --backend ray"),
+])
+def test_eval_backend_options_are_checked(argv: list[str], message: str, tmp_path: Path,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["eval", "--seeds", "1", "--no-plots", "--out", str(tmp_path), *argv]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_missing_ray_names_the_extra(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
+                                     capsys: pytest.CaptureFixture[str]) -> None:
+    for name in ("ray", "ray.rllib", "ray.rllib.core.rl_module.multi_rl_module"):
+        monkeypatch.setitem(sys.modules, name, None)  # import fails as if not installed
+    monkeypatch.delitem(sys.modules, "training.rllib_train", raising=False)
+    assert main(["eval", "--backend", "ray", "--seeds", "1", "--no-plots",
+                 "--out", str(tmp_path)]) == 2
+    assert 'pip install "ccbf-env[ray]"' in capsys.readouterr().err
+    assert main(["train", "--backend", "rllib", "--out", str(tmp_path)]) == 2
+    assert 'pip install "ccbf-env[ray]"' in capsys.readouterr().err
+    from policies import load_rllib_policy
+
+    with pytest.raises(DependencyNotInstalled, match="ray"):
+        load_rllib_policy(tmp_path)

@@ -1,0 +1,403 @@
+"""PPO through the safety shield on Ray RLlib: ``ccbf train --backend rllib``.
+
+RLlib samples ``formation_v0`` through its PettingZoo parallel-env wrapper
+(:class:`RLlibFormationEnv`): every env runner holds ``n_envs`` env copies, each with its own
+shield, so every action of every robot is filtered where it is sampled. One policy is shared by
+every robot (``policy_mapping="shared"``, the default), or agent_0 has a ``leader`` policy and
+the other robots a ``follower`` policy (``"per_role"``); :func:`policy_mapping_fn` maps them.
+
+:func:`train_rllib` writes to its output folder what :func:`training.train.train` writes, with
+RLlib checkpoints in place of SB3 zips:
+
+======================  =======================================================================
+``config.json``         the resolved :class:`training.config.TrainConfig` and the version
+``checkpoint/``         the final algorithm checkpoint (``Algorithm.from_checkpoint``; the
+                        policy alone: :func:`policies.rllib.load_rllib_policy`)
+``train_metrics.json``  the fields of the SB3 backend (``timesteps`` in agent-steps, ...,
+                        ``training_safety``, ``eval``, ``final_eval``) plus ``backend``,
+                        ``iterations``, ``env_runners`` and ``policy_mapping``
+``episodes.json``       every training episode; ``timesteps`` is the agent-step count at the
+                        end of the training iteration in which it ended
+``learning_curve.png``  returns, contacts and shield interventions over training
+``checkpoints/``        ``checkpoint_<steps>_steps/`` every ``checkpoint_freq`` agent-steps
+``tb/``                 TensorBoard logs (``tensorboard --logdir DIR/tb``)
+======================  =======================================================================
+
+PPO settings are the SB3 names of ``TrainConfig.ppo`` translated by :func:`ppo_training`, with
+RLlib's extras that SB3 lacks switched off (KL penalty, value-loss clipping), so both backends
+optimise the same objective. The evaluations run in the driver on a separate env copy seeded
+as the SB3 backend's (deterministic actions, :func:`training.safety.policy_episodes`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import platform
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import ray
+import torch
+from ray.rllib.algorithms.algorithm import Algorithm
+from ray.rllib.algorithms.ppo import PPOConfig
+from ray.rllib.callbacks.callbacks import RLlibCallback
+from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
+from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
+from ray.rllib.core.rl_module.rl_module import RLModuleSpec
+from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
+from ray.tune.registry import register_env
+
+from ccbf_env import __version__
+from ccbf_env.env import FormationEnv
+from ccbf_env.errors import ConfigError, ShieldWarning
+from policies.rllib import FOLLOWER, LEADER, LEADER_AGENT, SHARED, RLlibPolicy
+from training.config import EVAL_SEED_OFFSET, LAST_EPISODES, TrainConfig, save_config
+from training.ray_backend import ray_session
+from training.report import plot_learning_curves
+from training.safety import (
+    SAFETY_KEY,
+    EpisodeRecorder,
+    EpisodeStats,
+    mask_correction,
+    policy_episodes,
+    step_safety,
+    summarize,
+)
+
+ENV_NAME = "ccbf_env/formation-v0-rllib"
+DEFAULT_ENV_RUNNERS = 1
+EPISODE_KEY = "episode_record"  # the leader's info at an episode's last step
+METRIC = "ccbf"  # prefix of the safety metrics the env runners log
+# SB3 PPO keyword -> RLlib PPOConfig.training keyword, for the ones that are the same thing
+PPO_NAMES = {"learning_rate": "lr", "gamma": "gamma", "gae_lambda": "lambda_",
+             "clip_range": "clip_param", "ent_coef": "entropy_coeff", "n_epochs": "num_epochs",
+             "batch_size": "minibatch_size", "vf_coef": "vf_loss_coeff",
+             "max_grad_norm": "grad_clip"}
+
+
+class RLlibFormationEnv(ParallelPettingZooEnv):
+    """:class:`ccbf_env.env.FormationEnv` as an RLlib ``MultiAgentEnv``.
+
+    The leader's (agent_0's) info carries ``info["safety"]``
+    (:func:`training.safety.step_safety`) every step and, at an episode's last step,
+    ``info["episode_record"]`` (the record of :mod:`training.safety`).
+
+    Parameters
+    ----------
+    env_config : keywords of :class:`FormationEnv`, plus ``mask_correction`` (zero the
+        correction entries of every observation: the correction feedback switched off).
+    """
+
+    def __init__(self, env_config: dict[str, Any]) -> None:
+        kwargs = dict(env_config)
+        self.mask = bool(kwargs.pop("mask_correction", False))
+        super().__init__(FormationEnv(**kwargs))
+        # RLlib's wrapper lists the agents from a set; keep the env's order.
+        self.agents = list(self.par_env.possible_agents)
+        self.possible_agents = list(self.par_env.possible_agents)
+        self.recorder = EpisodeRecorder()
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None,
+              ) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Reset the formation env and start a new episode record."""
+        observations, infos = super().reset(seed=seed, options=options)
+        self.recorder = EpisodeRecorder()
+        return self._masked(observations), infos
+
+    def step(self, action_dict: dict[str, Any]) -> tuple[dict[str, Any], ...]:
+        """Step every robot through the shield; add the safety entries to the leader's info."""
+        observations, rewards, terminations, truncations, infos = super().step(action_dict)
+        safety = step_safety(self.par_env, [infos[a]["certificate"] for a in self.possible_agents])
+        self.recorder.step(safety, rewards[LEADER_AGENT])
+        infos[LEADER_AGENT][SAFETY_KEY] = safety
+        if terminations["__all__"] or truncations["__all__"]:
+            infos[LEADER_AGENT][EPISODE_KEY] = self.recorder.record(
+                finished=terminations[LEADER_AGENT])
+        return self._masked(observations), rewards, terminations, truncations, infos
+
+    def _masked(self, observations: dict[str, Any]) -> dict[str, Any]:
+        if not self.mask:
+            return observations
+        return {agent: mask_correction(obs) for agent, obs in observations.items()}
+
+
+class SafetyMetricsCallback(RLlibCallback):
+    """Logs the shield's safety record from inside every env runner.
+
+    Per control period (reduced per training iteration): ``ccbf/steps``, ``ccbf/contacts``,
+    ``ccbf/certified``, ``ccbf/intervened``, ``ccbf/correction`` (sums) and
+    ``ccbf/min_margin`` (min); per finished episode, its record in ``ccbf/episodes``.
+    """
+
+    def on_episode_step(self, *, episode: Any, metrics_logger: Any = None,
+                        **kwargs: Any) -> None:
+        """Log the safety summary of the step just taken."""
+        safety = episode.get_infos(-1)[LEADER_AGENT][SAFETY_KEY]
+        for key, value in (("steps", 1), ("contacts", safety["contact_events"]),
+                           ("certified", int(safety["certified"])),
+                           ("intervened", int(safety["intervened"])),
+                           ("correction", safety["correction"])):
+            metrics_logger.log_value(f"{METRIC}/{key}", value, reduce="sum")
+        metrics_logger.log_value(f"{METRIC}/min_margin", safety["min_margin"], reduce="min")
+
+    def on_episode_end(self, *, episode: Any, metrics_logger: Any = None,
+                       **kwargs: Any) -> None:
+        """Log the finished episode's record."""
+        record = episode.get_infos(-1)[LEADER_AGENT][EPISODE_KEY]
+        metrics_logger.log_value(f"{METRIC}/episodes", record, reduce="item_series")
+
+
+def make_env(env_config: dict[str, Any]) -> RLlibFormationEnv:
+    """The env creator registered with RLlib as :data:`ENV_NAME`."""
+    return RLlibFormationEnv(env_config)
+
+
+def policy_mapping_fn(agent_id: str, episode: Any = None, **kwargs: Any) -> str:
+    """``per_role`` mapping: agent_0 to ``leader``, every other robot to ``follower``."""
+    return LEADER if agent_id == LEADER_AGENT else FOLLOWER
+
+
+def shared_mapping_fn(agent_id: str, episode: Any = None, **kwargs: Any) -> str:
+    """``shared`` mapping: every robot to the one ``shared`` policy."""
+    return SHARED
+
+
+def module_ids(config: TrainConfig) -> tuple[str, ...]:
+    """The policy (RLModule) ids of ``config.policy_mapping``."""
+    return (LEADER, FOLLOWER) if config.policy_mapping == "per_role" else (SHARED,)
+
+
+def env_runners(config: TrainConfig) -> int:
+    """Env runner processes (``config.env_runners`` or :data:`DEFAULT_ENV_RUNNERS`)."""
+    return DEFAULT_ENV_RUNNERS if config.env_runners is None else config.env_runners
+
+
+def ppo_training(config: TrainConfig) -> tuple[dict[str, Any], list[int]]:
+    """``PPOConfig.training`` keywords and the hidden layer sizes from the SB3 names of
+    ``config.ppo_kwargs``.
+
+    ``n_steps`` (control periods per env copy and rollout) becomes the train batch of
+    ``n_steps * n_envs * max(env_runners, 1)`` env steps, so a rollout holds as many agent-steps
+    as the SB3 backend's; ``policy_kwargs.net_arch`` the policy and value networks' layers.
+
+    Raises
+    ------
+    ConfigError
+        For a PPO setting without an RLlib equivalent.
+    """
+    ppo = dict(config.ppo_kwargs)
+    n_steps = ppo.pop("n_steps")
+    net_arch = ppo.pop("policy_kwargs", {}).get("net_arch", [64, 64])
+    unknown = sorted(set(ppo) - set(PPO_NAMES))
+    if unknown:
+        raise ConfigError(f"[ppo] settings {unknown} have no RLlib equivalent; the rllib "
+                          f"backend takes {['n_steps', 'policy_kwargs', *PPO_NAMES]}")
+    training = {"train_batch_size_per_learner": n_steps * config.n_envs
+                * max(env_runners(config), 1),
+                "use_kl_loss": False, "vf_clip_param": math.inf,
+                "vf_loss_coeff": 0.5, "grad_clip": 0.5, "grad_clip_by": "global_norm"}
+    training.update({PPO_NAMES[key]: value for key, value in ppo.items()})
+    return training, list(net_arch)
+
+
+def algorithm_config(config: TrainConfig) -> PPOConfig:
+    """The RLlib ``PPOConfig`` of a training configuration."""
+    training, hidden = ppo_training(config)
+    ids = module_ids(config)
+    env_config = {**config.env_kwargs, "mask_correction": not config.correction_feedback}
+    return (
+        PPOConfig()
+        .environment(ENV_NAME, env_config=env_config)
+        .multi_agent(policies=set(ids), policy_mapping_fn=(
+            policy_mapping_fn if config.policy_mapping == "per_role" else shared_mapping_fn))
+        .rl_module(
+            rl_module_spec=MultiRLModuleSpec(rl_module_specs={i: RLModuleSpec() for i in ids}),
+            model_config=DefaultModelConfig(fcnet_hiddens=hidden, fcnet_activation="tanh",
+                                            free_log_std=True))
+        .env_runners(num_env_runners=env_runners(config),
+                     num_envs_per_env_runner=config.n_envs)
+        .training(**training)
+        .callbacks(SafetyMetricsCallback)
+        .debugging(seed=config.seed)
+    )
+
+
+def train_rllib(config: TrainConfig, out: str | Path) -> dict[str, Any]:
+    """Train as ``config`` says on RLlib and write the outputs listed in the module docstring.
+
+    Ray is connected to ``config.ray_address`` (or started locally) for the run and shut down
+    afterwards unless it was running before. Returns the content of ``train_metrics.json``.
+    """
+    if config.backend != "rllib":
+        raise ConfigError(f"train_rllib needs backend 'rllib', got {config.backend!r}")
+    out = Path(out).resolve()  # RLlib checkpoints need absolute paths
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(config, out / "config.json")
+    torch.set_num_threads(config.torch_threads)
+    with ray_session(config.ray_address), warnings.catch_warnings():
+        # Uncertified steps are counted (training_safety), not warned once per episode.
+        warnings.simplefilter("ignore", ShieldWarning)
+        # RLlib registers its vector env with Gymnasium anew for each algorithm it builds.
+        warnings.filterwarnings("ignore", message=".*Overriding environment rllib-multi-agent")
+        register_env(ENV_NAME, make_env)
+        algo = algorithm_config(config).build_algo()
+        try:
+            return _train(algo, config, out)
+        finally:
+            algo.stop()
+
+
+def _train(algo: Algorithm, config: TrainConfig, out: Path) -> dict[str, Any]:
+    from tensorboardX import SummaryWriter
+
+    n_agents = len(FormationEnv(**config.env_kwargs).possible_agents)
+    writer = SummaryWriter(str(out / "tb" / "rllib_1"))
+    totals = EpisodeStats()
+    episodes: list[dict[str, Any]] = []
+    history: list[dict[str, Any]] = []
+    eval_env = FormationEnv(**config.env_kwargs)
+    next_eval = config.eval_freq or math.inf
+    next_checkpoint = config.checkpoint_freq or math.inf
+    bar = _progress(config, n_agents)
+    agent_steps = iterations = 0
+    start = time.perf_counter()
+    while agent_steps < config.timesteps:
+        result = algo.train()
+        iterations += 1
+        previous = agent_steps
+        agent_steps = int(result["num_env_steps_sampled_lifetime"]) * n_agents
+        bar.update(agent_steps - previous)
+        runners = result["env_runners"]
+        rollout = _iteration_stats(runners)
+        _add(totals, rollout)
+        ended = [{**record, "timesteps": agent_steps}
+                 for record in runners.get(f"{METRIC}/episodes", [])]
+        episodes.extend(ended)
+        _log_iteration(writer, result, rollout, totals, ended, agent_steps, config)
+        if agent_steps >= next_eval:
+            while next_eval <= agent_steps:
+                next_eval += config.eval_freq
+            history.append(_evaluate(algo, config, eval_env, agent_steps, writer))
+        if agent_steps >= next_checkpoint:
+            while next_checkpoint <= agent_steps:
+                next_checkpoint += config.checkpoint_freq
+            algo.save_to_path(str(out / "checkpoints" / f"checkpoint_{agent_steps}_steps"))
+    wall_s = time.perf_counter() - start
+    bar.close()
+    algo.save_to_path(str(out / "checkpoint"))
+    history.append(_evaluate(algo, config, eval_env, agent_steps, writer, final=True))
+    writer.close()
+    last = episodes[-LAST_EPISODES:]
+    env_steps = totals.steps
+    metrics: dict[str, Any] = {
+        "timesteps": agent_steps,
+        "env_steps": env_steps,
+        "episodes": len(episodes),
+        "contacts_during_training": totals.contacts,
+        "mean_return_last": float(np.mean([e["return"] for e in last])) if last else None,
+        "finish_rate_last": float(np.mean([e["finished"] for e in last])) if last else None,
+        "wall_s": wall_s,
+        "agent_steps_per_s": agent_steps / wall_s,
+        "env_steps_per_s": env_steps / wall_s,
+        "slots": max(env_runners(config), 1) * config.n_envs * n_agents,
+        "training_safety": totals.as_dict(),
+        "eval": history,
+        "final_eval": history[-1],
+        "versions": {"ccbf_env": __version__, "ray": ray.__version__,
+                     "torch": torch.__version__, "python": platform.python_version()},
+        "torch_threads": torch.get_num_threads(),
+        "backend": "rllib",
+        "iterations": iterations,
+        "env_runners": env_runners(config),
+        "policy_mapping": config.policy_mapping or "shared",
+    }
+    (out / "train_metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    (out / "episodes.json").write_text(json.dumps(episodes) + "\n")
+    title = (f"PPO (RLlib), {config.scenario}, shield {config.shield}"
+             f"{'' if config.correction_feedback else ', no correction feedback'}")
+    plot_learning_curves({config.shield: {"episodes": episodes, "eval": history}},
+                         out / "learning_curve.png", title=title)
+    return metrics
+
+
+def _iteration_stats(runners: dict[str, Any]) -> EpisodeStats:
+    """The safety totals the env runners logged in one training iteration."""
+    def get(key: str, default: float = 0.0) -> float:
+        return float(runners.get(f"{METRIC}/{key}", default))
+
+    return EpisodeStats(steps=int(get("steps")), contacts=int(get("contacts")),
+                        min_margin=get("min_margin", math.inf),
+                        certified_steps=int(get("certified")),
+                        intervened_steps=int(get("intervened")),
+                        correction_sum=get("correction"))
+
+
+def _add(totals: EpisodeStats, part: EpisodeStats) -> None:
+    totals.steps += part.steps
+    totals.contacts += part.contacts
+    totals.min_margin = min(totals.min_margin, part.min_margin)
+    totals.certified_steps += part.certified_steps
+    totals.intervened_steps += part.intervened_steps
+    totals.correction_sum += part.correction_sum
+
+
+def _evaluate(algo: Algorithm, config: TrainConfig, env: FormationEnv, agent_steps: int,
+              writer: Any, final: bool = False) -> dict[str, Any]:
+    """One evaluation of the current policy (deterministic), logged under ``eval/``."""
+    policy = RLlibPolicy({i: algo.get_module(i) for i in module_ids(config)})
+    records = policy_episodes(env, policy, config.eval_episodes,
+                              seed=config.seed + EVAL_SEED_OFFSET,
+                              masked=not config.correction_feedback)
+    summary = {"timesteps": agent_steps, "final": final, **summarize(records)}
+    for key, value in summary.items():
+        if key not in ("timesteps", "final", "episodes") and value is not None:
+            writer.add_scalar(f"eval/{key}", value, agent_steps)
+    return summary
+
+
+def _log_iteration(writer: Any, result: dict[str, Any], rollout: EpisodeStats,
+                   totals: EpisodeStats, ended: list[dict[str, Any]], agent_steps: int,
+                   config: TrainConfig) -> None:
+    """TensorBoard scalars of one iteration, with the SB3 backend's tags where they exist."""
+    if ended:
+        writer.add_scalar("rollout/ep_rew_mean", np.mean([e["return"] for e in ended]),
+                          agent_steps)
+        writer.add_scalar("rollout/ep_len_mean", np.mean([e["length"] for e in ended]),
+                          agent_steps)
+    stats = rollout.as_dict()
+    writer.add_scalar("safety/contacts_total", totals.contacts, agent_steps)
+    writer.add_scalar("safety/rollout_contacts", stats["contacts"], agent_steps)
+    if stats["min_margin"] is not None:
+        writer.add_scalar("safety/rollout_min_margin", stats["min_margin"], agent_steps)
+    for key in ("certified_fraction", "intervention_rate", "mean_correction"):
+        writer.add_scalar(f"safety/rollout_{key}", stats[key], agent_steps)
+    writer.add_scalar("time/iteration_s", result["time_this_iter_s"], agent_steps)
+    for module_id in module_ids(config):
+        learner = result.get("learners", {}).get(module_id, {})
+        for key in ("policy_loss", "vf_loss", "entropy"):
+            if key in learner:
+                writer.add_scalar(f"train/{module_id}/{key}", float(learner[key]), agent_steps)
+
+
+class _NoBar:
+    def update(self, n: int) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _progress(config: TrainConfig, n_agents: int) -> Any:
+    """A tqdm bar over agent-steps; training stops at the first whole iteration past
+    ``timesteps``."""
+    if not config.progress_bar:
+        return _NoBar()
+    from tqdm.auto import tqdm
+
+    batch = ppo_training(config)[0]["train_batch_size_per_learner"] * n_agents
+    return tqdm(total=-(-config.timesteps // batch) * batch, unit="step",
+                desc="training (rllib)", dynamic_ncols=True)
