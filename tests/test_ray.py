@@ -210,6 +210,19 @@ def test_eval_takes_an_rllib_checkpoint(ray_local: Any, tmp_path: Path) -> None:
     assert row["steps"] == 50 and row["policy"].startswith("rllib:path=")
 
 
+def test_settings_rllib_refuses_are_a_config_error(ray_local: Any, tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["train", "--backend", "rllib", "--timesteps", "100", "--n-envs", "1",
+            "--env-runners", "0", "--no-progress", "--out", str(tmp_path)]
+    config = tmp_path / "bad.toml"
+    config.write_text("[ppo]\nn_steps = 16\nbatch_size = 512\n")
+    assert main([*argv, "--config", str(config)]) == 2
+    assert "RLlib refused the training configuration" in capsys.readouterr().err
+    config.write_text("[ppo]\nn_steps = 16\nuse_sde = true\n")
+    assert main([*argv, "--config", str(config)]) == 2
+    assert "['use_sde'] have no RLlib equivalent" in capsys.readouterr().err
+
+
 # -- everywhere: configuration and missing Ray ---------------------------------------------------
 @pytest.mark.parametrize(("kwargs", "message"), [
     ({"env_runners": 2}, "need backend 'rllib'"),
@@ -248,3 +261,4 @@ def test_missing_ray_names_the_extra(monkeypatch: pytest.MonkeyPatch, tmp_path: 
 
     with pytest.raises(DependencyNotInstalled, match="ray"):
         load_rllib_policy(tmp_path)
+

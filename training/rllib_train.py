@@ -126,29 +126,32 @@ class RLlibFormationEnv(ParallelPettingZooEnv):
 
 
 class SafetyMetricsCallback(RLlibCallback):
-    """Logs the shield's safety record from inside every env runner.
+    """Logs the shield's safety record of every sampled step, from inside every env runner.
 
-    Per control period (reduced per training iteration): ``ccbf/steps``, ``ccbf/contacts``,
-    ``ccbf/certified``, ``ccbf/intervened``, ``ccbf/correction`` (sums) and
-    ``ccbf/min_margin`` (min); per finished episode, its record in ``ccbf/episodes``.
+    Once per ``sample()`` call, from the leader's infos of the returned episode chunks: sums
+    ``ccbf/steps``, ``ccbf/contacts``, ``ccbf/certified``, ``ccbf/intervened``,
+    ``ccbf/correction``, the minimum ``ccbf/min_margin``, and the record of every finished
+    episode in ``ccbf/episodes``. Nothing runs per step.
     """
 
-    def on_episode_step(self, *, episode: Any, metrics_logger: Any = None,
-                        **kwargs: Any) -> None:
-        """Log the safety summary of the step just taken."""
-        safety = episode.get_infos(-1)[LEADER_AGENT][SAFETY_KEY]
-        for key, value in (("steps", 1), ("contacts", safety["contact_events"]),
-                           ("certified", int(safety["certified"])),
-                           ("intervened", int(safety["intervened"])),
-                           ("correction", safety["correction"])):
+    def on_sample_end(self, *, metrics_logger: Any = None, samples: Any = (),
+                      **kwargs: Any) -> None:
+        """Log the safety totals of the chunks just sampled and their finished episodes."""
+        part = EpisodeStats()
+        for episode in samples:
+            infos = episode.agent_episodes[LEADER_AGENT].get_infos()
+            # infos[0] is the reset's, or the previous chunk's last step (counted there).
+            for info in infos[1:]:
+                part.update(info[SAFETY_KEY])
+            if episode.is_done:
+                metrics_logger.log_value(f"{METRIC}/episodes", infos[-1][EPISODE_KEY],
+                                         reduce="item_series")
+        for key, value in (("steps", part.steps), ("contacts", part.contacts),
+                           ("certified", part.certified_steps),
+                           ("intervened", part.intervened_steps),
+                           ("correction", part.correction_sum)):
             metrics_logger.log_value(f"{METRIC}/{key}", value, reduce="sum")
-        metrics_logger.log_value(f"{METRIC}/min_margin", safety["min_margin"], reduce="min")
-
-    def on_episode_end(self, *, episode: Any, metrics_logger: Any = None,
-                       **kwargs: Any) -> None:
-        """Log the finished episode's record."""
-        record = episode.get_infos(-1)[LEADER_AGENT][EPISODE_KEY]
-        metrics_logger.log_value(f"{METRIC}/episodes", record, reduce="item_series")
+        metrics_logger.log_value(f"{METRIC}/min_margin", part.min_margin, reduce="min")
 
 
 def make_env(env_config: dict[str, Any]) -> RLlibFormationEnv:
@@ -244,7 +247,10 @@ def train_rllib(config: TrainConfig, out: str | Path) -> dict[str, Any]:
         # RLlib registers its vector env with Gymnasium anew for each algorithm it builds.
         warnings.filterwarnings("ignore", message=".*Overriding environment rllib-multi-agent")
         register_env(ENV_NAME, make_env)
-        algo = algorithm_config(config).build_algo()
+        try:
+            algo = algorithm_config(config).build_algo()
+        except ValueError as exc:  # RLlib's validation of the settings (batch sizes, ...)
+            raise ConfigError(f"RLlib refused the training configuration: {exc}") from exc
         try:
             return _train(algo, config, out)
         finally:
