@@ -62,7 +62,7 @@ def rllib_round(iterations: int, runners: int) -> dict[str, float]:
     config = TrainConfig(backend="rllib", env_runners=runners,
                          n_envs=COPIES // max(runners, 1), progress_bar=False)
     register_env(ENV_NAME, make_env)
-    algo = algorithm_config(config).build_algo()
+    algo = algorithm_config(config).build_algo()  # env_runners is explicit here
     try:
         first = algo.train()
         steps0 = first["num_env_steps_sampled_lifetime"]

@@ -129,14 +129,14 @@ def test_rllib_training_outputs_and_safety_record(ray_local: Any, tmp_path: Path
     from training.safety import policy_episodes, summarize
 
     out, metrics = _tiny_train(tmp_path, "shared", "--eval-freq", "384",
-                               "--checkpoint-freq", "768")
+                               "--checkpoint-freq", "768", "--env-runners", "1")
     for name in ("train_metrics.json", "learning_curve.png", "config.json", "episodes.json"):
         assert (out / name).is_file(), name
     # one iteration = 64 control periods x 2 copies x 3 robots = 384 agent-steps
     assert metrics["timesteps"] == 3 * 384 and metrics["iterations"] == 3
     assert metrics["env_steps"] == 3 * 128  # the shield's per-step log covers every step
     assert metrics["training_safety"]["length"] == metrics["env_steps"]
-    assert metrics["slots"] == 6 and metrics["backend"] == "rllib"
+    assert metrics["slots"] == 6 and metrics["backend"] == "rllib" and metrics["env_runners"] == 1
     episodes = json.loads((out / "episodes.json").read_text())
     assert len(episodes) == metrics["episodes"] == 2  # 2 copies x one 100-step episode
     assert sum(e["contacts"] for e in episodes) <= metrics["contacts_during_training"]
@@ -182,6 +182,7 @@ def test_rllib_per_role_policies(ray_local: Any, tmp_path: Path) -> None:
     out, metrics = _tiny_train(tmp_path, "roles", "--policy-mapping", "per_role",
                                "--eval-freq", "0", "--checkpoint-freq", "0")
     assert metrics["policy_mapping"] == "per_role"
+    assert metrics["env_runners"] == 2  # the default on the 2-CPU instance
     policy = load_rllib_policy(out / "checkpoint")
     assert set(policy.modules) == {"leader", "follower"}
     env = FormationEnv(scenario="paper", max_cycles=100)
@@ -194,7 +195,7 @@ def test_rllib_per_role_policies(ray_local: Any, tmp_path: Path) -> None:
                 {Columns.OBS: torch.from_numpy(observations[agent][None])})[
                 Columns.ACTION_DIST_INPUTS]
         mean = np.clip(logits.numpy()[0, :2], -1, 1)
-        np.testing.assert_allclose(actions[agent], mean, rtol=1e-6)
+        np.testing.assert_allclose(actions[agent], mean, atol=1e-6)  # batching reorders sums
     leader, follower = (policy.modules[i].state_dict() for i in ("leader", "follower"))
     assert any(not torch.equal(leader[k], follower[k]) for k in leader)  # two policies
 
@@ -221,6 +222,20 @@ def test_settings_rllib_refuses_are_a_config_error(ray_local: Any, tmp_path: Pat
     config.write_text("[ppo]\nn_steps = 16\nuse_sde = true\n")
     assert main([*argv, "--config", str(config)]) == 2
     assert "['use_sde'] have no RLlib equivalent" in capsys.readouterr().err
+
+
+def test_env_runners_are_checked_against_the_cluster(ray_local: Any, tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    from training.rllib_train import DEFAULT_ENV_RUNNERS, resolve_env_runners
+
+    rllib = TrainConfig(backend="rllib")
+    assert resolve_env_runners(rllib, 1.0).env_runners == 1
+    assert resolve_env_runners(rllib, 64.0).env_runners == DEFAULT_ENV_RUNNERS
+    assert resolve_env_runners(TrainConfig(backend="rllib", env_runners=0), 1.0).env_runners == 0
+    # Ray would wait forever for a third CPU; the command refuses at once instead.
+    assert main(["train", "--backend", "rllib", "--env-runners", "3", "--no-progress",
+                 "--out", str(tmp_path)]) == 2
+    assert "--env-runners 3 needs 3 CPUs" in capsys.readouterr().err
 
 
 # -- everywhere: configuration and missing Ray ---------------------------------------------------

@@ -78,7 +78,8 @@ class TrainConfig:
     device : torch device.
     progress_bar : show a tqdm progress bar.
     env_runners : RLlib only: env runner processes, each with ``n_envs`` env copies and their
-        shields (0: sample in the driver; None: ``training.rllib_train.DEFAULT_ENV_RUNNERS``).
+        shields (0: sample in the driver; None: ``training.rllib_train.DEFAULT_ENV_RUNNERS``,
+        2, or the Ray cluster's CPUs if fewer).
     policy_mapping : RLlib only: ``"shared"`` (one policy for every robot, the default) or
         ``"per_role"`` (a ``leader`` policy for agent_0 and a ``follower`` policy for the rest).
     ray_address : RLlib only: the Ray cluster (``auto``, ``HOST:6379``, ``ray://HOST:10001``;
@@ -260,8 +261,9 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
                         help="output folder (default: runs/train/<shield>-seed<S>)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--env-runners", type=int, default=None, metavar="R",
-                        help="rllib: env runner processes, each with --n-envs env copies; 0 "
-                             "samples in the driver (default: 1)")
+                        help="rllib: env runner processes (one CPU each), each with --n-envs "
+                             "env copies; 0 samples in the driver (default: 2, at most the "
+                             "cluster's CPUs)")
     parser.add_argument("--policy-mapping", choices=POLICY_MAPPINGS, default=None,
                         help="rllib: one policy shared by every robot, or leader / follower "
                              "policies (default: shared)")

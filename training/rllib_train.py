@@ -36,6 +36,7 @@ import math
 import platform
 import time
 import warnings
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -69,7 +70,7 @@ from training.safety import (
 )
 
 ENV_NAME = "ccbf_env/formation-v0-rllib"
-DEFAULT_ENV_RUNNERS = 1
+DEFAULT_ENV_RUNNERS = 2  # at most the cluster's CPUs; on 2 cores as fast as 0 and 1.4x 1
 EPISODE_KEY = "episode_record"  # the leader's info at an episode's last step
 METRIC = "ccbf"  # prefix of the safety metrics the env runners log
 # SB3 PPO keyword -> RLlib PPOConfig.training keyword, for the ones that are the same thing
@@ -179,6 +180,24 @@ def env_runners(config: TrainConfig) -> int:
     return DEFAULT_ENV_RUNNERS if config.env_runners is None else config.env_runners
 
 
+def resolve_env_runners(config: TrainConfig, cluster_cpus: float) -> TrainConfig:
+    """``config`` with ``env_runners`` set: the given number, or :data:`DEFAULT_ENV_RUNNERS`
+    capped at the cluster's CPUs.
+
+    Raises
+    ------
+    ConfigError
+        If more env runners are asked for than the cluster has CPUs (each takes one; Ray would
+        wait for them forever).
+    """
+    if config.env_runners is None:
+        return replace(config, env_runners=int(min(DEFAULT_ENV_RUNNERS, cluster_cpus)))
+    if config.env_runners > cluster_cpus:
+        raise ConfigError(f"--env-runners {config.env_runners} needs {config.env_runners} CPUs "
+                          f"(one per env runner); the Ray cluster has {cluster_cpus:g}")
+    return config
+
+
 def ppo_training(config: TrainConfig) -> tuple[dict[str, Any], list[int]]:
     """``PPOConfig.training`` keywords and the hidden layer sizes from the SB3 names of
     ``config.ppo_kwargs``.
@@ -233,15 +252,18 @@ def train_rllib(config: TrainConfig, out: str | Path) -> dict[str, Any]:
     """Train as ``config`` says on RLlib and write the outputs listed in the module docstring.
 
     Ray is connected to ``config.ray_address`` (or started locally) for the run and shut down
-    afterwards unless it was running before. Returns the content of ``train_metrics.json``.
+    afterwards unless it was running before; ``env_runners`` is resolved against the cluster
+    (:func:`resolve_env_runners`) and saved so in ``config.json``. Returns the content of
+    ``train_metrics.json``.
     """
     if config.backend != "rllib":
         raise ConfigError(f"train_rllib needs backend 'rllib', got {config.backend!r}")
     out = Path(out).resolve()  # RLlib checkpoints need absolute paths
-    out.mkdir(parents=True, exist_ok=True)
-    save_config(config, out / "config.json")
     torch.set_num_threads(config.torch_threads)
     with ray_session(config.ray_address), warnings.catch_warnings():
+        config = resolve_env_runners(config, ray.cluster_resources().get("CPU", 0.0))
+        out.mkdir(parents=True, exist_ok=True)
+        save_config(config, out / "config.json")
         # Uncertified steps are counted (training_safety), not warned once per episode.
         warnings.simplefilter("ignore", ShieldWarning)
         # RLlib registers its vector env with Gymnasium anew for each algorithm it builds.
