@@ -4,9 +4,10 @@
 the shield and prints a summary; ``--out DIR`` saves ``summary.json`` (with the resolved
 configuration, the version and the seed) and ``--gif`` a rendered ``rollout.gif`` there.
 ``ccbf demo`` reproduces the paper's demo under every shield (:mod:`ccbf_env.demo`).
-``ccbf train`` trains a policy with stable-baselines3 through the shield
-(:mod:`training.config`; torch and SB3 are imported only when it runs).
-``ccbf eval`` compares shields and policies over scenarios and seeds (:mod:`training.evaluate`).
+``ccbf train`` trains a policy with stable-baselines3, or RLlib with ``--backend rllib``, through
+the shield (:mod:`training.config`; torch, SB3 and Ray are imported only when it runs).
+``ccbf eval`` compares shields and policies over scenarios and seeds (:mod:`training.evaluate`),
+locally or as Ray tasks (``--backend ray``).
 
 Exit codes: 0 success, 2 usage or configuration error (one line on stderr).
 """

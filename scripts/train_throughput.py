@@ -95,7 +95,8 @@ def markdown(report: dict[str, Any]) -> str:
     lines = ["| backend | env runners | env copies | agent-steps/s (median) | runs |",
              "|---|---|---|---|---|"]
     for entry in report["configurations"].values():
-        lines.append(f"| {entry['backend']} | {entry['env_runners']} | {COPIES} | "
+        runners = "-" if entry["env_runners"] is None else entry["env_runners"]
+        lines.append(f"| {entry['backend']} | {runners} | {COPIES} | "
                      f"{entry['median_agent_steps_per_s']:.0f} | "
                      f"{', '.join(f'{v:.0f}' for v in entry['agent_steps_per_s'])} |")
     one = report["configurations"]["rllib-1"]
