@@ -117,7 +117,7 @@ def load_rllib_policy(path: str | Path, deterministic: bool = True) -> RLlibPoli
     except ImportError as exc:
         raise DependencyNotInstalled(f"loading an RLlib checkpoint needs ray[rllib] and torch: "
                                      f"{RAY_INSTALL}") from exc
-    path = Path(path)
+    path = Path(path).resolve()  # RLlib reads checkpoints by URI: a relative path has none
     folder = path / MODULES_IN_CHECKPOINT if (path / MODULES_IN_CHECKPOINT).is_dir() else path
     if not (folder / "class_and_ctor_args.pkl").is_file():
         raise ConfigError(f"no RLlib checkpoint at {str(path)!r} (expected "

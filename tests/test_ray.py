@@ -200,15 +200,17 @@ def test_rllib_per_role_policies(ray_local: Any, tmp_path: Path) -> None:
     assert any(not torch.equal(leader[k], follower[k]) for k in leader)  # two policies
 
 
-def test_eval_takes_an_rllib_checkpoint(ray_local: Any, tmp_path: Path) -> None:
-    out, _ = _tiny_train(tmp_path, "ckpt", "--eval-freq", "0", "--checkpoint-freq", "0",
-                         "--env-runners", "0")
+def test_eval_takes_an_rllib_checkpoint(ray_local: Any, tmp_path: Path,
+                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    _tiny_train(tmp_path, "ckpt", "--eval-freq", "0", "--checkpoint-freq", "0",
+                "--env-runners", "0")
+    monkeypatch.chdir(tmp_path)  # a relative path, as a user types it (RLlib wants URIs)
     argv = ["eval", "--scenarios", "paper:max_cycles=50", "--shields", "collaborative",
-            "--policies", f"rllib:path={out / 'checkpoint'}", "--seeds", "1", "--no-plots",
-            "--no-progress", "--out", str(tmp_path / "eval")]
+            "--policies", "rllib:path=ckpt/checkpoint", "--seeds", "1", "--no-plots",
+            "--no-progress", "--out", "eval"]
     assert main(argv) == 0
     row = json.loads((tmp_path / "eval" / "results.json").read_text())["episodes"][0]
-    assert row["steps"] == 50 and row["policy"].startswith("rllib:path=")
+    assert row["steps"] == 50 and row["policy"] == "rllib:path=ckpt/checkpoint"
 
 
 def test_settings_rllib_refuses_are_a_config_error(ray_local: Any, tmp_path: Path,
