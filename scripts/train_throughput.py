@@ -7,11 +7,12 @@ defaults of ``training.config`` (256 control periods x 4 env copies x 3 robots =
 agent-steps per rollout, 5 epochs of minibatches of 512): SB3 in this process, and RLlib with 0,
 1 and 2 env runners (4 env copies in all). After one warm-up rollout, ``--iterations`` rollouts
 (SB3 ``learn``, RLlib ``algo.train()``) are timed; the rounds are interleaved and the medians
-reported. For RLlib the env-runner sampling time and the learner update time of each iteration
-are kept too: they give the estimate for K env runners on a cluster (the shield runs per env
-copy, so sampling scales with K; the learner does not):
+reported. For RLlib one batch is then sampled alone, and the rest of an iteration's time is
+the serial part (learner update, weight sync, metrics); they give the estimate for K env
+runners on a cluster (the shield runs per env copy, so sampling scales with K; the serial part
+does not):
 
-    throughput(K) = 1 / (1 / (K * sampling rate of one runner) + 1 / learner rate)
+    throughput(K) = 1 / (1 / (K * sampling rate of one runner) + 1 / serial rate)
 
 Writes ``train_throughput.json`` and ``train_throughput.md`` to ``--out``.
 """
@@ -53,40 +54,49 @@ def sb3_round(iterations: int) -> dict[str, float]:
 
 
 def rllib_round(iterations: int, runners: int) -> dict[str, float]:
-    """Agent-steps/s of ``iterations`` RLlib PPO iterations, and the sampling/learner rates."""
-    from ray.tune.registry import register_env
+    """Agent-steps/s of ``iterations`` RLlib PPO iterations, and its parallel / serial split.
 
+    After the timed iterations one more batch is sampled alone (every runner at once, the
+    episodes returned to the driver as in training): its rate is the parallel part; the rest
+    of an iteration's wall time (learner update, weight sync, metrics) is the serial part.
+    """
     from training.config import TrainConfig
-    from training.rllib_train import ENV_NAME, algorithm_config, make_env
+    from training.rllib_train import build_algorithm
 
     config = TrainConfig(backend="rllib", env_runners=runners,
                          n_envs=COPIES // max(runners, 1), progress_bar=False)
-    register_env(ENV_NAME, make_env)
-    algo = algorithm_config(config).build_algo()  # env_runners is explicit here
+    algo = build_algorithm(config)
     try:
         first = algo.train()
-        steps0 = first["num_env_steps_sampled_lifetime"]
-        sampling = learning = 0.0
         start = time.perf_counter()
         for _ in range(iterations):
             result = algo.train()
-            sampling += result["timers"]["env_runner_sampling_timer"]
-            learning += result["timers"]["learner_update_timer"]
         wall = time.perf_counter() - start
-        agent_steps = (result["num_env_steps_sampled_lifetime"] - steps0) * N_AGENTS
+        batch = (result["num_env_steps_sampled_lifetime"]
+                 - first["num_env_steps_sampled_lifetime"]) * N_AGENTS / iterations
+        per_runner = int(batch) // max(runners, 1)
+        start = time.perf_counter()
+        if runners:
+            chunks = algo.env_runner_group.foreach_env_runner(
+                lambda runner: runner.sample(num_timesteps=per_runner, explore=True),
+                local_env_runner=False)
+            episodes = [episode for chunk in chunks for episode in chunk]
+        else:
+            episodes = algo.env_runner.sample(num_timesteps=per_runner, explore=True)
+        sample_wall = time.perf_counter() - start
+        sampled = sum(episode.agent_steps() for episode in episodes)
     finally:
         algo.stop()
-    # The timers are moving averages; per iteration they are close to the last iteration's.
-    per_iteration = agent_steps / iterations
-    return {"agent_steps_per_s": agent_steps / wall,
-            "sampling_agent_steps_per_s": per_iteration / (sampling / iterations),
-            "learner_agent_steps_per_s": per_iteration / (learning / iterations)}
+    serial_s = wall / iterations - batch * sample_wall / sampled
+    return {"agent_steps_per_s": batch * iterations / wall,
+            "sampling_agent_steps_per_s_per_runner": sampled / sample_wall / max(runners, 1),
+            "serial_agent_steps_per_s": batch / serial_s}
 
 
-def cluster_estimate(sampling_per_runner: float, learner: float) -> list[dict[str, float]]:
-    """Agent-steps/s with K env runners: sampling in parallel, one learner update after it."""
+def cluster_estimate(sampling_per_runner: float, serial: float) -> list[dict[str, float]]:
+    """Agent-steps/s with K env runners: sampling in parallel, then the serial part."""
     return [{"env_runners": k,
-             "agent_steps_per_s": 1.0 / (1.0 / (k * sampling_per_runner) + 1.0 / learner)}
+             "agent_steps_per_s": 1.0 / (1.0 / (k * sampling_per_runner) + 1.0 / serial)}
             for k in CLUSTER_SIZES]
 
 
@@ -101,9 +111,10 @@ def markdown(report: dict[str, Any]) -> str:
                      f"{', '.join(f'{v:.0f}' for v in entry['agent_steps_per_s'])} |")
     one = report["configurations"]["rllib-1"]
     lines += ["", f"RLlib with one env runner: sampling {one['median_sampling']:.0f} "
-              f"agent-steps/s, learner update {one['median_learner']:.0f} agent-steps/s "
+              f"agent-steps/s (one batch sampled alone), the rest of an iteration (learner "
+              f"update, weight sync, metrics) {one['median_serial']:.0f} agent-steps/s "
               f"(medians). Estimate for K env runners, "
-              f"1 / (1 / (K x {one['median_sampling']:.0f}) + 1 / {one['median_learner']:.0f}):",
+              f"1 / (1 / (K x {one['median_sampling']:.0f}) + 1 / {one['median_serial']:.0f}):",
               "", "| K | agent-steps/s (estimate) |", "|---|---|"]
     lines += [f"| {row['env_runners']} | {row['agent_steps_per_s']:.0f} |"
               for row in report["cluster_estimate"]]
@@ -139,10 +150,10 @@ def main() -> None:
             "median_agent_steps_per_s": statistics.median(r["agent_steps_per_s"]
                                                           for r in rounds)}
         if backend == "rllib":
-            entry["median_sampling"] = statistics.median(r["sampling_agent_steps_per_s"]
-                                                         for r in rounds)
-            entry["median_learner"] = statistics.median(r["learner_agent_steps_per_s"]
-                                                        for r in rounds)
+            entry["median_sampling"] = statistics.median(
+                r["sampling_agent_steps_per_s_per_runner"] for r in rounds)
+            entry["median_serial"] = statistics.median(r["serial_agent_steps_per_s"]
+                                                       for r in rounds)
         configurations[name] = entry
     one = configurations["rllib-1"]
     report = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
@@ -154,7 +165,7 @@ def main() -> None:
               "ratio_rllib1_to_sb3": one["median_agent_steps_per_s"]
               / configurations["sb3"]["median_agent_steps_per_s"],
               "cluster_estimate": cluster_estimate(one["median_sampling"],
-                                                   one["median_learner"])}
+                                                   one["median_serial"])}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "train_throughput.json").write_text(json.dumps(report, indent=1) + "\n")
     (args.out / "train_throughput.md").write_text(markdown(report))

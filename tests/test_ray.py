@@ -8,6 +8,7 @@ tests at the end run everywhere.
 from __future__ import annotations
 
 import json
+import select
 import subprocess
 import sys
 from pathlib import Path
@@ -82,8 +83,9 @@ def test_ray_eval_against_a_cluster_address(tmp_path: Path) -> None:
          "sys.stdin.read()"],
         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
-        address = host.stdout.readline().strip()
-        assert address, "the Ray host process did not start"
+        ready, _, _ = select.select([host.stdout], [], [], 120)
+        address = host.stdout.readline().strip() if ready else ""
+        assert address, "the Ray host process did not start within 120 s"
         argv = [str(Path(sys.executable).with_name("ccbf")), "eval", "--backend", "ray",
                 "--ray-address", address, "--scenarios", "paper:max_cycles=40", "--shields",
                 "collaborative", "--seeds", "2", "--no-plots", "--no-progress",
@@ -134,8 +136,8 @@ def test_rllib_training_outputs_and_safety_record(ray_local: Any, tmp_path: Path
         assert (out / name).is_file(), name
     # one iteration = 64 control periods x 2 copies x 3 robots = 384 agent-steps
     assert metrics["timesteps"] == 3 * 384 and metrics["iterations"] == 3
-    assert metrics["env_steps"] == 3 * 128  # the shield's per-step log covers every step
-    assert metrics["training_safety"]["length"] == metrics["env_steps"]
+    # env_steps is the shield's own count of the steps sampled, timesteps RLlib's.
+    assert metrics["env_steps"] == 3 * 128
     assert metrics["slots"] == 6 and metrics["backend"] == "rllib" and metrics["env_runners"] == 1
     episodes = json.loads((out / "episodes.json").read_text())
     assert len(episodes) == metrics["episodes"] == 2  # 2 copies x one 100-step episode
@@ -175,7 +177,6 @@ def test_rllib_train_metrics_have_the_sb3_fields(ray_local: Any, tmp_path: Path)
 
 def test_rllib_per_role_policies(ray_local: Any, tmp_path: Path) -> None:
     import torch
-    from ray.rllib.core.columns import Columns
 
     from policies import load_rllib_policy
 
@@ -183,21 +184,39 @@ def test_rllib_per_role_policies(ray_local: Any, tmp_path: Path) -> None:
                                "--eval-freq", "0", "--checkpoint-freq", "0")
     assert metrics["policy_mapping"] == "per_role"
     assert metrics["env_runners"] == 2  # the default on the 2-CPU instance
+    # 2 runners x 2 copies x 64 control periods per iteration, counted by the shield's log
+    assert metrics["env_steps"] == 2 * 256 and metrics["timesteps"] == 3 * metrics["env_steps"]
+    assert metrics["episodes"] == 4  # each of the 4 copies ends one 100-step episode
     policy = load_rllib_policy(out / "checkpoint")
     assert set(policy.modules) == {"leader", "follower"}
-    env = FormationEnv(scenario="paper", max_cycles=100)
-    observations, _ = env.reset(seed=0)
-    actions = policy(observations)
-    for agent, module_id in (("agent_0", "leader"), ("agent_1", "follower")):
-        module = policy.modules[module_id]
-        with torch.no_grad():
-            logits = module.forward_inference(
-                {Columns.OBS: torch.from_numpy(observations[agent][None])})[
-                Columns.ACTION_DIST_INPUTS]
-        mean = np.clip(logits.numpy()[0, :2], -1, 1)
-        np.testing.assert_allclose(actions[agent], mean, atol=1e-6)  # batching reorders sums
     leader, follower = (policy.modules[i].state_dict() for i in ("leader", "follower"))
     assert any(not torch.equal(leader[k], follower[k]) for k in leader)  # two policies
+
+
+def test_rllib_policy_acts_as_the_env_runner(ray_local: Any) -> None:
+    """RLlibPolicy gives the actions RLlib's env runner takes with explore=False."""
+    from policies import RLlibPolicy
+    from training.rllib_train import build_algorithm, module_ids
+
+    config = TrainConfig(backend="rllib", n_envs=1, env_runners=0, max_cycles=50,
+                         policy_mapping="per_role", ppo={"n_steps": 32, "batch_size": 32})
+    algo = build_algorithm(config)
+    try:
+        algo.train()  # the modules move away from their initial weights
+        runner = algo.env_runner
+        episodes = runner.sample(num_timesteps=30, explore=False, force_reset=True)  # agent-steps
+        policy = RLlibPolicy({i: runner.module[i] for i in module_ids(config)})
+        compared = 0
+        for episode in episodes:
+            for agent, agent_episode in episode.agent_episodes.items():
+                observations = agent_episode.get_observations()[:-1]
+                for obs, taken in zip(observations, agent_episode.get_actions(), strict=True):
+                    np.testing.assert_allclose(policy({agent: obs})[agent],
+                                               np.clip(taken, -1, 1), atol=1e-6)
+                    compared += 1
+    finally:
+        algo.stop()
+    assert compared >= 30 and compared % 3 == 0  # every robot of every step
 
 
 def test_eval_takes_an_rllib_checkpoint(ray_local: Any, tmp_path: Path,

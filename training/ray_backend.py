@@ -3,23 +3,26 @@
 Ray is the optional extra ``ccbf-env[ray]``; it is imported only here and in
 :mod:`training.rllib_train`, and only when a Ray backend runs.
 
-:func:`ray_session` connects to a cluster (``address``: ``"auto"``, ``"HOST:6379"`` or a
-``ray://`` client address, or the ``RAY_ADDRESS`` environment variable) or starts a local
-instance on this machine's CPUs when none is given, and shuts down only what it started. Every
-node of a cluster needs the same ccbf-env installed (``pip install "ccbf-env[ray]"``), since
-workers import ``ccbf_env``, ``policies`` and ``training`` by name.
+:func:`ray_session` calls ``ray.init(address)`` and shuts down only what it started:
+``"auto"`` (the cluster this node belongs to), ``"HOST:6379"``, a ``ray://`` client address or
+``"local"`` (a new instance on this machine's CPUs); None is Ray's default (``RAY_ADDRESS``, else
+a cluster ``ray start`` runs on this machine, else a new local instance). Every node of a
+cluster needs the same ccbf-env installed (``pip install "ccbf-env[ray]"``), since workers
+import ``ccbf_env``, ``policies`` and ``training`` by name.
 """
 
 from __future__ import annotations
 
 import logging
+import socket
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any, TypeVar
 
-from ccbf_env.errors import DependencyNotInstalled
+from ccbf_env.errors import ConfigError, DependencyNotInstalled
 
 RAY_INSTALL = 'pip install torch==2.13.0 && pip install "ccbf-env[ray]"'
+CONNECT_TIMEOUT_S = 5.0  # to reach a HOST:PORT address before Ray's own (minutes-long) retries
 
 Job = TypeVar("Job")
 
@@ -35,19 +38,45 @@ def import_ray() -> Any:
 
 @contextmanager
 def ray_session(address: str | None = None) -> Iterator[Any]:
-    """Ray connected to ``address`` (None: ``RAY_ADDRESS`` or a new local instance).
+    """Ray connected to ``address`` (module docstring), shut down afterwards if started here.
 
-    An already initialised Ray (a user's own ``ray.init``) is used as it is and left running.
+    Raises
+    ------
+    ConfigError
+        If ``address`` is malformed, nothing answers at a ``HOST:PORT`` address, or Ray is
+        already initialised in this process and ``address`` is given (an initialised Ray, a
+        user's own ``ray.init``, is used as it is when ``address`` is None).
     """
     ray = import_ray()
     if ray.is_initialized():
+        if address is not None:
+            raise ConfigError(f"Ray is already initialised in this process; cannot connect to "
+                              f"{address!r} (pass no address, or ray.shutdown() first)")
         yield ray
         return
-    ray.init(address=address, include_dashboard=False, logging_level=logging.WARNING)
+    _check_reachable(address)
+    try:
+        ray.init(address=address, include_dashboard=False, logging_level=logging.WARNING)
+    except (ValueError, ConnectionError) as exc:
+        raise ConfigError(f"cannot start or join Ray at {address!r}: {exc}") from exc
     try:
         yield ray
     finally:
         ray.shutdown()
+
+
+def _check_reachable(address: str | None) -> None:
+    """Fail fast when a ``HOST:PORT`` address has nothing listening."""
+    if address is None or "://" in address or ":" not in address:
+        return
+    host, _, port = address.rpartition(":")
+    if not port.isdigit():
+        raise ConfigError(f"Ray address {address!r}: the port must be a number")
+    try:
+        socket.create_connection((host, int(port)), timeout=CONNECT_TIMEOUT_S).close()
+    except OSError as exc:
+        raise ConfigError(f"no Ray cluster answers at {address!r} ({exc.strerror or exc}); start "
+                          f"one with `ray start --head` or use --ray-address auto") from exc
 
 
 def run_tasks(function: Callable[[Job], dict[str, Any]], jobs: Sequence[Job],

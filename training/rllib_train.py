@@ -198,13 +198,20 @@ def resolve_env_runners(config: TrainConfig, cluster_cpus: float) -> TrainConfig
     return config
 
 
+def n_agents(config: TrainConfig) -> int:
+    """Robots of the configured env."""
+    return len(FormationEnv(**config.env_kwargs).possible_agents)
+
+
 def ppo_training(config: TrainConfig) -> tuple[dict[str, Any], list[int]]:
     """``PPOConfig.training`` keywords and the hidden layer sizes from the SB3 names of
     ``config.ppo_kwargs``.
 
-    ``n_steps`` (control periods per env copy and rollout) becomes the train batch of
-    ``n_steps * n_envs * max(env_runners, 1)`` env steps, so a rollout holds as many agent-steps
-    as the SB3 backend's; ``policy_kwargs.net_arch`` the policy and value networks' layers.
+    Batches count agent-steps (``count_steps_by="agent_steps"``, set in
+    :func:`algorithm_config`), the unit of RLlib's per-module minibatches and of SB3's
+    ``batch_size``: ``n_steps`` (control periods per env copy and rollout) becomes the train
+    batch of ``n_steps * n_envs * max(env_runners, 1) * n_agents`` agent-steps, as many as an SB3
+    rollout holds; ``policy_kwargs.net_arch`` the policy and value networks' layers.
 
     Raises
     ------
@@ -219,7 +226,7 @@ def ppo_training(config: TrainConfig) -> tuple[dict[str, Any], list[int]]:
         raise ConfigError(f"[ppo] settings {unknown} have no RLlib equivalent; the rllib "
                           f"backend takes {['n_steps', 'policy_kwargs', *PPO_NAMES]}")
     training = {"train_batch_size_per_learner": n_steps * config.n_envs
-                * max(env_runners(config), 1),
+                * max(env_runners(config), 1) * n_agents(config),
                 "use_kl_loss": False, "vf_clip_param": math.inf,
                 "vf_loss_coeff": 0.5, "grad_clip": 0.5, "grad_clip_by": "global_norm"}
     training.update({PPO_NAMES[key]: value for key, value in ppo.items()})
@@ -235,17 +242,49 @@ def algorithm_config(config: TrainConfig) -> PPOConfig:
         PPOConfig()
         .environment(ENV_NAME, env_config=env_config)
         .multi_agent(policies=set(ids), policy_mapping_fn=(
-            policy_mapping_fn if config.policy_mapping == "per_role" else shared_mapping_fn))
+            policy_mapping_fn if config.policy_mapping == "per_role" else shared_mapping_fn),
+            count_steps_by="agent_steps")
         .rl_module(
             rl_module_spec=MultiRLModuleSpec(rl_module_specs={i: RLModuleSpec() for i in ids}),
             model_config=DefaultModelConfig(fcnet_hiddens=hidden, fcnet_activation="tanh",
                                             free_log_std=True))
         .env_runners(num_env_runners=env_runners(config),
                      num_envs_per_env_runner=config.n_envs)
+        .learners(num_gpus_per_learner=_learner_gpus(config.device))
         .training(**training)
         .callbacks(SafetyMetricsCallback)
         .debugging(seed=config.seed)
     )
+
+
+def _learner_gpus(device: str) -> int:
+    """GPUs of the (local) learner for a torch device name: ``cpu``, ``cuda[:i]`` or ``auto``."""
+    if device == "cpu":
+        return 0
+    if device.startswith("cuda"):
+        return 1
+    if device == "auto":
+        return int(torch.cuda.is_available())
+    raise ConfigError(f"device must be cpu, cuda, cuda:<i> or auto for the rllib backend, got "
+                      f"{device!r}")
+
+
+def build_algorithm(config: TrainConfig) -> Algorithm:
+    """The RLlib PPO algorithm of ``config`` on the running Ray (the env registered first).
+
+    Raises
+    ------
+    ConfigError
+        If RLlib's own validation refuses the settings (batch sizes, ...).
+    """
+    register_env(ENV_NAME, make_env)
+    with warnings.catch_warnings():
+        # RLlib registers its vector env with Gymnasium anew for each algorithm it builds.
+        warnings.filterwarnings("ignore", message=".*Overriding environment rllib-multi-agent")
+        try:
+            return algorithm_config(config).build_algo()
+        except ValueError as exc:
+            raise ConfigError(f"RLlib refused the training configuration: {exc}") from exc
 
 
 def train_rllib(config: TrainConfig, out: str | Path) -> dict[str, Any]:
@@ -266,13 +305,7 @@ def train_rllib(config: TrainConfig, out: str | Path) -> dict[str, Any]:
         save_config(config, out / "config.json")
         # Uncertified steps are counted (training_safety), not warned once per episode.
         warnings.simplefilter("ignore", ShieldWarning)
-        # RLlib registers its vector env with Gymnasium anew for each algorithm it builds.
-        warnings.filterwarnings("ignore", message=".*Overriding environment rllib-multi-agent")
-        register_env(ENV_NAME, make_env)
-        try:
-            algo = algorithm_config(config).build_algo()
-        except ValueError as exc:  # RLlib's validation of the settings (batch sizes, ...)
-            raise ConfigError(f"RLlib refused the training configuration: {exc}") from exc
+        algo = build_algorithm(config)
         try:
             return _train(algo, config, out)
         finally:
@@ -282,7 +315,7 @@ def train_rllib(config: TrainConfig, out: str | Path) -> dict[str, Any]:
 def _train(algo: Algorithm, config: TrainConfig, out: Path) -> dict[str, Any]:
     from tensorboardX import SummaryWriter
 
-    n_agents = len(FormationEnv(**config.env_kwargs).possible_agents)
+    robots = n_agents(config)
     writer = SummaryWriter(str(out / "tb" / "rllib_1"))
     totals = EpisodeStats()
     episodes: list[dict[str, Any]] = []
@@ -290,14 +323,14 @@ def _train(algo: Algorithm, config: TrainConfig, out: Path) -> dict[str, Any]:
     eval_env = FormationEnv(**config.env_kwargs)
     next_eval = config.eval_freq or math.inf
     next_checkpoint = config.checkpoint_freq or math.inf
-    bar = _progress(config, n_agents)
+    bar = _progress(config)
     agent_steps = iterations = 0
     start = time.perf_counter()
     while agent_steps < config.timesteps:
         result = algo.train()
         iterations += 1
         previous = agent_steps
-        agent_steps = int(result["num_env_steps_sampled_lifetime"]) * n_agents
+        agent_steps = int(result["num_env_steps_sampled_lifetime"]) * robots
         bar.update(agent_steps - previous)
         runners = result["env_runners"]
         rollout = _iteration_stats(runners)
@@ -331,7 +364,7 @@ def _train(algo: Algorithm, config: TrainConfig, out: Path) -> dict[str, Any]:
         "wall_s": wall_s,
         "agent_steps_per_s": agent_steps / wall_s,
         "env_steps_per_s": env_steps / wall_s,
-        "slots": max(env_runners(config), 1) * config.n_envs * n_agents,
+        "slots": max(env_runners(config), 1) * config.n_envs * robots,
         "training_safety": totals.as_dict(),
         "eval": history,
         "final_eval": history[-1],
@@ -419,13 +452,13 @@ class _NoBar:
         pass
 
 
-def _progress(config: TrainConfig, n_agents: int) -> Any:
+def _progress(config: TrainConfig) -> Any:
     """A tqdm bar over agent-steps; training stops at the first whole iteration past
     ``timesteps``."""
     if not config.progress_bar:
         return _NoBar()
     from tqdm.auto import tqdm
 
-    batch = ppo_training(config)[0]["train_batch_size_per_learner"] * n_agents
+    batch = ppo_training(config)[0]["train_batch_size_per_learner"]
     return tqdm(total=-(-config.timesteps // batch) * batch, unit="step",
                 desc="training (rllib)", dynamic_ncols=True)
