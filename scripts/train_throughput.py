@@ -7,10 +7,10 @@ defaults of ``training.config`` (256 control periods x 4 env copies x 3 robots =
 agent-steps per rollout, 5 epochs of minibatches of 512): SB3 in this process, and RLlib with 0,
 1 and 2 env runners (4 env copies in all). After one warm-up rollout, ``--iterations`` rollouts
 (SB3 ``learn``, RLlib ``algo.train()``) are timed; the rounds are interleaved and the medians
-reported. For RLlib one batch is then sampled alone, and the rest of an iteration's time is
-the serial part (learner update, weight sync, metrics); they give the estimate for K env
+reported. For RLlib the sampling phase of each iteration is timed, and the rest of its time
+is the serial part (learner update, weight sync, metrics); they give the estimate for K env
 runners on a cluster (the shield runs per env copy, so sampling scales with K; the serial part
-does not):
+does not), per round, with the median over the rounds:
 
     throughput(K) = 1 / (1 / (K * sampling rate of one runner) + 1 / serial rate)
 
@@ -56,41 +56,46 @@ def sb3_round(iterations: int) -> dict[str, float]:
 def rllib_round(iterations: int, runners: int) -> dict[str, float]:
     """Agent-steps/s of ``iterations`` RLlib PPO iterations, and its parallel / serial split.
 
-    After the timed iterations one more batch is sampled alone (every runner at once, the
-    episodes returned to the driver as in training): its rate is the parallel part; the rest
-    of an iteration's wall time (learner update, weight sync, metrics) is the serial part.
+    The sampling phase of each iteration is timed by wrapping the function RLlib's PPO samples
+    with (``synchronous_parallel_sample``: the env runners step, the episodes come back); the
+    rest of the iteration (learner update, weight sync, metrics) is the serial part. RLlib's own
+    timers are moving averages dominated by the warm-up iteration, so they are not used.
     """
+    import ray.rllib.algorithms.ppo.ppo as ppo_module
+
     from training.config import TrainConfig
     from training.rllib_train import build_algorithm
 
     config = TrainConfig(backend="rllib", env_runners=runners,
                          n_envs=COPIES // max(runners, 1), progress_bar=False)
+    sample = ppo_module.synchronous_parallel_sample
+    sampling_s = [0.0]
+
+    def timed_sample(*args: Any, **kwargs: Any) -> Any:
+        start = time.perf_counter()
+        try:
+            return sample(*args, **kwargs)
+        finally:
+            sampling_s[0] += time.perf_counter() - start
+
     algo = build_algorithm(config)
+    ppo_module.synchronous_parallel_sample = timed_sample
     try:
         first = algo.train()
+        sampling_s[0] = 0.0
         start = time.perf_counter()
         for _ in range(iterations):
             result = algo.train()
         wall = time.perf_counter() - start
-        batch = (result["num_env_steps_sampled_lifetime"]
-                 - first["num_env_steps_sampled_lifetime"]) * N_AGENTS / iterations
-        per_runner = int(batch) // max(runners, 1)
-        start = time.perf_counter()
-        if runners:
-            chunks = algo.env_runner_group.foreach_env_runner(
-                lambda runner: runner.sample(num_timesteps=per_runner, explore=True),
-                local_env_runner=False)
-            episodes = [episode for chunk in chunks for episode in chunk]
-        else:
-            episodes = algo.env_runner.sample(num_timesteps=per_runner, explore=True)
-        sample_wall = time.perf_counter() - start
-        sampled = sum(episode.agent_steps() for episode in episodes)
     finally:
+        ppo_module.synchronous_parallel_sample = sample
         algo.stop()
-    serial_s = wall / iterations - batch * sample_wall / sampled
-    return {"agent_steps_per_s": batch * iterations / wall,
-            "sampling_agent_steps_per_s_per_runner": sampled / sample_wall / max(runners, 1),
-            "serial_agent_steps_per_s": batch / serial_s}
+    agent_steps = (result["num_env_steps_sampled_lifetime"]
+                   - first["num_env_steps_sampled_lifetime"]) * N_AGENTS
+    return {"agent_steps_per_s": agent_steps / wall,
+            "sampling_agent_steps_per_s_per_runner":
+                agent_steps / sampling_s[0] / max(runners, 1),
+            "serial_agent_steps_per_s": agent_steps / (wall - sampling_s[0])}
 
 
 def cluster_estimate(sampling_per_runner: float, serial: float) -> list[dict[str, float]]:
@@ -111,10 +116,10 @@ def markdown(report: dict[str, Any]) -> str:
                      f"{', '.join(f'{v:.0f}' for v in entry['agent_steps_per_s'])} |")
     one = report["configurations"]["rllib-1"]
     lines += ["", f"RLlib with one env runner: sampling {one['median_sampling']:.0f} "
-              f"agent-steps/s (one batch sampled alone), the rest of an iteration (learner "
+              f"agent-steps/s in the sampling phase, the rest of an iteration (learner "
               f"update, weight sync, metrics) {one['median_serial']:.0f} agent-steps/s "
-              f"(medians). Estimate for K env runners, "
-              f"1 / (1 / (K x {one['median_sampling']:.0f}) + 1 / {one['median_serial']:.0f}):",
+              f"(medians). Estimate for K env runners, 1 / (1 / (K x sampling) + 1 / serial), "
+              f"per round, median over the rounds:",
               "", "| K | agent-steps/s (estimate) |", "|---|---|"]
     lines += [f"| {row['env_runners']} | {row['agent_steps_per_s']:.0f} |"
               for row in report["cluster_estimate"]]
@@ -164,8 +169,13 @@ def main() -> None:
               "configurations": configurations,
               "ratio_rllib1_to_sb3": one["median_agent_steps_per_s"]
               / configurations["sb3"]["median_agent_steps_per_s"],
-              "cluster_estimate": cluster_estimate(one["median_sampling"],
-                                                   one["median_serial"])}
+              "cluster_estimate": [
+                  {"env_runners": k, "agent_steps_per_s": statistics.median(
+                      cluster_estimate(r["sampling_agent_steps_per_s_per_runner"],
+                                       r["serial_agent_steps_per_s"])[i]["agent_steps_per_s"]
+                      for r in runs["rllib-1"])}
+                  for i, k in enumerate(CLUSTER_SIZES)],
+              "rounds_rllib1": runs["rllib-1"]}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "train_throughput.json").write_text(json.dumps(report, indent=1) + "\n")
     (args.out / "train_throughput.md").write_text(markdown(report))

@@ -259,6 +259,31 @@ def test_env_runners_are_checked_against_the_cluster(ray_local: Any, tmp_path: P
     assert "--env-runners 3 needs 3 CPUs" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(("address", "message"), [
+    ("127.0.0.1:1", "no Ray cluster answers at '127.0.0.1:1'"),
+    ("localhost:port", "the port must be a number"),
+    ("nonsense", "cannot start or join Ray at 'nonsense'"),
+])
+def test_bad_ray_addresses_fail_at_once(address: str, message: str, tmp_path: Path) -> None:
+    """In a new process, as a user runs it (this one may hold the module's Ray instance)."""
+    pytest.importorskip("ray")
+    argv = [str(Path(sys.executable).with_name("ccbf")), "eval", "--backend", "ray",
+            "--ray-address", address, "--scenarios", "paper:max_cycles=5", "--shields", "none",
+            "--seeds", "1", "--no-plots", "--no-progress", "--out", str(tmp_path)]
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and message in done.stderr, done.stderr[-2000:]
+
+
+def test_an_address_with_ray_already_initialised_is_refused(ray_local: Any) -> None:
+    from training.ray_backend import ray_session
+
+    with pytest.raises(ConfigError, match="already initialised"), ray_session("auto"):
+        pass
+    with ray_session(None) as ray:  # no address: the running instance, left running
+        assert ray.is_initialized()
+    assert ray_local.is_initialized()
+
+
 # -- everywhere: configuration and missing Ray ---------------------------------------------------
 @pytest.mark.parametrize(("kwargs", "message"), [
     ({"env_runners": 2}, "need backend 'rllib'"),

@@ -70,7 +70,7 @@ from training.safety import (
 )
 
 ENV_NAME = "ccbf_env/formation-v0-rllib"
-DEFAULT_ENV_RUNNERS = 2  # at most the cluster's CPUs; on 2 cores as fast as 0 and 1.4x 1
+DEFAULT_ENV_RUNNERS = 2  # at most the cluster's CPUs; on 2 cores as fast as 0, faster than 1
 EPISODE_KEY = "episode_record"  # the leader's info at an episode's last step
 METRIC = "ccbf"  # prefix of the safety metrics the env runners log
 # SB3 PPO keyword -> RLlib PPOConfig.training keyword, for the ones that are the same thing
