@@ -82,8 +82,8 @@ class TrainConfig:
         2, or the Ray cluster's CPUs if fewer).
     policy_mapping : RLlib only: ``"shared"`` (one policy for every robot, the default) or
         ``"per_role"`` (a ``leader`` policy for agent_0 and a ``follower`` policy for the rest).
-    ray_address : RLlib only: the Ray cluster (``auto``, ``HOST:6379``, ``ray://HOST:10001``;
-        None: ``RAY_ADDRESS`` or a new local instance).
+    ray_address : RLlib only: the Ray cluster (``auto``, ``HOST:6379``, ``ray://HOST:10001``,
+        ``local``; None: Ray's default, see :mod:`training.ray_backend`).
     """
 
     algo: str = "ppo"
@@ -258,7 +258,8 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--config", default=None, metavar="FILE",
                         help="TOML or JSON settings, overridden by the flags given")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
-                        help="output folder (default: runs/train/<shield>-seed<S>)")
+                        help="output folder (default: runs/train/<shield>-seed<S>, with "
+                             "-rllib appended for --backend rllib)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--env-runners", type=int, default=None, metavar="R",
                         help="rllib: env runner processes (one CPU each), each with --n-envs "
@@ -268,8 +269,9 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
                         help="rllib: one policy shared by every robot, or leader / follower "
                              "policies (default: shared)")
     parser.add_argument("--ray-address", default=None, metavar="ADDRESS",
-                        help="rllib: Ray cluster (auto, HOST:6379, ray://HOST:10001; default: "
-                             "RAY_ADDRESS, else a local Ray instance)")
+                        help="rllib: Ray cluster (auto, HOST:6379, ray://HOST:10001, local; "
+                             "default: RAY_ADDRESS, else a `ray start` cluster on this machine, "
+                             "else a new local instance)")
     return parser
 
 

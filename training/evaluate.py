@@ -231,8 +231,8 @@ def run_jobs(jobs: Sequence[Job], workers: int = 1, progress: bool = True,
     """Rows of ``jobs`` in job order.
 
     ``backend="local"``: in this process, or in ``workers`` spawned processes;
-    ``backend="ray"``: one Ray task per job on the cluster at ``ray_address`` (None: a local
-    instance); ``workers`` must then be 1.
+    ``backend="ray"``: one Ray task per job on the cluster at ``ray_address`` (None: Ray's
+    default, :mod:`training.ray_backend`); ``workers`` must then be 1.
     """
     _check_backend(backend, workers, ray_address)
     bar = _progress_bar(len(jobs), progress)
@@ -273,7 +273,7 @@ def evaluate(jobs: Sequence[Job], out_dir: str | Path = DEFAULT_OUT, workers: in
     plots : write the PNG plots (needs matplotlib, the ``render`` extra).
     meta : extra metadata for ``results.json`` and ``results.md`` (the command, the suite).
     backend : ``"local"`` or ``"ray"`` (:func:`run_jobs`).
-    ray_address : the Ray cluster of the ``ray`` backend (None: a local instance).
+    ray_address : the Ray cluster of the ``ray`` backend (None: Ray's default).
 
     Returns
     -------
@@ -393,8 +393,9 @@ def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
                         help="local: this machine's processes; ray: one Ray task per episode "
                              "(needs the ray extra) (default: local)")
     parser.add_argument("--ray-address", default=None, metavar="ADDRESS",
-                        help="Ray cluster for --backend ray: auto, HOST:6379 or ray://HOST:10001 "
-                             "(default: RAY_ADDRESS, else a local Ray instance)")
+                        help="Ray cluster for --backend ray: auto, HOST:6379, ray://HOST:10001 "
+                             "or local (default: RAY_ADDRESS, else a `ray start` cluster on this "
+                             "machine, else a new local instance)")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
