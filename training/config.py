@@ -18,6 +18,7 @@ from ccbf_env import GYMNASIUM_IDS, PETTINGZOO_ID, __version__
 from ccbf_env.errors import ConfigError, DependencyNotInstalled
 from ccbf_env.scenarios import SCENARIOS
 from ccbf_env.shield import SHIELD_MODES
+from training.ray_backend import RAY_INSTALL, add_ray_address_argument
 
 ALGOS = ("ppo",)
 BACKENDS = ("sb3", "rllib")
@@ -268,10 +269,7 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--policy-mapping", choices=POLICY_MAPPINGS, default=None,
                         help="rllib: one policy shared by every robot, or leader / follower "
                              "policies (default: shared)")
-    parser.add_argument("--ray-address", default=None, metavar="ADDRESS",
-                        help="rllib: Ray cluster (auto, HOST:6379, ray://HOST:10001, local; "
-                             "default: RAY_ADDRESS, else a `ray start` cluster on this machine, "
-                             "else a new local instance)")
+    add_ray_address_argument(parser, "--backend rllib")
     return parser
 
 
@@ -288,7 +286,6 @@ def train_command(args: argparse.Namespace) -> int:
     out = args.out or Path("runs/train") / (
         f"{config.shield}-seed{config.seed}{'-rllib' if config.backend == 'rllib' else ''}")
     if config.backend == "rllib":
-        from training.ray_backend import RAY_INSTALL
         try:
             from training.rllib_train import train_rllib as train
         except ImportError as exc:

@@ -59,6 +59,7 @@ from ccbf_env.rollout import episode_metrics, run_episode
 from ccbf_env.scenarios import SCENARIOS
 from ccbf_env.shield import SHIELD_MODES, resolve_config
 from policies import POLICIES, make_policy
+from training.ray_backend import add_ray_address_argument
 from training.report import (
     aggregate,
     check_plotting,
@@ -392,10 +393,7 @@ def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--backend", choices=BACKENDS, default="local",
                         help="local: this machine's processes; ray: one Ray task per episode "
                              "(needs the ray extra) (default: local)")
-    parser.add_argument("--ray-address", default=None, metavar="ADDRESS",
-                        help="Ray cluster for --backend ray: auto, HOST:6379, ray://HOST:10001 "
-                             "or local (default: RAY_ADDRESS, else a `ray start` cluster on this "
-                             "machine, else a new local instance)")
+    add_ray_address_argument(parser, "--backend ray")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser

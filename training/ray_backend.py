@@ -20,11 +20,19 @@ from contextlib import contextmanager
 from typing import Any, TypeVar
 
 from ccbf_env.errors import ConfigError, DependencyNotInstalled
+from policies.rllib import RAY_INSTALL
 
-RAY_INSTALL = 'pip install torch==2.13.0 && pip install "ccbf-env[ray]"'
 CONNECT_TIMEOUT_S = 5.0  # to reach a HOST:PORT address before Ray's own (minutes-long) retries
 
 Job = TypeVar("Job")
+
+
+def add_ray_address_argument(parser: Any, used_by: str) -> None:
+    """Add ``--ray-address`` to an ``argparse`` parser; ``used_by`` names the option it needs."""
+    parser.add_argument("--ray-address", default=None, metavar="ADDRESS",
+                        help=f"Ray cluster for {used_by}: auto, HOST:6379, ray://HOST:10001 or "
+                             "local (default: RAY_ADDRESS, else a `ray start` cluster on this "
+                             "machine, else a new local instance)")
 
 
 def import_ray() -> Any:

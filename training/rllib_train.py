@@ -334,7 +334,7 @@ def _train(algo: Algorithm, config: TrainConfig, out: Path) -> dict[str, Any]:
         bar.update(agent_steps - previous)
         runners = result["env_runners"]
         rollout = _iteration_stats(runners)
-        _add(totals, rollout)
+        totals.add(rollout)
         ended = [{**record, "timesteps": agent_steps}
                  for record in runners.get(f"{METRIC}/episodes", [])]
         episodes.extend(ended)
@@ -395,15 +395,6 @@ def _iteration_stats(runners: dict[str, Any]) -> EpisodeStats:
                         certified_steps=int(get("certified")),
                         intervened_steps=int(get("intervened")),
                         correction_sum=get("correction"))
-
-
-def _add(totals: EpisodeStats, part: EpisodeStats) -> None:
-    totals.steps += part.steps
-    totals.contacts += part.contacts
-    totals.min_margin = min(totals.min_margin, part.min_margin)
-    totals.certified_steps += part.certified_steps
-    totals.intervened_steps += part.intervened_steps
-    totals.correction_sum += part.correction_sum
 
 
 def _evaluate(algo: Algorithm, config: TrainConfig, env: FormationEnv, agent_steps: int,

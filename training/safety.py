@@ -101,6 +101,15 @@ class EpisodeStats:
         self.intervened_steps += bool(safety["intervened"])
         self.correction_sum += float(safety["correction"])
 
+    def add(self, other: EpisodeStats) -> None:
+        """Add the totals of another span of control periods."""
+        self.steps += other.steps
+        self.contacts += other.contacts
+        self.min_margin = min(self.min_margin, other.min_margin)
+        self.certified_steps += other.certified_steps
+        self.intervened_steps += other.intervened_steps
+        self.correction_sum += other.correction_sum
+
     def as_dict(self) -> dict[str, Any]:
         """Totals and fractions (the module docstring's keys without return/success)."""
         steps = max(self.steps, 1)
