@@ -117,13 +117,14 @@ class LocalProblem:
 
 
 def correction_box(u_nominal: FloatArray, a_bar: FloatArray, model: FormationModel,
-                   box: str) -> tuple[FloatArray, FloatArray]:
+                   box: str, mass: FloatArray | None = None) -> tuple[FloatArray, FloatArray]:
     """Box on u^s [m/s^2] (docs/math.md §4.7).
 
     ``"additive"``: |w_i - m_i u_i^s| <= u_max (the authors' code);
-    ``"total"``: |m_i (a_bar_i - u_i^s)| <= u_max (the paper's U_i^s).
+    ``"total"``: |m_i (a_bar_i - u_i^s)| <= u_max (the paper's U_i^s). ``mass`` (one per row
+    of ``u_nominal``) defaults to ``model.mass``; K stacked formations pass it tiled.
     """
-    m = model.mass[:, None]
+    m = (model.mass if mass is None else mass)[:, None]
     centre = u_nominal / m if box == "additive" else a_bar
     half = model.u_max / m
     return centre - half, centre + half
@@ -146,27 +147,16 @@ class StepProblems:
 
     def __init__(self, builder: ConstraintBuilder, bounds: NDArray[np.intp],
                  arrays: dict[str, FloatArray], lb: FloatArray, ub: FloatArray,
-                 S_edges: FloatArray, obstacle_bounds: NDArray[np.intp]) -> None:
+                 S_edges: FloatArray, obstacle_bounds: NDArray[np.intp],
+                 flags: tuple[NDArray[np.bool_], NDArray[np.bool_], FloatArray]) -> None:
         self._builder = builder
         self._bounds = bounds
         self._obstacle_bounds = obstacle_bounds
         self._arrays = arrays
         self._S_edges = S_edges
         self.lb, self.ub = lb, ub
-        n = bounds.size - 1
         self.n_rows = np.diff(bounds)
-        owner = np.repeat(np.arange(n), self.n_rows)
-        box_ok = np.all(lb <= 0.0, axis=1) & np.all(ub >= 0.0, axis=1)
-        violated = np.bincount(owner, arrays["h1"] < 0.0, n)
-        obstacle_owner = np.repeat(np.arange(n), np.diff(obstacle_bounds))
-        for key in ("hb", "stop_h"):
-            if key in arrays:
-                violated = violated + np.bincount(obstacle_owner, arrays[key] < 0.0, n)
-        self.zero_admissible = box_ok & (violated == 0)
-        self.q_nonnegative = np.bincount(owner, arrays["q"] < 0.0, n) == 0
-        # Segment minima; the appended inf closes the last segment and fills empty ones.
-        minima = np.minimum.reduceat(np.append(arrays["h"], np.inf), bounds[:-1])
-        self.min_h = np.where(self.n_rows > 0, minima, np.inf)
+        self.zero_admissible, self.q_nonnegative, self.min_h = flags
         self._cache: dict[int, LocalProblem] = {}
 
     def __len__(self) -> int:
@@ -197,6 +187,90 @@ class StepProblems:
     def problems(self) -> list[LocalProblem]:
         """All agents' local problems, in agent order."""
         return [self.problem(i) for i in range(len(self))]
+
+
+class BatchRows:
+    """The rows of K formations of one builder at one step, built in one array pass.
+
+    Robots are stacked formation-major (global index ``g = k * N + i``) and every row array is
+    sorted by robot, so formation k's rows are one contiguous block; :meth:`formation` slices
+    it into that formation's :class:`StepProblems` (local indices, as if built alone). The
+    per-robot flags are computed once for all K * N robots and read as (K, N) arrays.
+
+    Attributes
+    ----------
+    zero_admissible, q_nonnegative, min_h, n_rows : (K, N) the :class:`StepProblems` flags of
+        every formation.
+    """
+
+    def __init__(self, builder: ConstraintBuilder, n_formations: int, bounds: NDArray[np.intp],
+                 arrays: dict[str, FloatArray], lb: FloatArray, ub: FloatArray,
+                 S_edges: FloatArray, obstacle_bounds: NDArray[np.intp]) -> None:
+        self._builder = builder
+        self.n_formations = n_formations
+        self._bounds, self._obstacle_bounds = bounds, obstacle_bounds
+        self._arrays, self._S_edges = arrays, S_edges
+        self.lb, self.ub = lb, ub
+        robots = bounds.size - 1
+        n_rows = np.diff(bounds)
+        owner = np.repeat(np.arange(robots), n_rows)
+        box_ok = np.all(lb <= 0.0, axis=1) & np.all(ub >= 0.0, axis=1)
+        violated = np.bincount(owner, arrays["h1"] < 0.0, robots)
+        obstacle_owner = np.repeat(np.arange(robots), np.diff(obstacle_bounds))
+        for key in ("hb", "stop_h"):
+            if key in arrays:
+                violated = violated + np.bincount(obstacle_owner, arrays[key] < 0.0, robots)
+        zero_admissible = box_ok & (violated == 0)
+        q_nonnegative = np.bincount(owner, arrays["q"] < 0.0, robots) == 0
+        # Segment minima; the appended inf closes the last segment and fills empty ones.
+        minima = np.minimum.reduceat(np.append(arrays["h"], np.inf), bounds[:-1])
+        min_h = np.where(n_rows > 0, minima, np.inf)
+        shape = (n_formations, robots // n_formations)
+        self.zero_admissible = zero_admissible.reshape(shape)
+        self.q_nonnegative = q_nonnegative.reshape(shape)
+        self.min_h = min_h.reshape(shape)
+        self.n_rows = n_rows.reshape(shape)
+
+    def formation(self, k: int) -> StepProblems:
+        """Formation k's :class:`StepProblems` (views into the batch's arrays)."""
+        b = self._builder
+        n, n_edges = b.model.n_agents, b.ei.size
+        first, last = k * n, (k + 1) * n
+        rows = slice(self._bounds[first], self._bounds[last])
+        obstacle_rows = slice(self._obstacle_bounds[first], self._obstacle_bounds[last])
+        arrays = {key: value[obstacle_rows if key in OBSTACLE_ROW_KEYS else rows]
+                  for key, value in self._arrays.items()}
+        return StepProblems(
+            b, self._bounds[first:last + 1] - rows.start, arrays, self.lb[first:last],
+            self.ub[first:last], self._S_edges[k * n_edges:(k + 1) * n_edges],
+            self._obstacle_bounds[first:last + 1] - obstacle_rows.start,
+            (self.zero_admissible[k], self.q_nonnegative[k], self.min_h[k]))
+
+
+#: Row arrays with one entry per sensed static obstacle (the others have one per sensed object).
+OBSTACLE_ROW_KEYS = frozenset({"Gb", "hb", "stop_G", "stop_h"})
+
+
+class _Stacked:
+    """The builder's fixed per-robot and per-edge arrays tiled over K formations."""
+
+    def __init__(self, builder: ConstraintBuilder, k: int) -> None:
+        model, n, n_edges = builder.model, builder.model.n_agents, builder.ei.size
+        offset = np.repeat(np.arange(k) * n, n_edges)
+        self.ei = np.tile(builder.ei, k) + offset
+        self.ej = np.tile(builder.ej, k) + offset
+        self.k_e, self.R_e = np.tile(builder.k_e, k), np.tile(builder.R_e, k)
+        self.mass, self.damping = np.tile(model.mass, k), np.tile(model.damping, k)
+        self.inv_m, self.b_over_m = np.tile(builder.inv_m, k), np.tile(builder.b_over_m, k)
+        self.braking_budget = np.tile(builder.braking_budget, k)
+        self.pairs = None
+        if builder.fixed_pairs is not None:
+            rows, cols, bounds, talks = builder.fixed_pairs
+            per = rows.size
+            self.pairs = (np.tile(rows, k) + np.repeat(np.arange(k) * n, per), np.tile(cols, k),
+                          np.searchsorted(np.tile(rows, k) + np.repeat(np.arange(k) * n, per),
+                                          np.arange(k * n + 1)),
+                          np.tile(talks, k))
 
 
 class ConstraintBuilder:
@@ -245,6 +319,7 @@ class ConstraintBuilder:
         self.communicates = np.zeros((n, m + n), dtype=bool)
         self.communicates[:, m:] = model.graph
         self.fixed_pairs = None if self.radius_sq is not None else self._pairs(candidate)
+        self._stacked: dict[int, _Stacked] = {}
 
     @classmethod
     def from_setting(cls, setting: FormationSetting, config: ShieldConfig) -> ConstraintBuilder:
@@ -258,57 +333,84 @@ class ConstraintBuilder:
 
     def build(self, P: FloatArray, V: FloatArray, u_nominal: FloatArray) -> StepProblems:
         """Rows of every agent at state (P, V) with nominal forces ``u_nominal`` [N]."""
-        model, m = self.model, self.n_obstacles
-        inv_m, b_over_m = self.inv_m, self.b_over_m
-        a_bar = (edge_formation_acceleration(P, V, self.ei, self.ej, self.k_e, self.R_e,
-                                             model.damping, model.mass)
-                 + u_nominal * inv_m[:, None])
-        S_e = edge_stiffness_blocks(P, self.ei, self.ej, self.k_e, self.R_e)
-        SV_e = np.einsum("eab,eb->ea", S_e, V[self.ej] - V[self.ei])
-        n = P.shape[0]
-        SV = np.column_stack([np.bincount(self.ei, SV_e[:, 0], n),
-                              np.bincount(self.ei, SV_e[:, 1], n)])
-        lb, ub = correction_box(u_nominal, a_bar, model, self.config.box)
+        return self.build_batch(P[None], V[None], u_nominal[None]).formation(0)
 
-        where = np.concatenate([self.obstacle_xy, P])
-        if self.fixed_pairs is None:
-            # Per-axis (N, M + N) differences: much cheaper than one (N, M + N, 2) broadcast.
-            dx = P[:, 0:1] - where[None, :, 0]
-            dy = P[:, 1:2] - where[None, :, 1]
+    def stacked(self, k: int) -> _Stacked:
+        """The fixed arrays of K stacked formations (built once per K)."""
+        if k not in self._stacked:
+            self._stacked[k] = _Stacked(self, k)
+        return self._stacked[k]
+
+    def build_batch(self, P: FloatArray, V: FloatArray, u_nominal: FloatArray) -> BatchRows:
+        """Rows of K formations at states (P, V), each (K, N, 2), with nominal forces
+        ``u_nominal`` (K, N, 2) [N], in one array pass.
+
+        Each formation's rows equal those :meth:`build` gives it alone: every row is computed
+        from its own robot's and its own formation's values only.
+        """
+        model, m = self.model, self.n_obstacles
+        n_formations, n = P.shape[:2]
+        st = self.stacked(n_formations)
+        Pf, Vf = P.reshape(-1, 2), V.reshape(-1, 2)
+        Wf = u_nominal.reshape(-1, 2)
+        a_bar = (edge_formation_acceleration(Pf, Vf, st.ei, st.ej, st.k_e, st.R_e, st.damping,
+                                             st.mass)
+                 + Wf * st.inv_m[:, None])
+        S_e = edge_stiffness_blocks(Pf, st.ei, st.ej, st.k_e, st.R_e)
+        SV_e = np.einsum("eab,eb->ea", S_e, Vf[st.ej] - Vf[st.ei])
+        robots = n_formations * n
+        SV = np.column_stack([np.bincount(st.ei, SV_e[:, 0], robots),
+                              np.bincount(st.ei, SV_e[:, 1], robots)])
+        lb, ub = correction_box(Wf, a_bar, model, self.config.box, st.mass)
+
+        if st.pairs is None:
+            # Per-axis (K, N, M + N) differences: much cheaper than a (..., 2) broadcast.
+            dx = np.concatenate([P[:, :, 0:1] - self.obstacle_xy[None, None, :, 0],
+                                 P[:, :, None, 0] - P[:, None, :, 0]], axis=2)
+            dy = np.concatenate([P[:, :, 1:2] - self.obstacle_xy[None, None, :, 1],
+                                 P[:, :, None, 1] - P[:, None, :, 1]], axis=2)
             sensed = self.candidate & (dx * dx + dy * dy <= self.radius_sq)
-            rows, cols, bounds, talks = self._pairs(sensed)
-            d = np.column_stack([dx[rows, cols], dy[rows, cols]])
+            kk, ii, cols = np.nonzero(sensed)  # row-major: by formation, robot, obstacles first
+            rows = kk * n + ii
+            bounds = np.searchsorted(rows, np.arange(robots + 1))
+            talks = self.communicates[ii, cols]
+            d = np.column_stack([dx[kk, ii, cols], dy[kk, ii, cols]])
+            robot = cols >= m
         else:
-            rows, cols, bounds, talks = self.fixed_pairs
-            d = P[rows] - where[cols]
-        robot = cols >= m
-        other = np.where(robot, cols - m, 0)
-        v_k = np.where(robot[:, None], V[other], 0.0)
+            rows, cols, bounds, talks = st.pairs
+            robot = cols >= m
+            target = np.empty((rows.size, 2))
+            target[robot] = Pf[(rows - rows % n + cols - m)[robot]]
+            target[~robot] = self.obstacle_xy[cols[~robot]]
+            d = Pf[rows] - target
+        other = np.where(robot, rows - rows % n + cols - m, 0)
+        v_k = np.where(robot[:, None], Vf[other], 0.0)
         a_bar_k = np.where(talks[:, None], a_bar[other], 0.0)
-        terms, exact = agent_rows(d, V[rows], v_k, a_bar[rows], a_bar_k, SV[rows],
-                                  b_over_m[rows], inv_m[rows], self.object_r[cols], self.gains)
+        terms, exact = agent_rows(d, Vf[rows], v_k, a_bar[rows], a_bar_k, SV[rows],
+                                  st.b_over_m[rows], st.inv_m[rows], self.object_r[cols],
+                                  self.gains)
         arrays = {"h": terms.h, "G1": terms.G1, "h1": terms.h1, "B": terms.B, "q": terms.q,
                   "d": d, "labels": self.labels[cols], "exact": exact}
         # Braking and stop rows: static obstacles only (robots keep their reciprocal rows).
-        # Pairs are sorted by agent, so the obstacle pairs stay grouped by agent too.
+        # Pairs are sorted by robot, so the obstacle pairs stay grouped by robot too.
         obstacle = np.nonzero(~robot)[0]
-        obstacle_bounds = np.searchsorted(rows[obstacle], np.arange(n + 1))
+        obstacle_bounds = np.searchsorted(rows[obstacle], np.arange(robots + 1))
         if obstacle.size and (self.config.braking_rows or self.config.formation_stop_row):
             owners, d_o, r_o = rows[obstacle], d[obstacle], self.object_r[cols[obstacle]]
             alpha_b = self.config.braking_alpha
             if self.config.braking_rows:
-                own = braking_rows(d_o, V[owners], a_bar[owners], r_o,
-                                   self.braking_budget[owners], alpha_b)
+                own = braking_rows(d_o, Vf[owners], a_bar[owners], r_o,
+                                   st.braking_budget[owners], alpha_b)
                 arrays.update(Gb=own.G, hb=own.rhs)
             if self.config.formation_stop_row:
                 # The springs are internal forces: they cancel in the centre of mass's drift.
-                v_c = self.mass_share @ V
-                a_c = self.mass_share @ a_bar
-                ones = np.ones((obstacle.size, 1))
-                stop = braking_rows(d_o, ones * v_c, ones * a_c, r_o,
+                v_c = np.einsum("i,kid->kd", self.mass_share, V)
+                a_c = np.einsum("i,kid->kd", self.mass_share, a_bar.reshape(n_formations, n, 2))
+                formation = owners // n
+                stop = braking_rows(d_o, v_c[formation], a_c[formation], r_o,
                                     np.full(obstacle.size, self.stop_budget), alpha_b)
                 arrays.update(stop_G=stop.G, stop_h=stop.rhs)
-        return StepProblems(self, bounds, arrays, lb, ub, S_e, obstacle_bounds)
+        return BatchRows(self, n_formations, bounds, arrays, lb, ub, S_e, obstacle_bounds)
 
 
 def build_local_problems(positions: FloatArray, velocities: FloatArray, u_nominal: FloatArray,
