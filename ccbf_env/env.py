@@ -1,229 +1,49 @@
-"""The PettingZoo formation environment: a thin layer over :mod:`ccbf_env.sim` and the shield."""
+"""The PettingZoo formation environment: the batched core (:mod:`ccbf_env.batch`) with one
+formation, behind PettingZoo's per-agent dicts."""
 
 from __future__ import annotations
 
-import time
-from dataclasses import dataclass, fields
-from typing import Any, ClassVar
+from typing import Any
 
 import gymnasium
 import numpy as np
-from gymnasium.utils import EzPickle, seeding
+from gymnasium.utils import EzPickle
 from numpy.typing import NDArray
 from pettingzoo import ParallelEnv
 
+from ccbf_env.batch import (  # noqa: F401  (re-exported: the env's public names)
+    DIVERGED,
+    INIT_NOISE_ATTEMPTS,
+    REWARD_KEYS,
+    UNBOUNDED,
+    FormationBatch,
+    ObservationLayout,
+    RewardWeights,
+    agent_observations,
+    batch_observations,
+    goal_distance,
+    observation_bounds,
+    observation_size,
+    rest_length_error,
+)
 from ccbf_env.cbf.config import ShieldConfig
 from ccbf_env.errors import ActionError, ConfigError
 from ccbf_env.scenarios import Scenario, make_scenario
-from ccbf_env.shield import SHIELD_MODES, Certificate, SafetyShield
+from ccbf_env.shield import (  # noqa: F401  (re-exported: the flat-info codes)
+    FLAT_CODES,
+    FLAT_DROPPED,
+    FLAT_OPTIONAL,
+    UNKNOWN_CODE,
+    Certificate,
+    CertificateArrays,
+    CustomShieldBatch,
+    SafetyShield,
+)
 from ccbf_env.sim import FormationWorld
 
 FloatArray = NDArray[np.float64]
 
-UNBOUNDED = float(np.finfo(np.float32).max)  # finite stand-in for +inf in space bounds
-INIT_NOISE_ATTEMPTS = 100
-# A robot farther out [m] or faster [m/s] than this has a diverged state (the integration blew
-# up); far below float32's range, so observations and rewards of any state within it are finite.
-DIVERGED = 1e15
-
-
-@dataclass(frozen=True)
-class RewardWeights:
-    """Weights of the shared reward (see :class:`FormationEnv`, Rewards); the field names are
-    the env's keyword arguments."""
-
-    progress_weight: float = 1.0
-    formation_weight: float = 1.0
-    effort_weight: float = 0.1
-    correction_weight: float = 1.0
-    contact_penalty: float = 10.0
-    goal_bonus: float = 10.0
-
-    def __post_init__(self) -> None:
-        for name, value in vars(self).items():
-            if not (isinstance(value, (int, float)) and np.isfinite(value) and value >= 0):
-                raise ConfigError(f"reward weight {name} must be a finite number >= 0, "
-                                  f"got {value!r}")
-
-
-REWARD_KEYS = tuple(f.name for f in fields(RewardWeights))
-"""The reward-weight keywords of :class:`FormationEnv` (and of ``TrainConfig.reward``)."""
-
-
-@dataclass(frozen=True)
-class ObservationLayout:
-    """Where each feature sits in one agent's observation vector (the table of
-    :class:`FormationEnv`, Observation Space): the one definition that the env, the policies
-    and the training code read.
-
-    >>> layout = ObservationLayout(n_neighbors=4, n_obstacles=4)
-    >>> layout.size, layout.neighbors, layout.correction
-    (42, slice(4, 24, None), slice(40, 42, None))
-    """
-
-    n_neighbors: int = 4
-    n_obstacles: int = 4
-
-    VELOCITY: ClassVar[slice] = slice(0, 2)  # own velocity v_i [m/s]
-    GOAL_VECTOR: ClassVar[slice] = slice(2, 4)  # goal - p_i [m]
-    NEIGHBOR_FEATURES: ClassVar[int] = 5  # p_j - p_i (2), v_j - v_i (2), mask
-    OBSTACLE_FEATURES: ClassVar[int] = 4  # p_o - p_i (2), safety distance r_io, mask
-    CORRECTION_FEATURES: ClassVar[int] = 2  # the last entries: last correction / u_max
-
-    @property
-    def size(self) -> int:
-        """Length D of one agent's observation."""
-        return (4 + self.NEIGHBOR_FEATURES * self.n_neighbors
-                + self.OBSTACLE_FEATURES * self.n_obstacles + self.CORRECTION_FEATURES)
-
-    @property
-    def neighbors(self) -> slice:
-        """The neighbour slots, ``NEIGHBOR_FEATURES`` entries each, nearest first."""
-        return slice(4, 4 + self.NEIGHBOR_FEATURES * self.n_neighbors)
-
-    @property
-    def obstacles(self) -> slice:
-        """The obstacle slots, ``OBSTACLE_FEATURES`` entries each, nearest first."""
-        return slice(self.neighbors.stop,
-                     self.neighbors.stop + self.OBSTACLE_FEATURES * self.n_obstacles)
-
-    @property
-    def correction(self) -> slice:
-        """The last safety correction / u_max (the last ``CORRECTION_FEATURES`` entries)."""
-        return slice(self.size - self.CORRECTION_FEATURES, self.size)
-
-    def neighbor_slots(self, observation: NDArray[Any]) -> NDArray[Any]:
-        """(k, NEIGHBOR_FEATURES) view of one observation's neighbour slots: p_j - p_i, v_j -
-        v_i, mask."""
-        return observation[self.neighbors].reshape(self.n_neighbors, self.NEIGHBOR_FEATURES)
-
-
-def observation_size(n_neighbors: int, n_obstacles: int) -> int:
-    """Length of one agent's observation vector (:attr:`ObservationLayout.size`)."""
-    return ObservationLayout(n_neighbors, n_obstacles).size
-
-
-def observation_bounds(scenario: Scenario, n_neighbors: int,
-                       n_obstacles: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-    """(low, high) of one agent's observation; see the layout in :class:`FormationEnv`."""
-    reach = UNBOUNDED if scenario.sensing_radius is None else float(scenario.sensing_radius)
-    neighbor_high = [reach, reach, UNBOUNDED, UNBOUNDED, 1.0]
-    neighbor_low = [-reach, -reach, -UNBOUNDED, -UNBOUNDED, 0.0]
-    obstacle_high = [reach, reach, UNBOUNDED, 1.0]
-    obstacle_low = [-reach, -reach, 0.0, 0.0]
-    high = ([UNBOUNDED] * 4 + neighbor_high * n_neighbors + obstacle_high * n_obstacles
-            + [UNBOUNDED] * 2)
-    low = ([-UNBOUNDED] * 4 + neighbor_low * n_neighbors + obstacle_low * n_obstacles
-           + [-UNBOUNDED] * 2)
-    return np.asarray(low, dtype=np.float32), np.asarray(high, dtype=np.float32)
-
-
-def _nearest_slots(dist_sq: FloatArray, sensing_radius: float | None,
-                   k: int) -> tuple[NDArray[np.intp], NDArray[np.bool_]]:
-    """Indices (N, k') of the k' = min(k, columns) nearest sensed columns per row and a mask.
-
-    ``dist_sq`` holds squared distances, ``inf`` for columns that can never be sensed.
-    """
-    sensed = np.isfinite(dist_sq)
-    if sensing_radius is not None:
-        sensed &= dist_sq <= sensing_radius * sensing_radius
-    keys = np.where(sensed, dist_sq, np.inf)
-    if k < keys.shape[1]:  # the k smallest in O(columns), then sorted among themselves
-        part = np.argpartition(keys, k - 1, axis=1)[:, :k]
-        rows = np.arange(keys.shape[0])[:, None]
-        order = part[rows, np.argsort(keys[rows, part], axis=1, kind="stable")]
-    else:
-        order = np.argsort(keys, axis=1, kind="stable")
-    return order, sensed[np.arange(dist_sq.shape[0])[:, None], order]
-
-
-def agent_observations(positions: FloatArray, velocities: FloatArray, scenario: Scenario,
-                       scaled_corrections: FloatArray, n_neighbors: int,
-                       n_obstacles: int) -> NDArray[np.float32]:
-    """Every agent's observation, (N, D) float32, with the layout of :class:`FormationEnv`.
-
-    Parameters
-    ----------
-    positions, velocities : (N, 2) robot state [m], [m/s].
-    scenario : obstacles, goal and sensing radius.
-    scaled_corrections : (N, 2) last safety correction divided by ``u_max``.
-    n_neighbors, n_obstacles : slots k for robots and for obstacles (zero-padded).
-    """
-    n = positions.shape[0]
-    layout = ObservationLayout(n_neighbors, n_obstacles)
-    obs = np.zeros((n, layout.size), dtype=np.float64)
-    obs[:, layout.VELOCITY] = velocities
-    if scenario.goal is not None:
-        obs[:, layout.GOAL_VECTOR] = scenario.goal - positions
-    rows = np.arange(n)[:, None]
-    if n_neighbors:
-        # Per-axis (N, N) offsets p_j - p_i: cheaper than an (N, N, 2) broadcast.
-        dx = positions[None, :, 0] - positions[:, 0:1]
-        dy = positions[None, :, 1] - positions[:, 1:2]
-        dist_sq = dx * dx + dy * dy
-        np.fill_diagonal(dist_sq, np.inf)
-        order, mask = _nearest_slots(dist_sq, scenario.sensing_radius, n_neighbors)
-        slots, on = order.shape[1], mask[..., None]
-        block = obs[:, layout.neighbors].reshape(n, n_neighbors, layout.NEIGHBOR_FEATURES)
-        block[:, :slots, 0:2] = np.where(on, np.stack([dx[rows, order], dy[rows, order]], -1),
-                                         0.0)
-        block[:, :slots, 2:4] = np.where(on, velocities[order] - velocities[:, None, :], 0.0)
-        block[:, :slots, 4] = mask
-    if n_obstacles and scenario.n_obstacles:
-        dx = scenario.obstacles[None, :, 0] - positions[:, 0:1]  # p_o - p_i, per axis
-        dy = scenario.obstacles[None, :, 1] - positions[:, 1:2]
-        order, mask = _nearest_slots(dx * dx + dy * dy, scenario.sensing_radius, n_obstacles)
-        slots, on = order.shape[1], mask[..., None]
-        block = obs[:, layout.obstacles].reshape(n, n_obstacles, layout.OBSTACLE_FEATURES)
-        block[:, :slots, 0:2] = np.where(on, np.stack([dx[rows, order], dy[rows, order]], -1),
-                                         0.0)
-        block[:, :slots, 2] = np.where(mask, scenario.obstacles[order, 2], 0.0)
-        block[:, :slots, 3] = mask
-    obs[:, layout.correction] = scaled_corrections
-    return obs.astype(np.float32)
-
-
-def rest_length_error(positions: FloatArray, scenario: Scenario,
-                    edges: tuple[NDArray[np.intp], NDArray[np.intp]] | None = None) -> float:
-    """RMS over formation edges of L_ij - R_ij at one state (the reward's e_t) [m]; 0 without
-    edges. (The evaluation metric against a policy's shape is
-    :func:`ccbf_env.metrics.formation_error`.)
-
-    ``edges`` (i, j) with i < j may be passed precomputed (the env does, once per episode).
-    """
-    i, j = np.nonzero(np.triu(scenario.graph)) if edges is None else edges
-    if i.size == 0:
-        return 0.0
-    offset = positions[i] - positions[j]
-    lengths = np.sqrt(offset[:, 0] ** 2 + offset[:, 1] ** 2)
-    return float(np.sqrt(np.mean((lengths - scenario.rest_lengths[i, j]) ** 2)))
-
-
-def goal_distance(positions: FloatArray, scenario: Scenario) -> float | None:
-    """Distance [m] from the formation centroid to the goal, or None without a goal."""
-    if scenario.goal is None:
-        return None
-    return float(np.linalg.norm(positions.mean(axis=0) - scenario.goal))
-
-
 INFO_FORMATS: tuple[str, ...] = ("nested", "flat")
-#: Integer codes of the certificate's string fields in ``info_format="flat"`` infos: a value's
-#: code is its index in the tuple; :data:`UNKNOWN_CODE` stands for a value not listed (a custom
-#: shield's own mode name, say). Decode with ``FLAT_CODES[field][code]``.
-FLAT_CODES: dict[str, tuple[str | None, ...]] = {
-    "mode": SHIELD_MODES,
-    "termination": ("converged", "stalled", "round_cap", "none"),
-    "fallback": (None, "drop_neighbor_constraints", "drop_second_order", "box_only",
-                 "least_violation"),
-}
-UNKNOWN_CODE = -1
-#: Certificate numbers that may be None; flat infos give 0.0 there and say which in
-#: ``certificate_has_<field>`` (a NaN would break equality checks such as Gymnasium's).
-FLAT_OPTIONAL: tuple[str, ...] = ("gamma", "min_h", "primal_residual", "dual_residual")
-#: Certificate fields that flat infos leave out: free text, which no code can stand for.
-FLAT_DROPPED: tuple[str, ...] = ("message",)
-
-
 def flat_info(info: dict[str, Any]) -> dict[str, Any]:
     """One agent's info in the form of ``info_format="flat"``, from its nested form.
 
@@ -422,7 +242,7 @@ class FormationEnv(ParallelEnv, EzPickle):
         if max_cycles is not None:
             scenario_overrides["max_cycles"] = max_cycles
         self.scenario = make_scenario(scenario, **scenario_overrides)
-        self.shield = SafetyShield(self.scenario, mode=shield, config=shield_config)
+        self._shield = SafetyShield(self.scenario, mode=shield, config=shield_config)
         if info_format not in INFO_FORMATS:
             raise ConfigError(f"info_format must be one of {list(INFO_FORMATS)}, got "
                               f"{info_format!r}")
@@ -430,23 +250,18 @@ class FormationEnv(ParallelEnv, EzPickle):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ConfigError(f"render_mode must be None or one of "
                               f"{self.metadata['render_modes']}, got {render_mode!r}")
-        for name, value in (("n_obs_neighbors", n_obs_neighbors),
-                            ("n_obs_obstacles", n_obs_obstacles)):
-            if not isinstance(value, (int, np.integer)) or value < 0:
-                raise ConfigError(f"{name} must be an integer >= 0, got {value!r}")
-        if not (isinstance(init_noise, (int, float)) and np.isfinite(init_noise)
-                and init_noise >= 0):
-            raise ConfigError(f"init_noise must be a finite number >= 0, got {init_noise!r}")
         self.render_mode = render_mode
-        self.n_obs_neighbors = int(n_obs_neighbors)
-        self.n_obs_obstacles = int(n_obs_obstacles)
-        self.observation_layout = ObservationLayout(self.n_obs_neighbors, self.n_obs_obstacles)
-        self.init_noise = float(init_noise)
         self.reward_weights = RewardWeights(
             progress_weight=progress_weight, formation_weight=formation_weight,
             effort_weight=effort_weight, correction_weight=correction_weight,
             contact_penalty=contact_penalty, goal_bonus=goal_bonus,
         )
+        self.core = FormationBatch(self.scenario, self._shield.batch, n_obs_neighbors,
+                                   n_obs_obstacles, init_noise, self.reward_weights)
+        self.n_obs_neighbors = self.core.n_obs_neighbors
+        self.n_obs_obstacles = self.core.n_obs_obstacles
+        self.observation_layout = ObservationLayout(self.n_obs_neighbors, self.n_obs_obstacles)
+        self.init_noise = self.core.init_noise
         self.metadata = {**self.metadata, "render_fps": round(1.0 / self.scenario.dt)}
 
         n = self.scenario.n_agents
@@ -463,11 +278,7 @@ class FormationEnv(ParallelEnv, EzPickle):
         }
         self.state_space = gymnasium.spaces.Box(-UNBOUNDED, UNBOUNDED, (4 * n,),
                                                 dtype=np.float32)
-        self._np_random: np.random.Generator | None = None
         self._renderer: Any = None
-        self._edges = np.nonzero(np.triu(self.scenario.graph))
-        self.sim = FormationWorld(self.scenario)
-        self._start_episode(self.scenario.initial_positions)
 
     # -- PettingZoo API -------------------------------------------------------------------------
     def observation_space(self, agent: str) -> gymnasium.spaces.Box:
@@ -481,18 +292,42 @@ class FormationEnv(ParallelEnv, EzPickle):
     @property
     def np_random(self) -> np.random.Generator:
         """The environment's random generator, seeded by ``reset(seed=...)``."""
-        if self._np_random is None:
-            self._np_random, _ = seeding.np_random()
-        return self._np_random
+        return self.core.generator(0)
 
     @np_random.setter
     def np_random(self, value: np.random.Generator) -> None:
-        self._np_random = value
+        self.core.np_random[0] = value
+
+    @property
+    def shield(self) -> SafetyShield:
+        """The shield filtering every step. Another object with ``filter`` and ``reset`` (a
+        custom shield) may be set; it is called once per step."""
+        return self._shield
+
+    @shield.setter
+    def shield(self, value: Any) -> None:
+        self._shield = value
+        self.core.shield = (value.batch if isinstance(value, SafetyShield)
+                            else CustomShieldBatch(value, self.core.shield.model))
+
+    @property
+    def sim(self) -> FormationWorld:
+        """The Pymunk world of the current episode."""
+        return self.core.worlds[0]
+
+    @sim.setter
+    def sim(self, world: FormationWorld) -> None:
+        self.core.physics.replace(0, world)
+
+    @property
+    def step_timings(self) -> dict[str, float]:
+        """Wall time [s] of the last step's physics and shield call (empty after a reset)."""
+        return self.core.step_timings
 
     @property
     def contacts_total(self) -> int:
         """Contacts (robot-obstacle plus robot-robot pairs) that began in this episode."""
-        return self.sim.obstacle_contacts_total + self.sim.robot_contacts_total
+        return self.core.contacts_total(0)
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None,
               ) -> tuple[dict[str, NDArray[np.float32]], dict[str, dict[str, Any]]]:
@@ -501,18 +336,11 @@ class FormationEnv(ParallelEnv, EzPickle):
         ``seed`` reseeds ``np_random`` and the shield's message-fault generator; without one
         both continue, so automatic resets draw new starts and new faults.
         """
-        if seed is not None:
-            self._np_random, _ = seeding.np_random(seed)
-        positions = self.scenario.initial_positions
-        if self.init_noise > 0:
-            positions = self._jittered_start()
-        self.sim = FormationWorld(self.scenario, positions)
-        self.shield.reset(seed)  # the message-fault draws follow the reset seed
-        self._start_episode(positions)
+        self.core.reset(0, seed)
         self.agents = self.possible_agents[:]
         observations = self._observations()
         none_certificate = Certificate(mode="none", certified=False, converged=False,
-                                       feasible=False)
+                                       feasible=False).to_dict()
         infos = self._infos([none_certificate] * self.scenario.n_agents)
         if self.render_mode == "human":
             self.render()
@@ -526,43 +354,19 @@ class FormationEnv(ParallelEnv, EzPickle):
         if not self.agents:
             raise RuntimeError("step() called before reset() or after the episode ended; "
                                "call reset()")
-        scen = self.scenario
-        u_nominal = self._validated_commands(actions) * scen.u_max
-        positions, velocities = self.sim.positions, self.sim.velocities
-        out = self.shield.filter(positions, velocities, u_nominal)
-        u_applied = np.asarray(out.u_applied, dtype=np.float64)
-        corrections = np.asarray(out.corrections, dtype=np.float64)
-        physics_start = time.perf_counter()
-        self.sim.step(u_applied)
-        self.step_timings = {"physics": time.perf_counter() - physics_start,
-                             **{f"shield_{key}": value for key, value in out.timings.items()}}
-        self._check_state()
-        self._cycle += 1
-        self._u_nominal, self._u_applied = u_nominal, u_applied
-        self._scaled_corrections = corrections / scen.u_max
-
-        new_positions = self.sim.positions
-        distance_before, distance_after = self._goal_distance, goal_distance(new_positions, scen)
-        self._goal_distance = distance_after
-        reached = distance_after is not None and distance_after <= scen.goal_radius
-        truncated = self._cycle >= scen.max_cycles
-        weights = self.reward_weights
-        reward = -scen.dt * (
-            weights.formation_weight * rest_length_error(new_positions, scen, self._edges)
-            + weights.effort_weight * float(np.mean(np.sum((u_applied / scen.u_max) ** 2, axis=1)))
-            + weights.correction_weight * float(np.mean(np.linalg.norm(self._scaled_corrections,
-                                                                axis=1)))
-        ) - weights.contact_penalty * self.sim.contact_events_this_step
-        if distance_before is not None and distance_after is not None:
-            reward += weights.progress_weight * (distance_before - distance_after)
-        if reached:
-            reward += weights.goal_bonus
-
+        commands = self._validated_commands(actions)
+        try:
+            result = self.core.step(commands[None])
+        except ConfigError:
+            self.agents = []
+            raise
+        reward = float(result.rewards[0])
+        reached, truncated = bool(result.terminated[0]), bool(result.truncated[0])
         observations = self._observations()
-        infos = self._infos(out.certificates)
-        rewards = {agent: float(reward) for agent in self.agents}
-        terminations = {agent: bool(reached) for agent in self.agents}
-        truncations = {agent: bool(truncated) for agent in self.agents}
+        infos = self._infos(result.shield.certificates.dicts(0))
+        rewards = dict.fromkeys(self.agents, reward)
+        terminations = dict.fromkeys(self.agents, reached)
+        truncations = dict.fromkeys(self.agents, truncated)
         if reached or truncated:
             self.agents = []
         if self.render_mode == "human":
@@ -571,8 +375,8 @@ class FormationEnv(ParallelEnv, EzPickle):
 
     def state(self) -> NDArray[np.float32]:
         """Global state (4N,) float32: positions (N, 2) then velocities (N, 2), flattened."""
-        return np.concatenate([self.sim.positions.ravel(),
-                               self.sim.velocities.ravel()]).astype(np.float32)
+        return np.concatenate([self.core.positions[0].ravel(),
+                               self.core.velocities[0].ravel()]).astype(np.float32)
 
     def render(self) -> NDArray[np.uint8] | None:
         """Draw the current frame: (H, W, 3) uint8 for ``"rgb_array"``, a window for ``"human"``."""
@@ -584,7 +388,8 @@ class FormationEnv(ParallelEnv, EzPickle):
             from ccbf_env.render import FormationRenderer
 
             self._renderer = FormationRenderer(self.scenario)
-        self._renderer.draw(self.sim.positions, self._u_nominal, self._u_applied)
+        self._renderer.draw(self.core.positions[0].copy(), self.core.u_nominal[0].copy(),
+                            self.core.u_applied[0].copy())
         if self.render_mode == "human":
             self._renderer.show(self.metadata["render_fps"])
             return None
@@ -597,54 +402,16 @@ class FormationEnv(ParallelEnv, EzPickle):
             self._renderer = None
 
     # -- internals ------------------------------------------------------------------------------
-    def _start_episode(self, positions: FloatArray) -> None:
-        n = self.scenario.n_agents
-        self._cycle = 0
-        self.step_timings: dict[str, float] = {}
-        self._u_nominal = np.zeros((n, 2))
-        self._u_applied = np.zeros((n, 2))
-        self._scaled_corrections = np.zeros((n, 2))
-        self._goal_distance = goal_distance(positions, self.scenario)
-
-    def _jittered_start(self) -> FloatArray:
-        """Initial positions jittered by +-init_noise, redrawn until the scenario accepts them."""
-        start = self.scenario.initial_positions
-        for _ in range(INIT_NOISE_ATTEMPTS):
-            candidate = start + self.np_random.uniform(-self.init_noise, self.init_noise,
-                                                       size=start.shape)
-            try:
-                self.scenario.replace(initial_positions=candidate)
-            except ConfigError:
-                continue
-            return candidate
-        raise ConfigError(f"init_noise={self.init_noise}: no jittered start kept every safety "
-                          f"distance in {INIT_NOISE_ATTEMPTS} draws; lower init_noise")
-
-    def _check_state(self) -> None:
-        """End the episode with a ConfigError naming the first robot whose state the physics
-        step left non-finite or beyond :data:`DIVERGED`, before anything passes it on."""
-        state = np.hstack([self.sim.positions, self.sim.velocities])
-        bad = ~np.all(np.abs(state) <= DIVERGED, axis=1)  # NaN fails the comparison too
-        if not bad.any():
-            return
-        i = int(np.argmax(bad))
-        self.agents = []
-        raise ConfigError(
-            f"agent_{i}'s state diverged in step {self._cycle + 1} (position {state[i, :2]}, "
-            f"velocity {state[i, 2:]}): the physics is unstable for this scenario (springs too "
-            "stiff or robots too light for dt; lower dt or raise physics_substeps); the episode "
-            "ended, call reset()")
-
     def _validated_commands(self, actions: dict[str, Any]) -> FloatArray:
         """(N, 2) actions clipped to [-1, 1]; raises ActionError before any state changes."""
         if not isinstance(actions, dict):
             raise ActionError(f"actions must be a dict agent -> (2,) array, got "
                               f"{type(actions).__name__}")
-        unknown = sorted(set(actions) - set(self.agents), key=str)
-        if unknown:
-            raise ActionError(f"unknown agent(s) {unknown}; live agents: {self.agents}")
-        missing = [agent for agent in self.agents if agent not in actions]
-        if missing:
+        if len(actions) != len(self.agents) or any(a not in actions for a in self.agents):
+            unknown = sorted(set(actions) - set(self.agents), key=str)
+            if unknown:
+                raise ActionError(f"unknown agent(s) {unknown}; live agents: {self.agents}")
+            missing = [agent for agent in self.agents if agent not in actions]
             raise ActionError(f"missing action(s) for {missing}")
         try:  # the common case in one array operation; diagnose per agent otherwise
             commands = np.array([actions[agent] for agent in self.possible_agents],
@@ -672,22 +439,22 @@ class FormationEnv(ParallelEnv, EzPickle):
                 raise ActionError(f"{agent}: action contains NaN or inf: {action}")
 
     def _observations(self) -> dict[str, NDArray[np.float32]]:
-        obs = agent_observations(self.sim.positions, self.sim.velocities, self.scenario,
-                                 self._scaled_corrections, self.n_obs_neighbors,
-                                 self.n_obs_obstacles)
-        return {agent: obs[i].copy() for i, agent in enumerate(self.possible_agents)}
+        obs = self.core.observations()[0]
+        return dict(zip(self.possible_agents, obs, strict=True))
 
-    def _infos(self, certificates: list[Certificate]) -> dict[str, dict[str, Any]]:
-        positions, velocities = self.sim.positions, self.sim.velocities
-        contacts = self.sim.contacts_this_step
+    def _infos(self, certificates: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+        core = self.core
+        positions, velocities = core.positions[0].copy(), core.velocities[0].copy()
+        u_nominal, u_applied = core.u_nominal[0].copy(), core.u_applied[0].copy()
+        contacts = self.sim.contacts_this_step.tolist()
         infos = {
             agent: {
-                "position": positions[i].copy(),
-                "velocity": velocities[i].copy(),
-                "u_nominal": self._u_nominal[i].copy(),
-                "u_applied": self._u_applied[i].copy(),
-                "contacts": int(contacts[i]),
-                "certificate": certificates[i].to_dict(),
+                "position": positions[i],
+                "velocity": velocities[i],
+                "u_nominal": u_nominal[i],
+                "u_applied": u_applied[i],
+                "contacts": contacts[i],
+                "certificate": certificates[i],
             }
             for i, agent in enumerate(self.possible_agents)
         }

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any, Literal
 
 import numpy as np
@@ -40,11 +40,13 @@ from numpy.typing import NDArray
 
 from ccbf_env.cbf.centralized import centralized_commands
 from ccbf_env.cbf.config import PRESETS, ShieldConfig
-from ccbf_env.cbf.constraints import ConstraintBuilder, StepProblems
+from ccbf_env.cbf.constraints import BatchRows, ConstraintBuilder, StepProblems
 from ccbf_env.cbf.distributed import WarmStart, distributed_commands
 from ccbf_env.cbf.negotiation import FinalCommand, negotiate, own_rows_command
 from ccbf_env.cbf.params import FormationSetting
 from ccbf_env.errors import ConfigError, ShieldWarning
+
+FloatArray = NDArray[np.float64]
 
 # The command of an agent whose nominal already satisfies its box and every own row.
 _ZERO = FinalCommand(np.zeros(2), True, None)
@@ -175,19 +177,12 @@ def independent_outcome(step: StepProblems, config: ShieldConfig) -> ModeOutcome
 
 def centralized_outcome(step: StepProblems, config: ShieldConfig) -> ModeOutcome:
     """One joint QP over every robot (:mod:`ccbf_env.cbf.centralized`)."""
-    if np.all(step.zero_admissible & step.q_nonnegative):
-        return ModeOutcome([_ZERO] * len(step))
     return ModeOutcome(centralized_commands(step.problems(), config))
 
 
 def collaborative_outcome(step: StepProblems, config: ShieldConfig,
                           rng: np.random.Generator) -> ModeOutcome:
     """The paper's request/adjustment negotiation (:mod:`ccbf_env.cbf.negotiation`)."""
-    if (config.capability_lp == "recommended"
-            and np.all(step.zero_admissible & step.q_nonnegative)):
-        # Nobody can have a deficit in round 1 (gamma* >= min q >= 0 at u = 0): the
-        # negotiation ends after its check round with every nominal command admissible.
-        return ModeOutcome([_ZERO] * len(step), rounds_checked=1)
     result = negotiate(step.problems(), config, rng)
     commands = [agent.final_command() for agent in result.agents]
     # A responder in a fallback may not keep what it committed: its requesters' rows
@@ -221,6 +216,139 @@ def distributed_outcome(step: StepProblems, config: ShieldConfig, warm: list[War
                        result.iterations, extras=extras, needs_convergence=False)
 
 
+#: Integer codes of the certificate's string fields in array and ``info_format="flat"`` form: a
+#: value's code is its index in the tuple; :data:`UNKNOWN_CODE` stands for a value not listed
+#: (a custom shield's own mode name, say). Decode with ``FLAT_CODES[field][code]``.
+FLAT_CODES: dict[str, tuple[str | None, ...]] = {
+    "mode": SHIELD_MODES,
+    "termination": ("converged", "stalled", "round_cap", "none"),
+    "fallback": (None, "drop_neighbor_constraints", "drop_second_order", "box_only",
+                 "least_violation"),
+}
+UNKNOWN_CODE = -1
+#: Certificate numbers that may be None; flat infos give 0.0 there and say which in
+#: ``certificate_has_<field>`` (a NaN would break equality checks such as Gymnasium's).
+FLAT_OPTIONAL: tuple[str, ...] = ("gamma", "min_h", "primal_residual", "dual_residual")
+#: Certificate fields that flat infos leave out: free text, which no code can stand for.
+FLAT_DROPPED: tuple[str, ...] = ("message",)
+_FLAGS = ("certified", "converged", "feasible")
+_COUNTS = ("rounds", "rounds_checked", "messages", "requests_sent", "requests_received",
+           "compromises", "n_constraints", "messages_sent", "messages_lost", "iterations")
+_BOOL_FIELDS = (*_FLAGS, *(f"has_{name}" for name in FLAT_OPTIONAL))
+_INT_FIELDS = (*_COUNTS, "termination", "fallback")
+
+
+def _code(field_name: str, value: str | None) -> int:
+    codes = FLAT_CODES[field_name]
+    return codes.index(value) if value in codes else UNKNOWN_CODE
+
+
+class CertificateArrays:
+    """The certificates of K formations of N robots at one step, one (K, N) array per field.
+
+    The fields are those of :class:`Certificate`: ``certified``, ``converged`` and ``feasible``
+    bool; the counts int64; ``termination`` and ``fallback`` their :data:`FLAT_CODES`;
+    each field of :data:`FLAT_OPTIONAL` a float64 array, 0.0 where the certificate has None,
+    with ``has_<field>``; ``correction`` (K, N, 2) [N]. ``mode`` is one string for the batch
+    and ``messages_text`` maps (k, i) to a non-empty ``message``.
+    """
+
+    def __init__(self, mode: str, shape: tuple[int, int]) -> None:
+        self.mode = mode
+        # Three blocks (one allocation each), every field a view of one row.
+        bools = np.zeros((len(_BOOL_FIELDS), *shape), bool)
+        bools[: len(_FLAGS)] = True
+        ints = np.zeros((len(_INT_FIELDS), *shape), np.int64)
+        floats = np.zeros((len(FLAT_OPTIONAL), *shape))
+        self._blocks = (bools, ints, floats)
+        self.arrays: dict[str, NDArray[Any]] = {}
+        for names, block in zip((_BOOL_FIELDS, _INT_FIELDS, FLAT_OPTIONAL), self._blocks,
+                                strict=True):
+            self.arrays.update(zip(names, block, strict=True))
+        self.arrays["correction"] = np.zeros((*shape, 2))
+        self.messages_text: dict[tuple[int, int], str] = {}
+
+    def __getattr__(self, name: str) -> NDArray[Any]:
+        try:
+            return self.__dict__["arrays"][name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+    def write(self, k: int, outcome: ModeOutcome, mass: NDArray[np.float64]) -> None:
+        """Formation k's certificates from its mode's outcome (the others untouched)."""
+        a = self.arrays
+        converged = outcome.termination == "converged"
+        a["converged"][k] = converged
+        a["termination"][k] = _code("termination", outcome.termination)
+        a["rounds"][k], a["rounds_checked"][k] = outcome.rounds, outcome.rounds_checked
+        for i, cmd in enumerate(outcome.commands):
+            reason = outcome.uncertified.get(i, "")
+            safe = cmd.feasible and cmd.fallback is None and not reason
+            a["certified"][k, i] = safe and (converged or not outcome.needs_convergence)
+            a["feasible"][k, i] = cmd.feasible
+            a["fallback"][k, i] = _code("fallback", cmd.fallback)
+            a["correction"][k, i] = mass[i] * cmd.u
+            text = cmd.solver_message or reason
+            if text:
+                self.messages_text[(k, i)] = text
+            for key, value in (outcome.extras[i].items() if outcome.extras else ()):
+                if key in FLAT_OPTIONAL:
+                    a[f"has_{key}"][k, i] = value is not None
+                    value = 0.0 if value is None else value
+                a[key][k, i] = value
+
+    @classmethod
+    def from_certificates(cls, certificates: list[Certificate]) -> CertificateArrays:
+        """One formation's (K = 1) arrays from its :class:`Certificate` objects."""
+        out = cls(certificates[0].mode if certificates else "none", (1, len(certificates)))
+        a = out.arrays
+        for i, cert in enumerate(certificates):
+            for name in (*_FLAGS, *_COUNTS):
+                a[name][0, i] = getattr(cert, name)
+            for name in ("termination", "fallback"):
+                a[name][0, i] = _code(name, getattr(cert, name))
+            for name in FLAT_OPTIONAL:
+                value = getattr(cert, name)
+                a[f"has_{name}"][0, i] = value is not None
+                a[name][0, i] = 0.0 if value is None else value
+            a["correction"][0, i] = cert.correction
+            if cert.message:
+                out.messages_text[(0, i)] = cert.message
+        return out
+
+    def dicts(self, k: int) -> list[dict[str, Any]]:
+        """Formation k's certificates as the dicts of :meth:`Certificate.to_dict`."""
+        bools, ints, floats = (block[:, k].tolist() for block in self._blocks)
+        columns = dict(zip(_BOOL_FIELDS, bools, strict=True))
+        columns.update(zip(_INT_FIELDS, ints, strict=True))
+        for name in ("termination", "fallback"):
+            codes = FLAT_CODES[name]
+            columns[name] = [codes[c] if c >= 0 else None for c in columns[name]]
+        for name, values in zip(FLAT_OPTIONAL, floats, strict=True):
+            columns[name] = [v if has else None
+                             for v, has in zip(values, columns[f"has_{name}"], strict=True)]
+        n = len(columns["certified"])
+        columns["mode"] = [self.mode] * n
+        columns["correction"] = list(self.arrays["correction"][k].copy())
+        columns["message"] = [self.messages_text.get((k, i), "") for i in range(n)]
+        return [{name: columns[name][i] for name in CERTIFICATE_FIELDS} for i in range(n)]
+
+    def certificates(self, k: int) -> list[Certificate]:
+        """Formation k's certificates as :class:`Certificate` objects."""
+        return [Certificate(**d) for d in self.dicts(k)]
+
+    def flat(self) -> dict[str, NDArray[Any]]:
+        """Every field as ``certificate_<field>`` arrays with a leading (K, N), as flat infos
+        name them (``message`` left out; ``mode`` its code, one per robot)."""
+        out = {f"certificate_{name}": value for name, value in self.arrays.items()}
+        out["certificate_mode"] = np.full(self.arrays["certified"].shape,
+                                          _code("mode", self.mode), np.int64)
+        return out
+
+
+CERTIFICATE_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(Certificate))
+
+
 @dataclass
 class ShieldOutput:
     """Result of one :meth:`SafetyShield.filter` call.
@@ -245,6 +373,20 @@ class ShieldOutput:
         return all(c.certified for c in self.certificates)
 
 
+@dataclass
+class BatchShieldOutput:
+    """Result of one :meth:`ShieldBatch.filter` call: :class:`ShieldOutput` with a leading K.
+
+    ``u_applied``, ``corrections`` (K, N, 2) [N]; ``certificates`` the
+    :class:`CertificateArrays`; ``timings`` as in :class:`ShieldOutput`, for the whole batch.
+    """
+
+    u_applied: NDArray[np.float64]
+    corrections: NDArray[np.float64]
+    certificates: CertificateArrays
+    timings: dict[str, float] = field(default_factory=dict)
+
+
 def resolve_config(config: ShieldConfig | str | None) -> ShieldConfig:
     """A ShieldConfig from an instance, a preset name (``"default"``, ``"paper_literal"``,
     ``"negotiation_plus"``, ``"input_aware"``) or None."""
@@ -258,23 +400,64 @@ def resolve_config(config: ShieldConfig | str | None) -> ShieldConfig:
                       f"got {config!r}")
 
 
-class SafetyShield:
-    """Certify nominal commands for a formation (docs/math.md §3.3, §6).
+def validated_state(n: int, **arrays: Any) -> list[NDArray[np.float64]]:
+    """The named (..., n, 2) arrays as float64; a ConfigError names the array and the agent if
+    a shape is wrong or an entry is not finite."""
+    out = []
+    for name, value in arrays.items():
+        arr = np.asarray(value, dtype=np.float64)
+        if arr.shape[-2:] != (n, 2):
+            raise ConfigError(f"{name} must have shape ({n}, 2), got {arr.shape}")
+        finite = np.isfinite(arr).all(axis=-1)
+        if not finite.all():
+            where = np.argwhere(~finite)[0]
+            bad = arr[tuple(where)]
+            prefix = f"formation {where[0]}: " if arr.ndim == 3 else ""
+            raise ConfigError(f"{prefix}{name} of agent_{where[-1]} is not finite: {bad}")
+        out.append(arr)
+    return out
+
+
+class _FormationState:
+    """What one formation's shield keeps between steps: the message-fault generator, the
+    distributed mode's warm start and the episode's counts."""
+
+    def __init__(self, n_neighbors: list[int], comm_seed: int | None) -> None:
+        self.n_neighbors = n_neighbors
+        self.rng = np.random.default_rng(comm_seed)
+        self.reset(None)
+
+    def reset(self, seed: int | None) -> None:
+        self.warm = [WarmStart.zeros(n) for n in self.n_neighbors]
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        self.episode_stats = {"steps": 0, "uncertified_steps": 0, "fallbacks": 0,
+                              "capped_steps": 0, "stalled_steps": 0, "warnings": 0}
+
+
+class ShieldBatch:
+    """The shields of K formations of one setting: one array pass builds every robot's rows,
+    then each formation is decided alone, and only where a solver is needed.
+
+    A formation whose nominal commands are admissible as they stand (every robot's u = 0 keeps
+    its box and rows, and, for the joint modes, no capability row is negative) gets the
+    certificate its mode gives that case without any Python per robot; the others run their
+    mode's function (:func:`independent_outcome`, ...) on their own :class:`StepProblems`,
+    with their own message-fault generator and warm start. Formation k's output equals that
+    of a :class:`SafetyShield` given formation k alone.
 
     Parameters
     ----------
-    setting : the formation model, barrier parameters and obstacles: a
-        :class:`~ccbf_env.scenarios.Scenario` or a :class:`~ccbf_env.cbf.params.ShieldSetting`.
-    mode : ``"collaborative"`` (the paper's algorithm), ``"independent"`` (per-robot CBF-QP, no
-        communication), ``"centralized"`` (one QP over every robot), ``"distributed"`` (the
-        centralized optimum reached with neighbour messages, docs/math.md §9) or ``"none"``.
-    config : a :class:`ShieldConfig` or a preset name; default ``ShieldConfig()``.
+    setting, mode, config : as :class:`SafetyShield`.
+    n_formations : K.
     """
 
     def __init__(self, setting: FormationSetting, mode: str = "collaborative",
-                 config: ShieldConfig | str | None = None) -> None:
+                 config: ShieldConfig | str | None = None, n_formations: int = 1) -> None:
         if mode not in SHIELD_MODES:
             raise ConfigError(f"unknown shield {mode!r}; choose from {list(SHIELD_MODES)}")
+        if not isinstance(n_formations, (int, np.integer)) or n_formations < 1:
+            raise ConfigError(f"n_formations must be an integer >= 1, got {n_formations!r}")
         self.model = setting.model
         self.mode = mode
         self.config = resolve_config(config)
@@ -288,8 +471,168 @@ class SafetyShield:
                     f"only (every robot a neighbour of every other), not {mode!r}"
                     + ("" if complete else " on this graph"))
         self._builder = ConstraintBuilder.from_setting(setting, self.config)
-        self._comm_rng = np.random.default_rng(self.config.comm_seed)
-        self.reset()
+        n_neighbors = [len(nb) for nb in self._builder.neighbors]
+        self.states = [_FormationState(n_neighbors, self.config.comm_seed)
+                       for _ in range(int(n_formations))]
+
+    @property
+    def n_formations(self) -> int:
+        return len(self.states)
+
+    def reset(self, k: int, seed: int | None = None) -> None:
+        """Start formation k's episode (see :meth:`SafetyShield.reset`)."""
+        self.states[k].reset(seed)
+
+    def filter(self, positions: NDArray, velocities: NDArray,
+               u_nominal: NDArray) -> BatchShieldOutput:
+        """Certified commands of every formation; arrays (K, N, 2), validated as in
+        :meth:`SafetyShield.filter` (a ConfigError names the formation and the agent)."""
+        n, k_all = self.model.n_agents, self.n_formations
+        P, V, W = validated_state(n, positions=positions, velocities=velocities,
+                                  u_nominal=u_nominal)
+        if P.shape[0] != k_all or V.shape[0] != k_all or W.shape[0] != k_all:
+            raise ConfigError(f"the batch has {k_all} formations; got arrays of shapes "
+                              f"{P.shape}, {V.shape}, {W.shape}")
+        return self.certify(P, V, W)
+
+    def certify(self, P: FloatArray, V: FloatArray, W: FloatArray) -> BatchShieldOutput:
+        """:meth:`filter` for arrays already known to be (K, N, 2) finite float64 (the
+        batched core's own state): nothing is checked."""
+        start = time.perf_counter()
+        n, k_all = self.model.n_agents, self.n_formations
+        certs = CertificateArrays(self.mode, (k_all, n))
+        if self.mode == "none":
+            for name in _FLAGS:
+                certs.arrays[name][:] = False
+            certs.arrays["termination"][:] = _code("termination", "none")
+            return BatchShieldOutput(W.copy(), np.zeros_like(W), certs,
+                                     {"rows": 0.0, "solve": 0.0,
+                                      "total": time.perf_counter() - start})
+        rows = self._builder.build_batch(P, V, W)
+        built = time.perf_counter()
+        certs.arrays["n_constraints"][:] = rows.n_rows
+        has_rows = rows.n_rows > 0
+        certs.arrays["has_min_h"][:] = has_rows
+        certs.arrays["min_h"][:] = np.where(has_rows, rows.min_h, 0.0)
+        self._solve(rows, certs)
+        solved = time.perf_counter()
+        self._count(certs)
+        corrections = certs.arrays["correction"]
+        timings = {"rows": built - start, "solve": solved - built,
+                   "total": time.perf_counter() - start}
+        return BatchShieldOutput(W - corrections, corrections.copy(), certs, timings)
+
+    def _solve(self, rows: BatchRows, certs: CertificateArrays) -> None:
+        """Run the mode in the formations that need a solver; write their certificates."""
+        free = rows.zero_admissible
+        if self.mode == "independent":
+            needs = ~free.all(axis=1)
+        elif self.mode == "distributed":
+            needs = np.ones(self.n_formations, bool)  # round 0's messages run everywhere
+        else:
+            needs = ~(free & rows.q_nonnegative).all(axis=1)
+        if self.mode == "collaborative" and self.config.capability_lp == "recommended":
+            # Nobody can have a deficit in round 1 (gamma* >= min q >= 0 at u = 0): the
+            # negotiation ends after its check round with every nominal command admissible.
+            certs.arrays["rounds_checked"][~needs] = 1
+        elif self.mode == "collaborative":
+            needs[:] = True
+        cfg = self.config
+        for k in np.nonzero(needs)[0].tolist():
+            step = rows.formation(k)
+            state = self.states[k]
+            if self.mode == "independent":
+                outcome = independent_outcome(step, cfg)
+            elif self.mode == "centralized":
+                outcome = centralized_outcome(step, cfg)
+            elif self.mode == "collaborative":
+                outcome = collaborative_outcome(step, cfg, state.rng)
+            else:
+                outcome = distributed_outcome(step, cfg, state.warm, state.rng)
+            certs.write(k, outcome, self.model.mass)
+
+    def _count(self, certs: CertificateArrays) -> None:
+        """Update every formation's ``episode_stats``; warn at a formation's first uncertified
+        step of its episode."""
+        a = certs.arrays
+        fallbacks = (a["fallback"] != 0).sum(axis=1).tolist()
+        termination = a["termination"][:, 0].tolist()
+        uncertified = (~a["certified"]).any(axis=1).tolist()
+        capped, stalled = (_code("termination", t) for t in ("round_cap", "stalled"))
+        for k, state in enumerate(self.states):
+            stats = state.episode_stats
+            stats["steps"] += 1
+            stats["fallbacks"] += fallbacks[k]
+            stats["capped_steps"] += termination[k] == capped
+            stats["stalled_steps"] += termination[k] == stalled
+            if not uncertified[k]:
+                continue
+            stats["uncertified_steps"] += 1
+            if stats["warnings"] == 0:
+                stats["warnings"] = 1
+                i = int(np.argmin(a["certified"][k]))
+                c = certs.dicts(k)[i]
+                reason = (f"fallback {c['fallback']!r}" if c["fallback"] else
+                          f"negotiation ended: {c['termination']}")
+                where = f"formation {k}: " if self.n_formations > 1 else ""
+                warnings.warn(ShieldWarning(
+                    f"{where}{self.mode} shield could not certify agent_{i} at step "
+                    f"{stats['steps']} ({reason}{': ' + c['message'] if c['message'] else ''}"
+                    "); later uncertified steps this episode are counted in "
+                    "shield.episode_stats, not warned"), stacklevel=4)
+
+
+class CustomShieldBatch:
+    """A one-formation :class:`ShieldBatch` over any object with :class:`SafetyShield`'s
+    ``filter`` and ``reset`` (a custom shield set as ``env.shield``)."""
+
+    n_formations = 1
+
+    def __init__(self, shield: Any, model: Any) -> None:
+        self.shield, self.model = shield, model
+
+    def reset(self, k: int, seed: int | None = None) -> None:
+        self.shield.reset(seed)
+
+    def filter(self, positions: NDArray, velocities: NDArray,
+               u_nominal: NDArray) -> BatchShieldOutput:
+        return self.certify(positions, velocities, u_nominal)
+
+    def certify(self, positions: NDArray, velocities: NDArray,
+                u_nominal: NDArray) -> BatchShieldOutput:
+        out = self.shield.filter(positions[0], velocities[0], u_nominal[0])
+        certs = CertificateArrays.from_certificates(list(out.certificates))
+        return BatchShieldOutput(np.asarray(out.u_applied, dtype=np.float64)[None],
+                                 np.asarray(out.corrections, dtype=np.float64)[None], certs,
+                                 dict(out.timings))
+
+
+class SafetyShield:
+    """Certify nominal commands for a formation (docs/math.md §3.3, §6).
+
+    Parameters
+    ----------
+    setting : the formation model, barrier parameters and obstacles: a
+        :class:`~ccbf_env.scenarios.Scenario` or a :class:`~ccbf_env.cbf.params.ShieldSetting`.
+    mode : ``"collaborative"`` (the paper's algorithm), ``"independent"`` (per-robot CBF-QP, no
+        communication), ``"centralized"`` (one QP over every robot), ``"distributed"`` (the
+        centralized optimum reached with neighbour messages, docs/math.md §9) or ``"none"``.
+    config : a :class:`ShieldConfig` or a preset name; default ``ShieldConfig()``.
+
+    One formation's :class:`ShieldBatch`; many formations at once: use that class.
+    """
+
+    def __init__(self, setting: FormationSetting, mode: str = "collaborative",
+                 config: ShieldConfig | str | None = None) -> None:
+        #: The one-formation :class:`ShieldBatch` doing the work (the env's core steps it).
+        self.batch = ShieldBatch(setting, mode, config, 1)
+        self.model, self.mode, self.config = self.batch.model, mode, self.batch.config
+
+    @property
+    def episode_stats(self) -> dict[str, int]:
+        """Steps filtered, steps with any uncertified agent, agent-steps with a fallback,
+        steps that hit the round cap or stalled, and warnings issued, since the last reset."""
+        return self.batch.states[0].episode_stats
 
     def reset(self, seed: int | None = None) -> None:
         """Start an episode: zero :attr:`episode_stats`, re-arm the warning, and reseed the
@@ -300,13 +643,7 @@ class SafetyShield:
         Only the distributed mode keeps state between steps: its ADMM iterates, which warm-start
         the next step and are cleared here.
         """
-        self._warm = [WarmStart.zeros(len(nb)) for nb in self._builder.neighbors]
-        if seed is not None:
-            self._comm_rng = np.random.default_rng(seed)
-        #: steps filtered, steps with any uncertified agent, agent-steps with a fallback,
-        #: steps that hit the round cap or stalled, and warnings issued, since the last reset.
-        self.episode_stats = {"steps": 0, "uncertified_steps": 0, "fallbacks": 0,
-                              "capped_steps": 0, "stalled_steps": 0, "warnings": 0}
+        self.batch.reset(0, seed)
 
     def filter(self, positions: NDArray, velocities: NDArray, u_nominal: NDArray) -> ShieldOutput:
         """Certified commands for nominal forces ``u_nominal`` [N] at the given state.
@@ -320,79 +657,12 @@ class SafetyShield:
         ConfigError
             If an array has the wrong shape or a non-finite entry (the agent is named).
         """
-        start = time.perf_counter()
         n = self.model.n_agents
-        arrays = {}
-        for name, value in (("positions", positions), ("velocities", velocities),
-                            ("u_nominal", u_nominal)):
-            arr = np.asarray(value, dtype=np.float64)
+        P, V, W = validated_state(n, positions=positions, velocities=velocities,
+                                  u_nominal=u_nominal)
+        for name, arr in (("positions", P), ("velocities", V), ("u_nominal", W)):
             if arr.shape != (n, 2):
                 raise ConfigError(f"{name} must have shape ({n}, 2), got {arr.shape}")
-            if not np.isfinite(arr).all():
-                bad = int(np.argmax(~np.isfinite(arr).all(axis=1)))
-                raise ConfigError(f"{name} of agent_{bad} is not finite: {arr[bad]}")
-            arrays[name] = arr
-        P, V, W = arrays["positions"], arrays["velocities"], arrays["u_nominal"]
-        if self.mode == "none":
-            certs = [Certificate(mode="none", certified=False, converged=False,
-                                 termination="none", feasible=False) for _ in range(n)]
-            return ShieldOutput(W.copy(), np.zeros((n, 2)), certs,
-                                {"rows": 0.0, "solve": 0.0,
-                                 "total": time.perf_counter() - start})
-        step = self._builder.build(P, V, W)
-        built = time.perf_counter()
-        cfg = self.config
-        if self.mode == "independent":
-            outcome = independent_outcome(step, cfg)
-        elif self.mode == "centralized":
-            outcome = centralized_outcome(step, cfg)
-        elif self.mode == "collaborative":
-            outcome = collaborative_outcome(step, cfg, self._comm_rng)
-        else:
-            outcome = distributed_outcome(step, cfg, self._warm, self._comm_rng)
-        solved = time.perf_counter()
-        converged = outcome.termination == "converged"
-        corrections = self.model.mass[:, None] * np.array([c.u for c in outcome.commands])
-        certs = []
-        for i, (cmd, corr) in enumerate(zip(outcome.commands, corrections, strict=True)):
-            reason = outcome.uncertified.get(i, "")
-            safe = cmd.feasible and cmd.fallback is None and not reason
-            cert = Certificate(
-                mode=self.mode,
-                certified=bool(safe and (converged or not outcome.needs_convergence)),
-                converged=converged, termination=outcome.termination, feasible=cmd.feasible,
-                rounds=outcome.rounds, rounds_checked=outcome.rounds_checked,
-                min_h=float(step.min_h[i]) if step.n_rows[i] else None,
-                correction=corr, fallback=cmd.fallback, n_constraints=int(step.n_rows[i]),
-                message=cmd.solver_message or reason,
-            )
-            if outcome.extras is not None:
-                for key, value in outcome.extras[i].items():
-                    setattr(cert, key, value)
-            certs.append(cert)
-        self._count(certs, outcome.termination)
-        timings = {"rows": built - start, "solve": solved - built,
-                   "total": time.perf_counter() - start}
-        return ShieldOutput(W - corrections, corrections, certs, timings)
-
-    def _count(self, certs: list[Certificate], termination: str) -> None:
-        """Update :attr:`episode_stats`; warn at the first uncertified step of the episode."""
-        stats = self.episode_stats
-        stats["steps"] += 1
-        stats["fallbacks"] += sum(c.fallback is not None for c in certs)
-        stats["capped_steps"] += termination == "round_cap"
-        stats["stalled_steps"] += termination == "stalled"
-        bad = [i for i, c in enumerate(certs) if not c.certified]
-        if not bad:
-            return
-        stats["uncertified_steps"] += 1
-        if stats["warnings"] == 0:
-            stats["warnings"] = 1
-            c = certs[bad[0]]
-            reason = (f"fallback {c.fallback!r}" if c.fallback else
-                      f"negotiation ended: {c.termination}")
-            warnings.warn(ShieldWarning(
-                f"{self.mode} shield could not certify agent_{bad[0]} at step "
-                f"{stats['steps']} ({reason}{': ' + c.message if c.message else ''}); "
-                "later uncertified steps this episode are counted in shield.episode_stats, "
-                "not warned"), stacklevel=3)
+        out = self.batch.filter(P[None], V[None], W[None])
+        return ShieldOutput(out.u_applied[0], out.corrections[0],
+                            out.certificates.certificates(0), out.timings)

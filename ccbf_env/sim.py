@@ -142,7 +142,12 @@ class FormationWorld:
         self.use_batch = BATCH_AVAILABLE if use_batch is None else bool(use_batch)
         self._force_records = np.zeros((n, 2), dtype=np.float64)
         if self.use_batch:
-            self._state_layout = pymunk.batch.get_body_layout(_STATE_FIELDS)
+            layout = pymunk.batch.get_body_layout(_STATE_FIELDS)
+            self._stride = layout.float_stride
+            offset = layout[pymunk.batch.BodyFields.POSITION][0]
+            self._pos = slice(offset, offset + 2)
+            offset = layout[pymunk.batch.BodyFields.VELOCITY][0]
+            self._vel = slice(offset, offset + 2)
             self._state_buffer = pymunk.batch.Buffer()
             self._force_buffer = pymunk.batch.Buffer()
             self._force_buffer.set_float_buf(self._force_records.reshape(-1))
@@ -153,6 +158,7 @@ class FormationWorld:
         self.obstacle_contacts_total = 0
         self.robot_contacts_total = 0
         self._positions, self._velocities = self._read_state()
+        self._solo: WorldBatch | None = None
 
     # -- state ----------------------------------------------------------------------------------
     @property
@@ -170,22 +176,23 @@ class FormationWorld:
 
         The formation force is recomputed before every substep, at the upcoming positions.
         """
-        scenario = self.scenario
-        substep = scenario.dt / scenario.physics_substeps
-        mass = scenario.mass[:, None]
-        self.contacts_this_step = np.zeros(scenario.n_agents, dtype=np.int64)
-        self.contact_events_this_step = 0
-        for _ in range(scenario.physics_substeps):
-            upcoming = self._positions + substep * self._velocities  # where Pymunk moves them
-            formation = mass * model.edge_formation_acceleration(
-                upcoming, self._velocities, self._ei, self._ej, self._k_e, self._R_e,
-                scenario.agent_damping, scenario.mass)
-            self._force_records[:] = formation + command_forces
-            self._write_forces()
-            self.space.step(substep)
-            self._positions, self._velocities = self._read_state()
+        if self._solo is None:
+            self._solo = WorldBatch(self.scenario, [self])
+        self._solo.step(np.asarray(command_forces, dtype=np.float64)[None])
 
     # -- internals ------------------------------------------------------------------------------
+    def _begin_step(self) -> None:
+        self.contacts_this_step = np.zeros(self.scenario.n_agents, dtype=np.int64)
+        self.contact_events_this_step = 0
+
+    def _advance(self, forces: FloatArray, substep: float) -> None:
+        """One Pymunk substep with ``forces`` (N, 2) on the robots; the state is read back
+        into this world's arrays in place."""
+        self._force_records[:] = forces
+        self._write_forces()
+        self.space.step(substep)
+        self._read_state(self._positions, self._velocities)
+
     def _write_forces(self) -> None:
         """Set every robot's ``body.force`` to its row of ``_force_records``."""
         if self.use_batch:
@@ -195,20 +202,23 @@ class FormationWorld:
                                   strict=True):
             body.force = (fx, fy)
 
-    def _read_state(self) -> tuple[FloatArray, FloatArray]:
+    def _read_state(self, positions: FloatArray | None = None,
+                    velocities: FloatArray | None = None) -> tuple[FloatArray, FloatArray]:
+        """The robots' state, written into ``positions`` and ``velocities`` if given."""
         if not self.use_batch:
             bodies = self._robot_bodies
-            return (np.array([tuple(body.position) for body in bodies], dtype=np.float64),
-                    np.array([tuple(body.velocity) for body in bodies], dtype=np.float64))
-        self._state_buffer.clear()
-        pymunk.batch.get_space_bodies(self.space, _STATE_FIELDS, self._state_buffer)
-        layout = self._state_layout
-        records = np.frombuffer(self._state_buffer.float_buf(), dtype=np.float64)
-        records = records.reshape(-1, layout.float_stride)[: self.scenario.n_agents]
-        pos_offset, _ = layout[pymunk.batch.BodyFields.POSITION]
-        vel_offset, _ = layout[pymunk.batch.BodyFields.VELOCITY]
-        return (records[:, pos_offset:pos_offset + 2].copy(),
-                records[:, vel_offset:vel_offset + 2].copy())
+            p = np.array([tuple(body.position) for body in bodies], dtype=np.float64)
+            v = np.array([tuple(body.velocity) for body in bodies], dtype=np.float64)
+        else:
+            self._state_buffer.clear()
+            pymunk.batch.get_space_bodies(self.space, _STATE_FIELDS, self._state_buffer)
+            records = np.frombuffer(self._state_buffer.float_buf(), dtype=np.float64)
+            records = records.reshape(-1, self._stride)[: self.scenario.n_agents]
+            p, v = records[:, self._pos], records[:, self._vel]
+        if positions is None or velocities is None:
+            return p.copy(), v.copy()
+        positions[:], velocities[:] = p, v
+        return positions, velocities
 
     def _check_batch_order(self) -> None:
         """The batch records must start with the robots in insertion order (Pymunk 7.4)."""
@@ -234,3 +244,61 @@ class FormationWorld:
         self.contacts_this_step[self._robot_of_shape[shape_b]] += 1
         self.contact_events_this_step += 1
         self.robot_contacts_total += 1
+
+
+class WorldBatch:
+    """K :class:`FormationWorld` s of one scenario stepped together.
+
+    Per substep the formation force of all K * N robots is one array pass over the K stacked
+    spring graphs; then each world's Pymunk space takes its forces, steps and is read back.
+    Each world is its own space, so formation k moves exactly as it would alone (no contact
+    between formations, no change in Pymunk's contact order). :meth:`FormationWorld.step` is
+    the K = 1 case.
+
+    Attributes
+    ----------
+    worlds : the K worlds; :meth:`replace` swaps one (a new episode).
+    positions, velocities : (K, N, 2) states after the last step (the worlds' own arrays are
+        views of them).
+    """
+
+    def __init__(self, scenario: Scenario, worlds: list[FormationWorld]) -> None:
+        self.scenario = scenario
+        k, n = len(worlds), scenario.n_agents
+        ei, ej = model.edges(scenario.stiffness)
+        offset = np.repeat(np.arange(k) * n, ei.size)
+        self._ei, self._ej = np.tile(ei, k) + offset, np.tile(ej, k) + offset
+        self._k_e = np.tile(scenario.stiffness[ei, ej], k)
+        self._R_e = np.tile(scenario.rest_lengths[ei, ej], k)
+        self._damping = np.tile(scenario.agent_damping, k)
+        self._mass = np.tile(scenario.mass, k)
+        self.positions = np.zeros((k, n, 2))
+        self.velocities = np.zeros((k, n, 2))
+        self.worlds: list[FormationWorld] = []
+        for world in worlds:
+            self.worlds.append(world)
+        for i, world in enumerate(worlds):
+            self.replace(i, world)
+
+    def replace(self, k: int, world: FormationWorld) -> None:
+        """Make ``world`` formation k's (its state becomes row k)."""
+        self.positions[k], self.velocities[k] = world._positions, world._velocities
+        world._positions, world._velocities = self.positions[k], self.velocities[k]
+        self.worlds[k] = world
+
+    def step(self, command_forces: FloatArray) -> None:
+        """Advance every world one control period with ``command_forces`` (K, N, 2) [N] held."""
+        scenario = self.scenario
+        substep = scenario.dt / scenario.physics_substeps
+        P, V = self.positions.reshape(-1, 2), self.velocities.reshape(-1, 2)
+        mass = self._mass[:, None]
+        commands = command_forces.reshape(-1, 2)
+        for world in self.worlds:
+            world._begin_step()
+        for _ in range(scenario.physics_substeps):
+            upcoming = P + substep * V  # where Pymunk moves them
+            forces = (mass * model.edge_formation_acceleration(
+                upcoming, V, self._ei, self._ej, self._k_e, self._R_e, self._damping,
+                self._mass) + commands).reshape(command_forces.shape)
+            for k, world in enumerate(self.worlds):
+                world._advance(forces[k], substep)

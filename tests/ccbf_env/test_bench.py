@@ -8,10 +8,10 @@ from types import SimpleNamespace
 import pytest
 
 from ccbf_app.cli import main
-from ccbf_env import bench, env, shield
+from ccbf_env import batch, bench, shield
 from ccbf_env.cbf import constraints
 from ccbf_env.env import FormationEnv
-from ccbf_env.sim import FormationWorld
+from ccbf_env.sim import WorldBatch
 
 
 def test_run_case_reports_the_split_of_a_step(monkeypatch):
@@ -27,13 +27,13 @@ def test_run_case_reports_the_split_of_a_step(monkeypatch):
         return advance
 
     fake_time = SimpleNamespace(perf_counter=lambda: clock[0])
-    for module in (bench, env, shield):
+    for module in (bench, batch, shield):
         monkeypatch.setattr(module, "time", fake_time)
-    monkeypatch.setattr(FormationWorld, "step", advancing(FormationWorld.step, "physics"))
-    monkeypatch.setattr(constraints.ConstraintBuilder, "build",
-                        advancing(constraints.ConstraintBuilder.build, "rows"))
-    monkeypatch.setattr(shield, "collaborative_outcome",
-                        advancing(shield.collaborative_outcome, "solve"))
+    monkeypatch.setattr(WorldBatch, "step", advancing(WorldBatch.step, "physics"))
+    monkeypatch.setattr(constraints.ConstraintBuilder, "build_batch",
+                        advancing(constraints.ConstraintBuilder.build_batch, "rows"))
+    monkeypatch.setattr(shield.ShieldBatch, "_solve",
+                        advancing(shield.ShieldBatch._solve, "solve"))
     monkeypatch.setattr(FormationEnv, "_observations",
                         advancing(FormationEnv._observations, "observations"))
     row = bench.run_case("tow_help", None, "collaborative", steps=5, repeats=2, warmup=3)

@@ -1,0 +1,436 @@
+"""The batched core: K formations of one scenario stepped together in array passes.
+
+:class:`FormationBatch` holds K formation episodes (each its own Pymunk space, message-fault
+generator and start generator) and steps them as one: the formation forces, the shield's rows
+and skip checks, the observations, the rewards and the certificates are each one array pass
+over all K * N robots, and the shield's solvers run only in the formations that need them
+(:class:`ccbf_env.shield.ShieldBatch`). Formation k's trajectory, rewards and certificates
+equal those of one :class:`ccbf_env.env.FormationEnv` reset with the same seed: the
+PettingZoo env is this core with K = 1, and the vector envs (:mod:`ccbf_env.vector_envs`)
+and the SB3 ``FormationVecEnv`` are it with K > 1.
+
+The observation, reward and episode-end definitions live here; :class:`FormationEnv`'s
+docstring states them.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, fields
+from typing import Any, ClassVar
+
+import numpy as np
+from gymnasium.utils import seeding
+from numpy.typing import NDArray
+
+from ccbf_env.errors import ConfigError
+from ccbf_env.scenarios import Scenario
+from ccbf_env.shield import BatchShieldOutput, ShieldBatch
+from ccbf_env.sim import FormationWorld, WorldBatch
+
+FloatArray = NDArray[np.float64]
+
+UNBOUNDED = float(np.finfo(np.float32).max)  # finite stand-in for +inf in space bounds
+INIT_NOISE_ATTEMPTS = 100
+# A robot farther out [m] or faster [m/s] than this has a diverged state (the integration blew
+# up); far below float32's range, so observations and rewards of any state within it are finite.
+DIVERGED = 1e15
+
+
+@dataclass(frozen=True)
+class RewardWeights:
+    """Weights of the shared reward (see :class:`FormationEnv`, Rewards); the field names are
+    the env's keyword arguments."""
+
+    progress_weight: float = 1.0
+    formation_weight: float = 1.0
+    effort_weight: float = 0.1
+    correction_weight: float = 1.0
+    contact_penalty: float = 10.0
+    goal_bonus: float = 10.0
+
+    def __post_init__(self) -> None:
+        for name, value in vars(self).items():
+            if not (isinstance(value, (int, float)) and np.isfinite(value) and value >= 0):
+                raise ConfigError(f"reward weight {name} must be a finite number >= 0, "
+                                  f"got {value!r}")
+
+
+REWARD_KEYS = tuple(f.name for f in fields(RewardWeights))
+"""The reward-weight keywords of :class:`FormationEnv` (and of ``TrainConfig.reward``)."""
+
+
+@dataclass(frozen=True)
+class ObservationLayout:
+    """Where each feature sits in one agent's observation vector (the table of
+    :class:`FormationEnv`, Observation Space): the one definition that the env, the policies
+    and the training code read.
+
+    >>> layout = ObservationLayout(n_neighbors=4, n_obstacles=4)
+    >>> layout.size, layout.neighbors, layout.correction
+    (42, slice(4, 24, None), slice(40, 42, None))
+    """
+
+    n_neighbors: int = 4
+    n_obstacles: int = 4
+
+    VELOCITY: ClassVar[slice] = slice(0, 2)  # own velocity v_i [m/s]
+    GOAL_VECTOR: ClassVar[slice] = slice(2, 4)  # goal - p_i [m]
+    NEIGHBOR_FEATURES: ClassVar[int] = 5  # p_j - p_i (2), v_j - v_i (2), mask
+    OBSTACLE_FEATURES: ClassVar[int] = 4  # p_o - p_i (2), safety distance r_io, mask
+    CORRECTION_FEATURES: ClassVar[int] = 2  # the last entries: last correction / u_max
+
+    @property
+    def size(self) -> int:
+        """Length D of one agent's observation."""
+        return (4 + self.NEIGHBOR_FEATURES * self.n_neighbors
+                + self.OBSTACLE_FEATURES * self.n_obstacles + self.CORRECTION_FEATURES)
+
+    @property
+    def neighbors(self) -> slice:
+        """The neighbour slots, ``NEIGHBOR_FEATURES`` entries each, nearest first."""
+        return slice(4, 4 + self.NEIGHBOR_FEATURES * self.n_neighbors)
+
+    @property
+    def obstacles(self) -> slice:
+        """The obstacle slots, ``OBSTACLE_FEATURES`` entries each, nearest first."""
+        return slice(self.neighbors.stop,
+                     self.neighbors.stop + self.OBSTACLE_FEATURES * self.n_obstacles)
+
+    @property
+    def correction(self) -> slice:
+        """The last safety correction / u_max (the last ``CORRECTION_FEATURES`` entries)."""
+        return slice(self.size - self.CORRECTION_FEATURES, self.size)
+
+    def neighbor_slots(self, observation: NDArray[Any]) -> NDArray[Any]:
+        """(k, NEIGHBOR_FEATURES) view of one observation's neighbour slots: p_j - p_i, v_j -
+        v_i, mask."""
+        return observation[self.neighbors].reshape(self.n_neighbors, self.NEIGHBOR_FEATURES)
+
+
+def observation_size(n_neighbors: int, n_obstacles: int) -> int:
+    """Length of one agent's observation vector (:attr:`ObservationLayout.size`)."""
+    return ObservationLayout(n_neighbors, n_obstacles).size
+
+
+def observation_bounds(scenario: Scenario, n_neighbors: int,
+                       n_obstacles: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """(low, high) of one agent's observation; see the layout in :class:`FormationEnv`."""
+    reach = UNBOUNDED if scenario.sensing_radius is None else float(scenario.sensing_radius)
+    neighbor_high = [reach, reach, UNBOUNDED, UNBOUNDED, 1.0]
+    neighbor_low = [-reach, -reach, -UNBOUNDED, -UNBOUNDED, 0.0]
+    obstacle_high = [reach, reach, UNBOUNDED, 1.0]
+    obstacle_low = [-reach, -reach, 0.0, 0.0]
+    high = ([UNBOUNDED] * 4 + neighbor_high * n_neighbors + obstacle_high * n_obstacles
+            + [UNBOUNDED] * 2)
+    low = ([-UNBOUNDED] * 4 + neighbor_low * n_neighbors + obstacle_low * n_obstacles
+           + [-UNBOUNDED] * 2)
+    return np.asarray(low, dtype=np.float32), np.asarray(high, dtype=np.float32)
+
+
+def _nearest_slots(dist_sq: FloatArray, sensing_radius: float | None,
+                   k: int) -> tuple[NDArray[np.intp], NDArray[np.bool_]]:
+    """Indices (N, k') of the k' = min(k, columns) nearest sensed columns per row and a mask.
+
+    ``dist_sq`` holds squared distances, ``inf`` for columns that can never be sensed.
+    """
+    if sensing_radius is None:
+        keys = dist_sq
+        sensed = np.isfinite(dist_sq)
+    else:
+        sensed = dist_sq <= sensing_radius * sensing_radius  # inf is never within it
+        keys = np.where(sensed, dist_sq, np.inf)
+    if k < keys.shape[1]:  # the k smallest in O(columns), then sorted among themselves
+        part = np.argpartition(keys, k - 1, axis=1)[:, :k]
+        rows = np.arange(keys.shape[0])[:, None]
+        order = part[rows, np.argsort(keys[rows, part], axis=1, kind="stable")]
+    else:
+        order = np.argsort(keys, axis=1, kind="stable")
+    return order, sensed[np.arange(dist_sq.shape[0])[:, None], order]
+
+
+def batch_observations(positions: FloatArray, velocities: FloatArray, scenario: Scenario,
+                       scaled_corrections: FloatArray, n_neighbors: int, n_obstacles: int,
+                       ) -> NDArray[np.float32]:
+    """Every agent's observation in K formations, (K, N, D) float32 (layout of
+    :class:`ccbf_env.env.FormationEnv`); formation k's rows depend on formation k alone.
+
+    Parameters
+    ----------
+    positions, velocities : (K, N, 2) robot states [m], [m/s].
+    scenario : obstacles, goal and sensing radius.
+    scaled_corrections : (K, N, 2) last safety correction divided by ``u_max``.
+    n_neighbors, n_obstacles : slots k for robots and for obstacles (zero-padded).
+    """
+    n_formations, n = positions.shape[:2]
+    robots = n_formations * n
+    layout = ObservationLayout(n_neighbors, n_obstacles)
+    obs = np.zeros((robots, layout.size), dtype=np.float32)  # float64 values cast on write
+    P, V = positions.reshape(robots, 2), velocities.reshape(robots, 2)
+    obs[:, layout.VELOCITY] = V
+    if scenario.goal is not None:
+        obs[:, layout.GOAL_VECTOR] = scenario.goal - P
+    row_start = (np.arange(robots) * n)[:, None]  # flat index of each row of an (R, n) array
+    if n_neighbors:
+        # Per-axis (K, N, N) offsets p_j - p_i within each formation, as (K N, N) rows.
+        dx = (positions[:, None, :, 0] - positions[:, :, 0:1]).reshape(robots, n)
+        dy = (positions[:, None, :, 1] - positions[:, :, 1:2]).reshape(robots, n)
+        dist_sq = dx * dx + dy * dy
+        dist_sq.ravel()[np.arange(robots) * n + np.tile(np.arange(n), n_formations)] = np.inf
+        order, mask = _nearest_slots(dist_sq, scenario.sensing_radius, n_neighbors)
+        slots, on = order.shape[1], mask.astype(np.float64)
+        flat = row_start + order
+        block = obs[:, layout.neighbors].reshape(robots, n_neighbors, layout.NEIGHBOR_FEATURES)
+        block[:, :slots, 0] = dx.ravel()[flat] * on
+        block[:, :slots, 1] = dy.ravel()[flat] * on
+        first = row_start // n - row_start // n % n  # each robot's formation's robot 0
+        block[:, :slots, 2:4] = (V[first + order] - V[:, None, :]) * on[..., None]
+        block[:, :slots, 4] = on
+    m = scenario.n_obstacles
+    if n_obstacles and m:
+        dx = scenario.obstacles[None, :, 0] - P[:, 0:1]  # p_o - p_i, per axis
+        dy = scenario.obstacles[None, :, 1] - P[:, 1:2]
+        order, mask = _nearest_slots(dx * dx + dy * dy, scenario.sensing_radius, n_obstacles)
+        slots, on = order.shape[1], mask.astype(np.float64)
+        flat = (np.arange(robots) * m)[:, None] + order
+        block = obs[:, layout.obstacles].reshape(robots, n_obstacles, layout.OBSTACLE_FEATURES)
+        block[:, :slots, 0] = dx.ravel()[flat] * on
+        block[:, :slots, 1] = dy.ravel()[flat] * on
+        block[:, :slots, 2] = scenario.obstacles[order, 2] * on
+        block[:, :slots, 3] = on
+    obs[:, layout.correction] = scaled_corrections.reshape(robots, 2)
+    return obs.reshape(n_formations, n, layout.size)
+
+
+def agent_observations(positions: FloatArray, velocities: FloatArray, scenario: Scenario,
+                       scaled_corrections: FloatArray, n_neighbors: int,
+                       n_obstacles: int) -> NDArray[np.float32]:
+    """One formation's observations, (N, D) float32: :func:`batch_observations` with K = 1."""
+    return batch_observations(positions[None], velocities[None], scenario,
+                              scaled_corrections[None], n_neighbors, n_obstacles)[0]
+
+
+def rest_length_errors(positions: FloatArray, scenario: Scenario,
+                       edges: tuple[NDArray[np.intp], NDArray[np.intp]] | None = None,
+                       ) -> FloatArray:
+    """(K,) RMS over formation edges of L_ij - R_ij at K states (K, N, 2) (the reward's e_t)
+    [m]; 0 without edges. (The evaluation metric against a policy's shape is
+    :func:`ccbf_env.metrics.formation_error`.)
+
+    ``edges`` (i, j) with i < j may be passed precomputed (the env does, once).
+    """
+    i, j = np.nonzero(np.triu(scenario.graph)) if edges is None else edges
+    if i.size == 0:
+        return np.zeros(positions.shape[0])
+    offset = positions[:, i] - positions[:, j]
+    lengths = np.sqrt(offset[..., 0] ** 2 + offset[..., 1] ** 2)
+    error = lengths - scenario.rest_lengths[i, j]
+    return np.sqrt((error * error).sum(axis=1) / i.size)
+
+
+def rest_length_error(positions: FloatArray, scenario: Scenario,
+                      edges: tuple[NDArray[np.intp], NDArray[np.intp]] | None = None) -> float:
+    """:func:`rest_length_errors` of one state (N, 2) [m]."""
+    return float(rest_length_errors(np.asarray(positions)[None], scenario, edges)[0])
+
+
+def goal_distances(positions: FloatArray, scenario: Scenario) -> FloatArray | None:
+    """(K,) distances [m] from each formation's centroid to the goal, or None without a goal."""
+    if scenario.goal is None:
+        return None
+    offset = positions.mean(axis=1) - scenario.goal
+    return np.sqrt(offset[:, 0] ** 2 + offset[:, 1] ** 2)
+
+
+def goal_distance(positions: FloatArray, scenario: Scenario) -> float | None:
+    """:func:`goal_distances` of one state (N, 2) [m], or None without a goal."""
+    distances = goal_distances(np.asarray(positions)[None], scenario)
+    return None if distances is None else float(distances[0])
+
+
+@dataclass
+class BatchStep:
+    """What one :meth:`FormationBatch.step` gives, per formation.
+
+    rewards (K,) float64; terminated, truncated (K,) bool; shield: the
+    :class:`~ccbf_env.shield.BatchShieldOutput` of the commands applied.
+    """
+
+    rewards: FloatArray
+    terminated: NDArray[np.bool_]
+    truncated: NDArray[np.bool_]
+    shield: BatchShieldOutput
+
+
+class FormationBatch:
+    """K episodes of one scenario, stepped together (see the module docstring).
+
+    Parameters
+    ----------
+    scenario : the scenario every formation runs.
+    shield : the :class:`~ccbf_env.shield.ShieldBatch` of K formations that filters the
+        commands.
+    n_obs_neighbors, n_obs_obstacles, init_noise, reward_weights : as in
+        :class:`~ccbf_env.env.FormationEnv`.
+
+    Attributes
+    ----------
+    positions, velocities : (K, N, 2) current states [m], [m/s].
+    u_nominal, u_applied : (K, N, 2) last step's commands [N] (zero after a reset).
+    scaled_corrections : (K, N, 2) last correction / u_max.
+    cycles : (K,) control periods elapsed in each episode.
+    worlds : the K :class:`~ccbf_env.sim.FormationWorld` s (contact counts).
+    np_random : the K start generators.
+    step_timings : wall time [s] of the last step's ``physics`` and shield call (``shield_rows``,
+        ``shield_solve``, ``shield_total``) for the whole batch.
+    """
+
+    def __init__(self, scenario: Scenario, shield: ShieldBatch, n_obs_neighbors: int = 4,
+                 n_obs_obstacles: int = 4, init_noise: float = 0.0,
+                 reward_weights: RewardWeights | None = None) -> None:
+        if shield.model.n_agents != scenario.n_agents:
+            raise ConfigError(f"the shield has {shield.model.n_agents} robots, the scenario "
+                              f"{scenario.n_agents}")
+        for name, value in (("n_obs_neighbors", n_obs_neighbors),
+                            ("n_obs_obstacles", n_obs_obstacles)):
+            if not isinstance(value, (int, np.integer)) or value < 0:
+                raise ConfigError(f"{name} must be an integer >= 0, got {value!r}")
+        if not (isinstance(init_noise, (int, float)) and np.isfinite(init_noise)
+                and init_noise >= 0):
+            raise ConfigError(f"init_noise must be a finite number >= 0, got {init_noise!r}")
+        self.scenario = scenario
+        self.shield = shield
+        self.n_obs_neighbors, self.n_obs_obstacles = int(n_obs_neighbors), int(n_obs_obstacles)
+        self.init_noise = float(init_noise)
+        self.reward_weights = reward_weights or RewardWeights()
+        k, n = shield.n_formations, scenario.n_agents
+        self.n_formations = k
+        self._edges = np.nonzero(np.triu(scenario.graph))
+        self.np_random: list[np.random.Generator | None] = [None] * k
+        self.physics = WorldBatch(scenario, [FormationWorld(scenario) for _ in range(k)])
+        self.u_nominal = np.zeros((k, n, 2))
+        self.u_applied = np.zeros((k, n, 2))
+        self.scaled_corrections = np.zeros((k, n, 2))
+        self.cycles = np.zeros(k, dtype=np.int64)
+        self._goal_distance = goal_distances(self.physics.positions, scenario)
+        self.step_timings: dict[str, float] = {}
+
+    @property
+    def positions(self) -> FloatArray:
+        return self.physics.positions
+
+    @property
+    def velocities(self) -> FloatArray:
+        return self.physics.velocities
+
+    @property
+    def worlds(self) -> list[FormationWorld]:
+        return self.physics.worlds
+
+    def generator(self, k: int) -> np.random.Generator:
+        """Formation k's start generator (an unseeded one if never seeded)."""
+        if self.np_random[k] is None:
+            self.np_random[k], _ = seeding.np_random()
+        return self.np_random[k]
+
+    def reset(self, k: int, seed: int | None = None) -> None:
+        """Start formation k's episode; ``seed`` reseeds its start generator and its shield's
+        message-fault generator (without one both continue)."""
+        if seed is not None:
+            self.np_random[k], _ = seeding.np_random(seed)
+        scen = self.scenario
+        positions = scen.initial_positions
+        if self.init_noise > 0:
+            positions = self._jittered_start(self.generator(k))
+        self.physics.replace(k, FormationWorld(scen, positions))
+        self.shield.reset(k, seed)
+        self.cycles[k] = 0
+        self.u_nominal[k] = self.u_applied[k] = self.scaled_corrections[k] = 0.0
+        if self._goal_distance is not None:
+            self._goal_distance[k] = goal_distances(self.positions[k:k + 1], scen)[0]
+        self.step_timings = {}
+
+    def step(self, actions: FloatArray) -> BatchStep:
+        """One control period of every formation; ``actions`` (K, N, 2) in [-1, 1] (checked
+        by the caller), times ``u_max`` the nominal forces.
+
+        Raises
+        ------
+        ConfigError
+            If the physics left a robot's state non-finite or beyond :data:`DIVERGED` (the
+            formation and the agent are named); the step's state is not passed on.
+        """
+        scen, w = self.scenario, self.reward_weights
+        u_nominal = actions * scen.u_max
+        out = self.shield.certify(self.positions, self.velocities, u_nominal)
+        physics_start = time.perf_counter()
+        self.physics.step(out.u_applied)
+        self.step_timings = {"physics": time.perf_counter() - physics_start,
+                             **{f"shield_{key}": value for key, value in out.timings.items()}}
+        self._check_state()
+        self.cycles += 1
+        self.u_nominal, self.u_applied = u_nominal, out.u_applied
+        self.scaled_corrections = out.corrections / scen.u_max
+
+        positions = self.positions
+        before, after = self._goal_distance, goal_distances(positions, scen)
+        self._goal_distance = after
+        reached = (after <= scen.goal_radius if after is not None
+                   else np.zeros(self.n_formations, bool))
+        truncated = self.cycles >= scen.max_cycles
+        scaled_u = self.u_applied / scen.u_max
+        corr = self.scaled_corrections
+        contacts = np.array([world.contact_events_this_step for world in self.worlds])
+        n = scen.n_agents
+        rewards = -scen.dt * (
+            w.formation_weight * rest_length_errors(positions, scen, self._edges)
+            + w.effort_weight * (scaled_u * scaled_u).sum(axis=2).sum(axis=1) / n
+            + w.correction_weight * np.sqrt((corr * corr).sum(axis=2)).sum(axis=1) / n
+        ) - w.contact_penalty * contacts
+        if before is not None:
+            rewards = rewards + w.progress_weight * (before - after)
+        rewards = rewards + w.goal_bonus * reached
+        return BatchStep(rewards, reached, truncated, out)
+
+    def observations(self) -> NDArray[np.float32]:
+        """(K, N, D) float32 observations of the current states."""
+        return batch_observations(self.positions, self.velocities, self.scenario,
+                                  self.scaled_corrections, self.n_obs_neighbors,
+                                  self.n_obs_obstacles)
+
+    def contacts(self) -> NDArray[np.int64]:
+        """(K, N) contacts of each robot that began in the last step."""
+        return np.stack([world.contacts_this_step for world in self.worlds])
+
+    def contacts_total(self, k: int) -> int:
+        """Contacts (robot-obstacle plus robot-robot pairs) of formation k's episode."""
+        world = self.worlds[k]
+        return world.obstacle_contacts_total + world.robot_contacts_total
+
+    def _jittered_start(self, rng: np.random.Generator) -> FloatArray:
+        """Initial positions jittered by +-init_noise, redrawn until the scenario accepts them."""
+        start = self.scenario.initial_positions
+        for _ in range(INIT_NOISE_ATTEMPTS):
+            candidate = start + rng.uniform(-self.init_noise, self.init_noise, size=start.shape)
+            try:
+                self.scenario.replace(initial_positions=candidate)
+            except ConfigError:
+                continue
+            return candidate
+        raise ConfigError(f"init_noise={self.init_noise}: no jittered start kept every safety "
+                          f"distance in {INIT_NOISE_ATTEMPTS} draws; lower init_noise")
+
+    def _check_state(self) -> None:
+        """Raise a ConfigError naming the first robot whose state the physics step left
+        non-finite or beyond :data:`DIVERGED`."""
+        state = np.concatenate([self.positions, self.velocities], axis=2)
+        bad = ~np.all(np.abs(state) <= DIVERGED, axis=2)  # NaN fails the comparison too
+        if not bad.any():
+            return
+        k, i = (int(x) for x in np.argwhere(bad)[0])
+        where = f"formation {k}: " if self.n_formations > 1 else ""
+        raise ConfigError(
+            f"{where}agent_{i}'s state diverged in step {self.cycles[k] + 1} (position "
+            f"{state[k, i, :2]}, velocity {state[k, i, 2:]}): the physics is unstable for this "
+            "scenario (springs too stiff or robots too light for dt; lower dt or raise "
+            "physics_substeps); the episode ended, call reset()")
