@@ -8,7 +8,8 @@ Importing the package registers the environments (it never imports torch):
   ``ccbf_env.formation_v0.parallel_env``), ``ccbf_env.formation_v0.env(**kw)`` (AEC) and
   ``ccbf_env.formation_v0.raw_env(**kw)``;
 - Gymnasium: ``gymnasium.make("ccbf_env/LeaderFormation-v0", **kw)`` and
-  ``gymnasium.make("ccbf_env/CentralFormation-v0", **kw)``.
+  ``gymnasium.make("ccbf_env/CentralFormation-v0", **kw)``; ``gymnasium.make_vec(id,
+  num_envs=K, **kw)`` gives the batched vector env of either (:mod:`ccbf_env.vector_envs`).
 """
 
 from __future__ import annotations
@@ -44,6 +45,11 @@ GYMNASIUM_IDS = {
     "ccbf_env/LeaderFormation-v0": "ccbf_env.gym_envs:LeaderFormationEnv",
     "ccbf_env/CentralFormation-v0": "ccbf_env.gym_envs:CentralFormationEnv",
 }
+#: The batched vector env of each Gymnasium id (``gymnasium.make_vec``).
+VECTOR_ENTRY_POINTS = {
+    "ccbf_env/LeaderFormation-v0": "ccbf_env.vector_envs:LeaderFormationVectorEnv",
+    "ccbf_env/CentralFormation-v0": "ccbf_env.vector_envs:CentralFormationVectorEnv",
+}
 
 
 def _register_environments() -> None:
@@ -54,7 +60,8 @@ def _register_environments() -> None:
     """
     for env_id, entry_point in GYMNASIUM_IDS.items():
         if env_id not in gymnasium.registry:
-            gymnasium.register(id=env_id, entry_point=entry_point)
+            gymnasium.register(id=env_id, entry_point=entry_point,
+                               vector_entry_point=VECTOR_ENTRY_POINTS[env_id])
     if not hasattr(pettingzoo, "register"):
         return
     if PETTINGZOO_ID not in pettingzoo.parallel_registry:

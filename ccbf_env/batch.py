@@ -350,9 +350,13 @@ class FormationBatch:
             self._goal_distance[k] = goal_distances(self.positions[k:k + 1], scen)[0]
         self.step_timings = {}
 
-    def step(self, actions: FloatArray) -> BatchStep:
+    def step(self, actions: FloatArray, active: NDArray[np.bool_] | None = None) -> BatchStep:
         """One control period of every formation; ``actions`` (K, N, 2) in [-1, 1] (checked
         by the caller), times ``u_max`` the nominal forces.
+
+        Formations where ``active`` (K,) is False (a vector env's just-reset sub-envs) stand
+        still: no shield decision, no physics, no cycle; their rewards and flags are not
+        meaningful and their commands stay as they were.
 
         Raises
         ------
@@ -362,15 +366,24 @@ class FormationBatch:
         """
         scen, w = self.scenario, self.reward_weights
         u_nominal = actions * scen.u_max
-        out = self.shield.certify(self.positions, self.velocities, u_nominal)
+        out = self.shield.certify(self.positions, self.velocities, u_nominal, active)
         physics_start = time.perf_counter()
-        self.physics.step(out.u_applied)
+        self.physics.step(out.u_applied, active)
         self.step_timings = {"physics": time.perf_counter() - physics_start,
                              **{f"shield_{key}": value for key, value in out.timings.items()}}
         self._check_state()
-        self.cycles += 1
-        self.u_nominal, self.u_applied = u_nominal, out.u_applied
-        self.scaled_corrections = out.corrections / scen.u_max
+        scaled_corrections = out.corrections / scen.u_max
+        if active is None:
+            self.cycles += 1
+            self.u_nominal, self.u_applied = u_nominal, out.u_applied
+            self.scaled_corrections = scaled_corrections
+        else:
+            self.cycles += active
+            moved = active[:, None, None]
+            self.u_nominal = np.where(moved, u_nominal, self.u_nominal)
+            self.u_applied = np.where(moved, out.u_applied, self.u_applied)
+            self.scaled_corrections = np.where(moved, scaled_corrections,
+                                               self.scaled_corrections)
 
         positions = self.positions
         before, after = self._goal_distance, goal_distances(positions, scen)
@@ -378,8 +391,8 @@ class FormationBatch:
         reached = (after <= scen.goal_radius if after is not None
                    else np.zeros(self.n_formations, bool))
         truncated = self.cycles >= scen.max_cycles
-        scaled_u = self.u_applied / scen.u_max
-        corr = self.scaled_corrections
+        scaled_u = out.u_applied / scen.u_max
+        corr = scaled_corrections
         contacts = np.array([world.contact_events_this_step for world in self.worlds])
         n = scen.n_agents
         rewards = -scen.dt * (

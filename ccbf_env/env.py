@@ -38,12 +38,29 @@ from ccbf_env.shield import (  # noqa: F401  (re-exported: the flat-info codes)
     CertificateArrays,
     CustomShieldBatch,
     SafetyShield,
+    ShieldBatch,
 )
 from ccbf_env.sim import FormationWorld
 
 FloatArray = NDArray[np.float64]
 
 INFO_FORMATS: tuple[str, ...] = ("nested", "flat")
+def make_core(n_formations: int, scenario: str | Scenario = "paper",
+              shield: str = "collaborative", shield_config: ShieldConfig | str | None = None,
+              max_cycles: int | None = None, n_obs_neighbors: int = 4, n_obs_obstacles: int = 4,
+              init_noise: float = 0.0, **kwargs: Any) -> FormationBatch:
+    """The :class:`~ccbf_env.batch.FormationBatch` of K formations for the keywords of
+    :class:`FormationEnv` (the reward weights among ``kwargs``, the rest to
+    ``make_scenario``): the one place that turns those keywords into a scenario, a shield and
+    reward weights, for the PettingZoo env and the vector envs alike."""
+    weights = RewardWeights(**{key: kwargs.pop(key) for key in REWARD_KEYS if key in kwargs})
+    if max_cycles is not None:
+        kwargs["max_cycles"] = max_cycles
+    scen = make_scenario(scenario, **kwargs)
+    return FormationBatch(scen, ShieldBatch(scen, shield, shield_config, n_formations),
+                          n_obs_neighbors, n_obs_obstacles, init_noise, weights)
+
+
 def flat_info(info: dict[str, Any]) -> dict[str, Any]:
     """One agent's info in the form of ``info_format="flat"``, from its nested form.
 
@@ -239,10 +256,6 @@ class FormationEnv(ParallelEnv, EzPickle):
             contact_penalty=contact_penalty, goal_bonus=goal_bonus, info_format=info_format,
             **scenario_overrides,
         )
-        if max_cycles is not None:
-            scenario_overrides["max_cycles"] = max_cycles
-        self.scenario = make_scenario(scenario, **scenario_overrides)
-        self._shield = SafetyShield(self.scenario, mode=shield, config=shield_config)
         if info_format not in INFO_FORMATS:
             raise ConfigError(f"info_format must be one of {list(INFO_FORMATS)}, got "
                               f"{info_format!r}")
@@ -251,13 +264,16 @@ class FormationEnv(ParallelEnv, EzPickle):
             raise ConfigError(f"render_mode must be None or one of "
                               f"{self.metadata['render_modes']}, got {render_mode!r}")
         self.render_mode = render_mode
-        self.reward_weights = RewardWeights(
+        self.core = make_core(
+            1, scenario=scenario, shield=shield, shield_config=shield_config,
+            max_cycles=max_cycles, n_obs_neighbors=n_obs_neighbors,
+            n_obs_obstacles=n_obs_obstacles, init_noise=init_noise,
             progress_weight=progress_weight, formation_weight=formation_weight,
             effort_weight=effort_weight, correction_weight=correction_weight,
-            contact_penalty=contact_penalty, goal_bonus=goal_bonus,
-        )
-        self.core = FormationBatch(self.scenario, self._shield.batch, n_obs_neighbors,
-                                   n_obs_obstacles, init_noise, self.reward_weights)
+            contact_penalty=contact_penalty, goal_bonus=goal_bonus, **scenario_overrides)
+        self.scenario = self.core.scenario
+        self._shield = SafetyShield.of(self.core.shield)
+        self.reward_weights = self.core.reward_weights
         self.n_obs_neighbors = self.core.n_obs_neighbors
         self.n_obs_obstacles = self.core.n_obs_obstacles
         self.observation_layout = ObservationLayout(self.n_obs_neighbors, self.n_obs_obstacles)

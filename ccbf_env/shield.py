@@ -495,9 +495,12 @@ class ShieldBatch:
                               f"{P.shape}, {V.shape}, {W.shape}")
         return self.certify(P, V, W)
 
-    def certify(self, P: FloatArray, V: FloatArray, W: FloatArray) -> BatchShieldOutput:
+    def certify(self, P: FloatArray, V: FloatArray, W: FloatArray,
+                active: NDArray[np.bool_] | None = None) -> BatchShieldOutput:
         """:meth:`filter` for arrays already known to be (K, N, 2) finite float64 (the
-        batched core's own state): nothing is checked."""
+        batched core's own state): nothing is checked. Formations where ``active`` (K,) is
+        False are not decided (no solver, no message draw, no count): their commands pass
+        unchanged with the default certificate."""
         start = time.perf_counter()
         n, k_all = self.model.n_agents, self.n_formations
         certs = CertificateArrays(self.mode, (k_all, n))
@@ -514,15 +517,16 @@ class ShieldBatch:
         has_rows = rows.n_rows > 0
         certs.arrays["has_min_h"][:] = has_rows
         certs.arrays["min_h"][:] = np.where(has_rows, rows.min_h, 0.0)
-        self._solve(rows, certs)
+        self._solve(rows, certs, active)
         solved = time.perf_counter()
-        self._count(certs)
+        self._count(certs, active)
         corrections = certs.arrays["correction"]
         timings = {"rows": built - start, "solve": solved - built,
                    "total": time.perf_counter() - start}
         return BatchShieldOutput(W - corrections, corrections.copy(), certs, timings)
 
-    def _solve(self, rows: BatchRows, certs: CertificateArrays) -> None:
+    def _solve(self, rows: BatchRows, certs: CertificateArrays,
+               active: NDArray[np.bool_] | None) -> None:
         """Run the mode in the formations that need a solver; write their certificates."""
         free = rows.zero_admissible
         if self.mode == "independent":
@@ -538,6 +542,8 @@ class ShieldBatch:
         elif self.mode == "collaborative":
             needs[:] = True
         cfg = self.config
+        if active is not None:
+            needs &= active
         for k in np.nonzero(needs)[0].tolist():
             step = rows.formation(k)
             state = self.states[k]
@@ -551,7 +557,7 @@ class ShieldBatch:
                 outcome = distributed_outcome(step, cfg, state.warm, state.rng)
             certs.write(k, outcome, self.model.mass)
 
-    def _count(self, certs: CertificateArrays) -> None:
+    def _count(self, certs: CertificateArrays, active: NDArray[np.bool_] | None) -> None:
         """Update every formation's ``episode_stats``; warn at a formation's first uncertified
         step of its episode."""
         a = certs.arrays
@@ -560,6 +566,8 @@ class ShieldBatch:
         uncertified = (~a["certified"]).any(axis=1).tolist()
         capped, stalled = (_code("termination", t) for t in ("round_cap", "stalled"))
         for k, state in enumerate(self.states):
+            if active is not None and not active[k]:
+                continue
             stats = state.episode_stats
             stats["steps"] += 1
             stats["fallbacks"] += fallbacks[k]
@@ -598,8 +606,8 @@ class CustomShieldBatch:
                u_nominal: NDArray) -> BatchShieldOutput:
         return self.certify(positions, velocities, u_nominal)
 
-    def certify(self, positions: NDArray, velocities: NDArray,
-                u_nominal: NDArray) -> BatchShieldOutput:
+    def certify(self, positions: NDArray, velocities: NDArray, u_nominal: NDArray,
+                active: NDArray[np.bool_] | None = None) -> BatchShieldOutput:
         out = self.shield.filter(positions[0], velocities[0], u_nominal[0])
         certs = CertificateArrays.from_certificates(list(out.certificates))
         return BatchShieldOutput(np.asarray(out.u_applied, dtype=np.float64)[None],
@@ -627,6 +635,17 @@ class SafetyShield:
         #: The one-formation :class:`ShieldBatch` doing the work (the env's core steps it).
         self.batch = ShieldBatch(setting, mode, config, 1)
         self.model, self.mode, self.config = self.batch.model, mode, self.batch.config
+
+    @classmethod
+    def of(cls, batch: ShieldBatch) -> SafetyShield:
+        """The SafetyShield over an existing one-formation :class:`ShieldBatch` (shared)."""
+        if batch.n_formations != 1:
+            raise ConfigError(f"SafetyShield.of needs a one-formation ShieldBatch, got "
+                              f"{batch.n_formations} formations")
+        shield = cls.__new__(cls)
+        shield.batch = batch
+        shield.model, shield.mode, shield.config = batch.model, batch.mode, batch.config
+        return shield
 
     @property
     def episode_stats(self) -> dict[str, int]:

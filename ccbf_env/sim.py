@@ -286,19 +286,22 @@ class WorldBatch:
         world._positions, world._velocities = self.positions[k], self.velocities[k]
         self.worlds[k] = world
 
-    def step(self, command_forces: FloatArray) -> None:
-        """Advance every world one control period with ``command_forces`` (K, N, 2) [N] held."""
+    def step(self, command_forces: FloatArray, active: NDArray[np.bool_] | None = None) -> None:
+        """Advance every world one control period with ``command_forces`` (K, N, 2) [N] held;
+        the worlds where ``active`` (K,) is False stand still."""
         scenario = self.scenario
         substep = scenario.dt / scenario.physics_substeps
         P, V = self.positions.reshape(-1, 2), self.velocities.reshape(-1, 2)
         mass = self._mass[:, None]
         commands = command_forces.reshape(-1, 2)
-        for world in self.worlds:
+        worlds = list(enumerate(self.worlds)) if active is None else [
+            (k, world) for k, world in enumerate(self.worlds) if active[k]]
+        for _, world in worlds:
             world._begin_step()
         for _ in range(scenario.physics_substeps):
             upcoming = P + substep * V  # where Pymunk moves them
             forces = (mass * model.edge_formation_acceleration(
                 upcoming, V, self._ei, self._ej, self._k_e, self._R_e, self._damping,
                 self._mass) + commands).reshape(command_forces.shape)
-            for k, world in enumerate(self.worlds):
+            for k, world in worlds:
                 world._advance(forces[k], substep)

@@ -395,7 +395,7 @@ class ConstraintBuilder:
         # Pairs are sorted by robot, so the obstacle pairs stay grouped by robot too.
         obstacle = np.nonzero(~robot)[0]
         obstacle_bounds = np.searchsorted(rows[obstacle], np.arange(robots + 1))
-        if obstacle.size and (self.config.braking_rows or self.config.formation_stop_row):
+        if self.config.braking_rows or self.config.formation_stop_row:
             owners, d_o, r_o = rows[obstacle], d[obstacle], self.object_r[cols[obstacle]]
             alpha_b = self.config.braking_alpha
             if self.config.braking_rows:

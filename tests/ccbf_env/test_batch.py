@@ -1,0 +1,194 @@
+"""The batched core and the vector envs: K formations stepped together equal K single envs."""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+
+import ccbf_env  # noqa: F401  (registers the ids)
+from ccbf_env import ActionError, ConfigError, ShieldConfig
+from ccbf_env.cbf.constraints import ConstraintBuilder
+from ccbf_env.gym_envs import CentralFormationEnv, LeaderFormationEnv
+from ccbf_env.scenarios import make_scenario
+from ccbf_env.shield import SHIELD_MODES
+from ccbf_env.vector_envs import CentralFormationVectorEnv, LeaderFormationVectorEnv
+
+# A small random field where every shield acts within a few steps: robots start close to
+# obstacles and random actions push them around. Short episodes force autoresets.
+KW = dict(scenario="random", n_agents=4, seed=3, max_cycles=12, init_noise=0.3,
+          sensing_radius=6.0)
+K = 3
+STEPS = 40
+
+
+def _config(mode: str) -> ShieldConfig | None:
+    # Message loss draws from each formation's own fault generator: the batch must keep them
+    # apart. (The distributed shield runs its ADMM rounds; the cap keeps the test short.)
+    if mode == "collaborative":
+        return ShieldConfig(message_loss=0.2)
+    if mode == "distributed":
+        return ShieldConfig(admm_max_rounds=5, admm_extra_rounds=5)
+    return None
+
+
+def _single_rollout(mode, actions, seed):
+    """K single CentralFormationEnvs stepped with Gymnasium's next-step autoreset by hand."""
+    envs = [CentralFormationEnv(shield=mode, shield_config=_config(mode), info_format="flat",
+                                **KW) for _ in range(K)]
+    records = []
+    first = [env.reset(seed=seed + k) for k, env in enumerate(envs)]
+    pending = [False] * K
+    for t in range(STEPS):
+        step = []
+        for k, env in enumerate(envs):
+            if pending[k]:
+                obs, info = env.reset()
+                step.append((obs, 0.0, False, False, info, env.contacts_total))
+                pending[k] = False
+            else:
+                obs, reward, term, trunc, info = env.step(actions[t, k])
+                step.append((obs, reward, term, trunc, info, env.contacts_total))
+                pending[k] = term or trunc
+        records.append(step)
+    return first, records
+
+
+@pytest.mark.parametrize("mode", SHIELD_MODES)
+def test_vector_env_equals_single_envs_across_autoresets(mode):
+    rng = np.random.default_rng(7)
+    actions = rng.uniform(-1, 1, size=(STEPS, K, 2 * KW["n_agents"])).astype(np.float32)
+    seed = 11
+    first, records = _single_rollout(mode, actions, seed)
+    envs = gymnasium.make_vec("ccbf_env/CentralFormation-v0", num_envs=K,
+                              vectorization_mode="vector_entry_point", shield=mode,
+                              shield_config=_config(mode), **KW)
+    obs, infos = envs.reset(seed=seed)
+    for k in range(K):
+        np.testing.assert_array_equal(obs[k], first[k][0])
+    ended = corrected = 0
+    for t in range(STEPS):
+        obs, rewards, terms, truncs, infos = envs.step(actions[t])
+        for k in range(K):
+            s_obs, s_reward, s_term, s_trunc, s_info, s_contacts = records[t][k]
+            np.testing.assert_allclose(obs[k], s_obs, rtol=0, atol=1e-6)  # float32
+            assert rewards[k] == pytest.approx(s_reward, abs=1e-9)
+            assert (terms[k], truncs[k]) == (s_term, s_trunc)
+            assert infos["contacts_total"][k] == s_contacts
+            for key, value in s_info.items():
+                np.testing.assert_allclose(infos[key][k], value, rtol=0, atol=1e-9,
+                                           err_msg=f"step {t}, sub-env {k}, {key}")
+            ended += s_term or s_trunc
+            corrected += bool(np.any(s_info["certificate_correction"] != 0))
+    assert ended >= K, "no autoreset happened: the comparison misses them"
+    if mode != "none":
+        assert corrected > 0, "the shield never acted: the comparison proves little"
+
+
+# tow_limit under the leader's pull: the negotiation exchanges messages from about step 200
+# on (the random field above rarely needs any); a 230-step episode ends with them.
+TOW = dict(scenario="tow_limit", max_cycles=230, init_noise=0.02)
+
+
+@pytest.mark.parametrize("mode", SHIELD_MODES)
+def test_leader_vector_env_equals_single_envs_while_negotiating(mode):
+    steps = 260
+    scen = make_scenario("tow_limit")
+    rng = np.random.default_rng(3)
+    actions = (scen.leader_command / scen.u_max
+               + rng.normal(0, 0.05, size=(steps, K, 2))).astype(np.float32)
+    config = _config(mode)
+    singles = [LeaderFormationEnv(shield=mode, shield_config=config, info_format="flat", **TOW)
+               for _ in range(K)]
+    for k, env in enumerate(singles):
+        env.reset(seed=5 + k)
+    envs = LeaderFormationVectorEnv(num_envs=K, shield=mode, shield_config=config, **TOW)
+    envs.reset(seed=5)
+    pending, messages = [False] * K, 0
+    for t in range(steps):
+        obs, rewards, terms, truncs, infos = envs.step(actions[t])
+        for k, env in enumerate(singles):
+            if pending[k]:
+                s_obs, s_info = env.reset()
+                s_reward, done = 0.0, False
+            else:
+                s_obs, s_reward, term, trunc, s_info = env.step(actions[t, k])
+                done = term or trunc
+            pending[k] = done
+            np.testing.assert_allclose(obs[k], s_obs, rtol=0, atol=1e-6)
+            assert rewards[k] == pytest.approx(s_reward, abs=1e-9)
+            for key, value in s_info.items():
+                np.testing.assert_allclose(infos[key][k], value, rtol=0, atol=1e-9,
+                                           err_msg=f"step {t}, sub-env {k}, {key}")
+            messages += int(s_info["certificate_messages"].sum())
+    if mode in ("collaborative", "distributed"):
+        assert messages > 0, "no message was exchanged: the comparison misses the protocol"
+
+
+def test_same_step_autoreset_returns_the_final_observation():
+    kw = {**KW, "max_cycles": 5}
+    envs = CentralFormationVectorEnv(num_envs=2, autoreset_mode="SameStep", **kw)
+    single = CentralFormationEnv(**kw)
+    envs.reset(seed=0)
+    single.reset(seed=0)
+    action = np.zeros((2, 8), np.float32)
+    for _ in range(4):
+        envs.step(action)
+        single.step(action[0])
+    obs, _, _, truncs, infos = envs.step(action)
+    s_obs, _, _, s_trunc, _ = single.step(action[0])
+    assert truncs.all() and s_trunc
+    np.testing.assert_array_equal(infos["final_obs"][0], s_obs)
+    assert infos["_final_obs"].all()
+    np.testing.assert_array_equal(obs[0], single.reset()[0])  # the next episode's start
+    assert envs.metadata["autoreset_mode"] == gymnasium.vector.AutoresetMode.SAME_STEP
+
+
+def test_make_vec_defaults_to_the_batched_env_and_passes_keywords():
+    envs = gymnasium.make_vec("ccbf_env/LeaderFormation-v0", num_envs=2, shield="none")
+    assert isinstance(envs, LeaderFormationVectorEnv)
+    assert envs.core.shield.mode == "none"
+    assert envs.observation_space.shape == (2, 42) and envs.action_space.shape == (2, 2)
+    sync = gymnasium.make_vec("ccbf_env/LeaderFormation-v0", num_envs=2,
+                              vectorization_mode="sync", shield="none")
+    assert sync.single_observation_space == envs.single_observation_space
+
+
+def test_bad_actions_and_arguments_name_the_problem():
+    envs = CentralFormationVectorEnv(num_envs=2, shield="none")
+    envs.reset(seed=0)
+    bad = np.zeros((2, 6))
+    bad[1, 3] = np.nan
+    with pytest.raises(ActionError, match="sub-env 1"):
+        envs.step(bad)
+    with pytest.raises(ActionError, match=r"shape \(2, 6\)"):
+        envs.step(np.zeros((3, 6)))
+    with pytest.raises(ConfigError, match="num_envs"):
+        CentralFormationVectorEnv(num_envs=0)
+    with pytest.raises(ConfigError, match="info_format"):
+        CentralFormationVectorEnv(num_envs=1, info_format="nested")
+    with pytest.raises(ConfigError, match="2 seeds"):
+        envs.reset(seed=[1, 2, 3])
+    with pytest.raises(ConfigError, match="autoreset_mode"):
+        CentralFormationVectorEnv(num_envs=1, autoreset_mode="Sometimes")
+
+
+@pytest.mark.parametrize("config", [ShieldConfig(), ShieldConfig(braking_rows=True),
+                                    ShieldConfig(formation_stop_row=True, braking_rows=True)])
+@pytest.mark.parametrize("name", ["paper", "random"])
+def test_build_batch_rows_equal_each_formation_built_alone(name, config):
+    scen = make_scenario(name, n_agents=5, seed=1) if name == "random" else make_scenario(name)
+    builder = ConstraintBuilder.from_setting(scen, config)
+    rng = np.random.default_rng(0)
+    n = scen.n_agents
+    P = scen.initial_positions[None] + rng.normal(0, 1.5, (4, n, 2))
+    V, W = rng.normal(0, 1, (4, n, 2)), rng.normal(0, 5, (4, n, 2))
+    rows = builder.build_batch(P, V, W)
+    for k in range(4):
+        alone, view = builder.build(P[k], V[k], W[k]), rows.formation(k)
+        np.testing.assert_array_equal(alone.zero_admissible, rows.zero_admissible[k])
+        for i in range(n):
+            a, b = alone.problem(i), view.problem(i)
+            for name_ in ("lb", "ub", "G1", "h1", "B", "q", "h", "labels", "A", "own_G",
+                          "stop_G", "stop_h"):
+                np.testing.assert_array_equal(getattr(a, name_), getattr(b, name_))
