@@ -45,7 +45,7 @@ arrangement, resolved by :class:`ConsensusFormationPolicy`)."""
 
 def _assign_slots(start: NDArray[np.float64], slots: NDArray[np.float64]) -> NDArray[np.intp]:
     """Slot index of each robot minimising the summed squared distance start -> slot."""
-    from scipy.optimize import linear_sum_assignment  # scipy comes with qpsolvers
+    from scipy.optimize import linear_sum_assignment  # scipy is a core dependency
 
     cost = np.sum((start[:, None, :] - slots[None, :, :]) ** 2, axis=-1)
     _, columns = linear_sum_assignment(cost)
