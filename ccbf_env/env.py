@@ -13,6 +13,7 @@ from numpy.typing import NDArray
 from pettingzoo import ParallelEnv
 
 from ccbf_env.cbf.config import ShieldConfig
+from ccbf_env.cbf.sensing import nearest_within
 from ccbf_env.errors import ActionError, ConfigError
 from ccbf_env.scenarios import Scenario, make_scenario
 from ccbf_env.shield import SHIELD_MODES, Certificate, SafetyShield
@@ -118,25 +119,6 @@ def observation_bounds(scenario: Scenario, n_neighbors: int,
     return np.asarray(low, dtype=np.float32), np.asarray(high, dtype=np.float32)
 
 
-def _nearest_slots(dist_sq: FloatArray, sensing_radius: float | None,
-                   k: int) -> tuple[NDArray[np.intp], NDArray[np.bool_]]:
-    """Indices (N, k') of the k' = min(k, columns) nearest sensed columns per row and a mask.
-
-    ``dist_sq`` holds squared distances, ``inf`` for columns that can never be sensed.
-    """
-    sensed = np.isfinite(dist_sq)
-    if sensing_radius is not None:
-        sensed &= dist_sq <= sensing_radius * sensing_radius
-    keys = np.where(sensed, dist_sq, np.inf)
-    if k < keys.shape[1]:  # the k smallest in O(columns), then sorted among themselves
-        part = np.argpartition(keys, k - 1, axis=1)[:, :k]
-        rows = np.arange(keys.shape[0])[:, None]
-        order = part[rows, np.argsort(keys[rows, part], axis=1, kind="stable")]
-    else:
-        order = np.argsort(keys, axis=1, kind="stable")
-    return order, sensed[np.arange(dist_sq.shape[0])[:, None], order]
-
-
 def agent_observations(positions: FloatArray, velocities: FloatArray, scenario: Scenario,
                        scaled_corrections: FloatArray, n_neighbors: int,
                        n_obstacles: int) -> NDArray[np.float32]:
@@ -155,28 +137,20 @@ def agent_observations(positions: FloatArray, velocities: FloatArray, scenario: 
     obs[:, layout.VELOCITY] = velocities
     if scenario.goal is not None:
         obs[:, layout.GOAL_VECTOR] = scenario.goal - positions
-    rows = np.arange(n)[:, None]
     if n_neighbors:
-        # Per-axis (N, N) offsets p_j - p_i: cheaper than an (N, N, 2) broadcast.
-        dx = positions[None, :, 0] - positions[:, 0:1]
-        dy = positions[None, :, 1] - positions[:, 1:2]
-        dist_sq = dx * dx + dy * dy
-        np.fill_diagonal(dist_sq, np.inf)
-        order, mask = _nearest_slots(dist_sq, scenario.sensing_radius, n_neighbors)
+        order, mask = nearest_within(positions, positions, scenario.sensing_radius, n_neighbors,
+                                     exclude_self=True)
         slots, on = order.shape[1], mask[..., None]
         block = obs[:, layout.neighbors].reshape(n, n_neighbors, layout.NEIGHBOR_FEATURES)
-        block[:, :slots, 0:2] = np.where(on, np.stack([dx[rows, order], dy[rows, order]], -1),
-                                         0.0)
+        block[:, :slots, 0:2] = np.where(on, positions[order] - positions[:, None, :], 0.0)
         block[:, :slots, 2:4] = np.where(on, velocities[order] - velocities[:, None, :], 0.0)
         block[:, :slots, 4] = mask
     if n_obstacles and scenario.n_obstacles:
-        dx = scenario.obstacles[None, :, 0] - positions[:, 0:1]  # p_o - p_i, per axis
-        dy = scenario.obstacles[None, :, 1] - positions[:, 1:2]
-        order, mask = _nearest_slots(dx * dx + dy * dy, scenario.sensing_radius, n_obstacles)
+        centres = scenario.obstacles[:, :2]
+        order, mask = nearest_within(positions, centres, scenario.sensing_radius, n_obstacles)
         slots, on = order.shape[1], mask[..., None]
         block = obs[:, layout.obstacles].reshape(n, n_obstacles, layout.OBSTACLE_FEATURES)
-        block[:, :slots, 0:2] = np.where(on, np.stack([dx[rows, order], dy[rows, order]], -1),
-                                         0.0)
+        block[:, :slots, 0:2] = np.where(on, centres[order] - positions[:, None, :], 0.0)
         block[:, :slots, 2] = np.where(mask, scenario.obstacles[order, 2], 0.0)
         block[:, :slots, 3] = mask
     obs[:, layout.correction] = scaled_corrections

@@ -22,6 +22,7 @@ from ccbf_env.cbf.barriers import Gains, agent_rows, braking_rows, neighbor_effe
 from ccbf_env.cbf.config import ShieldConfig
 from ccbf_env.cbf.model import edge_formation_acceleration, edge_stiffness_blocks
 from ccbf_env.cbf.params import BarrierParams, FormationModel, FormationSetting
+from ccbf_env.cbf.sensing import sensed_pairs
 
 FloatArray = NDArray[np.float64]
 
@@ -206,7 +207,8 @@ class ConstraintBuilder:
     obstacle is a robot at rest with no drift, so all rows come from one vectorised
     :func:`agent_rows` pass. Row-major pair indices are already sorted by agent with obstacles
     before robots (§4.6), so nothing is re-sorted. Without a sensing radius the pairs are fixed
-    and indexed once; with one, a step costs O(N (M + N) + E) array work, no Python loop.
+    and indexed once; with one, a k-d tree finds them (:mod:`ccbf_env.cbf.sensing`), so a step
+    costs O((N + M) log(N + M) + pairs + E) array work, no Python loop.
     """
 
     def __init__(self, model: FormationModel, barrier: BarrierParams, obstacles: FloatArray,
@@ -272,12 +274,13 @@ class ConstraintBuilder:
 
         where = np.concatenate([self.obstacle_xy, P])
         if self.fixed_pairs is None:
-            # Per-axis (N, M + N) differences: much cheaper than one (N, M + N, 2) broadcast.
-            dx = P[:, 0:1] - where[None, :, 0]
-            dy = P[:, 1:2] - where[None, :, 1]
-            sensed = self.candidate & (dx * dx + dy * dy <= self.radius_sq)
-            rows, cols, bounds, talks = self._pairs(sensed)
-            d = np.column_stack([dx[rows, cols], dy[rows, cols]])
+            # The sensed columns of self.candidate, by a k-d tree at large N (sensing.py).
+            rows, cols = sensed_pairs(P, where if self.config.inter_agent_rows else
+                                      self.obstacle_xy, self.barrier.sensing_radius,
+                                      self_offset=m)
+            bounds = np.searchsorted(rows, np.arange(n + 1))
+            talks = self.communicates[rows, cols]
+            d = P[rows] - where[cols]
         else:
             rows, cols, bounds, talks = self.fixed_pairs
             d = P[rows] - where[cols]
