@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -39,6 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ccbf_env.cbf.params import BarrierParams, FormationModel
+from ccbf_env.cbf.sensing import sensed_pairs
 from ccbf_env.errors import ConfigError
 from ccbf_env.formations import (
     DEFAULT_NEIGHBORS,
@@ -53,6 +55,7 @@ from ccbf_env.formations import (
 )
 
 FloatArray = NDArray[np.float64]
+_WIDER = 1.0 + 1e-9  # candidate pairs a hair beyond a distance, so none is lost to rounding
 
 # docs/math.md §2.2: the paper demo's obstacle grid (6 rows x 4 columns, row-major).
 _PAPER_OBSTACLE_COLUMNS = (-6.0, -2.0, 2.0, 6.0)
@@ -303,21 +306,25 @@ class Scenario:
                     f"obstacles[{k}] safety distance {obs[k, 2]} must exceed robot_radius + "
                     f"contact_clearance = {self.robot_radius + self.contact_clearance}"
                 )
-            dist = np.linalg.norm(pos[:, None, :] - obs[None, :, :2], axis=-1)
-            bad = np.argwhere(dist < obs[None, :, 2])
+            # Only pairs within the largest safety distance can be too close (sensing.py).
+            rows, cols = sensed_pairs(pos, obs[:, :2], _WIDER * float(obs[:, 2].max()))
+            dist = np.linalg.norm(pos[rows] - obs[cols, :2], axis=-1)
+            bad = np.nonzero(dist < obs[cols, 2])[0]
             if bad.size:
-                i, o = bad[0]
+                i, o, k = rows[bad[0]], cols[bad[0]], bad[0]
                 raise ConfigError(
-                    f"initial_positions: agent_{i} starts {dist[i, o]:.3f} m from obstacle {o}, "
+                    f"initial_positions: agent_{i} starts {dist[k]:.3f} m from obstacle {o}, "
                     f"inside its safety distance {obs[o, 2]}"
                 )
         if self.n_agents > 1:
-            dist = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
-            dist[np.diag_indices(self.n_agents)] = np.inf
-            if dist.min() < self.agent_safety_distance:
-                i, j = np.unravel_index(np.argmin(dist), dist.shape)
+            rows, cols = sensed_pairs(pos, pos, _WIDER * self.agent_safety_distance,
+                                      self_offset=0)
+            dist = np.linalg.norm(pos[rows] - pos[cols], axis=-1)
+            if dist.size and dist.min() < self.agent_safety_distance:
+                k = int(np.argmin(dist))  # the closest pair, the first in row-major order
+                i, j = rows[k], cols[k]
                 raise ConfigError(
-                    f"initial_positions: agent_{i} and agent_{j} start {dist[i, j]:.3f} m apart, "
+                    f"initial_positions: agent_{i} and agent_{j} start {dist[k]:.3f} m apart, "
                     f"closer than agent_safety_distance {self.agent_safety_distance}"
                 )
 
@@ -455,6 +462,53 @@ def paper(n_agents: int | None = None, shape: str | None = None, spacing: float 
                                "max_cycles": 2000}, overrides)
 
 
+def _too_close(q: tuple[float, float], x: float, y: float, distance: float) -> bool:
+    """|q - (x, y)| < distance, rounded as ``np.linalg.norm`` rounds it."""
+    dx, dy = q[0] - x, q[1] - y
+    return math.sqrt(dx * dx + dy * dy) < distance
+
+
+def _place_obstacles(rng: np.random.Generator, count: int, x_range: tuple[float, float],
+                     y_range: tuple[float, float], starts: FloatArray,
+                     r_io: float) -> FloatArray | None:
+    """(count, 3) obstacles (x, y, r_io) drawn uniformly in the box, each kept only if its centre
+    is 2.5 r_io from every kept one and 2 r_io from every start; None after 200 (count + 1)
+    draws.
+
+    Draw k is the k-th (x, y) pair of ``rng``'s uniform stream, as one scalar draw per axis
+    would give it; the distances are tested exactly as ``np.linalg.norm`` computes them. Kept
+    centres are looked up in a grid of cells wider than 2.5 r_io, so a draw costs O(1).
+    """
+    limit = 200 * (count + 1)
+    low, high = np.array([x_range[0], y_range[0]]), np.array([x_range[1], y_range[1]])
+    cell = 2.5 * r_io * 1.01
+    grid: dict[tuple[int, int], list[tuple[float, float]]] = {}
+    kept: list[tuple[float, float, float]] = []
+    attempts = 0
+    while len(kept) < count:
+        chunk = min(1024, limit - attempts)
+        if chunk <= 0:
+            return None
+        draws = rng.uniform(np.broadcast_to(low, (chunk, 2)), np.broadcast_to(high, (chunk, 2)))
+        dx = starts[None, :, 0] - draws[:, None, 0]
+        dy = starts[None, :, 1] - draws[:, None, 1]
+        clear = ~np.any(np.sqrt(dx * dx + dy * dy) < 2.0 * r_io, axis=1)
+        for k in range(chunk):
+            attempts += 1
+            if not clear[k]:
+                continue
+            x, y = float(draws[k, 0]), float(draws[k, 1])
+            cx, cy = math.floor(x / cell), math.floor(y / cell)
+            if any(_too_close(q, x, y, 2.5 * r_io) for i in (-1, 0, 1) for j in (-1, 0, 1)
+                   for q in grid.get((cx + i, cy + j), ())):
+                continue
+            kept.append((x, y, r_io))
+            grid.setdefault((cx, cy), []).append((x, y))
+            if len(kept) == count:
+                break
+    return np.asarray(kept, dtype=np.float64).reshape(-1, 3)
+
+
 def random_field(
     n_agents: int = 5,
     n_obstacles: int | None = None,
@@ -497,28 +551,19 @@ def random_field(
             f"{length:.0f} x {height:.0f} m field (at most ~{int(capacity)}); lower n_obstacles"
         )
     start_x = starts[:, 0].max() + 4.0
-    obstacles = []
-    attempts = 0
-    while len(obstacles) < n_obstacles:
-        attempts += 1
-        if attempts > 200 * (n_obstacles + 1):
-            raise ConfigError(
-                f"random_field: could not place {n_obstacles} obstacles with the safety distances "
-                f"satisfied in a {length:.0f} x {height:.0f} m field; lower n_obstacles"
-            )
-        p = np.array([rng.uniform(start_x, start_x + length), rng.uniform(-height / 2, height / 2)])
-        placed = np.asarray(obstacles).reshape(-1, 3)[:, :2]
-        if obstacles and np.min(np.linalg.norm(placed - p, axis=1)) < 2.5 * r_io:
-            continue
-        if np.min(np.linalg.norm(starts - p, axis=1)) < 2.0 * r_io:
-            continue
-        obstacles.append((p[0], p[1], r_io))
+    obstacles = _place_obstacles(rng, n_obstacles, (start_x, start_x + length),
+                                 (-height / 2, height / 2), starts, r_io)
+    if obstacles is None:
+        raise ConfigError(
+            f"random_field: could not place {n_obstacles} obstacles with the safety distances "
+            f"satisfied in a {length:.0f} x {height:.0f} m field; lower n_obstacles"
+        )
     goal = np.array([start_x + length + 4.0, 0.0])
     direction = (goal - starts[0]) / np.linalg.norm(goal - starts[0])
     defaults: dict[str, Any] = dict(
         name=f"random:N={n_agents}" + (f":shape={shape}" if shape else ""),
         initial_positions=starts,
-        obstacles=np.asarray(obstacles).reshape(-1, 3),
+        obstacles=obstacles,
         rest_length=pairwise_distances(starts),
         graph=spring_graph(starts, default_springs(n_agents) if springs is None else springs,
                            neighbors),
