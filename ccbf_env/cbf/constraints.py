@@ -22,7 +22,7 @@ from ccbf_env.cbf.barriers import Gains, agent_rows, braking_rows, neighbor_effe
 from ccbf_env.cbf.config import ShieldConfig
 from ccbf_env.cbf.model import edge_formation_acceleration, edge_stiffness_blocks
 from ccbf_env.cbf.params import BarrierParams, FormationModel, FormationSetting
-from ccbf_env.cbf.sensing import sensed_pairs
+from ccbf_env.cbf.sensing import ObjectSensing
 
 FloatArray = NDArray[np.float64]
 
@@ -247,6 +247,9 @@ class ConstraintBuilder:
         self.communicates = np.zeros((n, m + n), dtype=bool)
         self.communicates[:, m:] = model.graph
         self.fixed_pairs = None if self.radius_sq is not None else self._pairs(candidate)
+        self.sensing = (None if barrier.sensing_radius is None else
+                        ObjectSensing(self.obstacle_xy, barrier.sensing_radius,
+                                      config.inter_agent_rows))
 
     @classmethod
     def from_setting(cls, setting: FormationSetting, config: ShieldConfig) -> ConstraintBuilder:
@@ -274,12 +277,10 @@ class ConstraintBuilder:
 
         where = np.concatenate([self.obstacle_xy, P])
         if self.fixed_pairs is None:
-            # The sensed columns of self.candidate, by a k-d tree at large N (sensing.py).
-            rows, cols = sensed_pairs(P, where if self.config.inter_agent_rows else
-                                      self.obstacle_xy, self.barrier.sensing_radius,
-                                      self_offset=m)
+            # The sensed columns of self.candidate, by k-d trees at large N (sensing.py).
+            rows, cols = self.sensing.pairs(P)
             bounds = np.searchsorted(rows, np.arange(n + 1))
-            talks = self.communicates[rows, cols]
+            talks = self.communicates.ravel()[rows * (m + n) + cols]
             d = P[rows] - where[cols]
         else:
             rows, cols, bounds, talks = self.fixed_pairs

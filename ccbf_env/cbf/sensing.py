@@ -179,3 +179,50 @@ def _dense_nearest(src: FloatArray, tgt: FloatArray, r_sq: float | None, slots: 
     order = np.argsort(keys, axis=1, kind="stable")[:, :slots]
     mask = np.take_along_axis(sensed, order, axis=1)
     return np.where(mask, order, 0).astype(np.intp, copy=False), mask
+
+
+class ObjectSensing:
+    """:func:`sensed_pairs` of robots against fixed obstacles and, optionally, each other.
+
+    The columns are the M obstacles, then the N robots (a robot never senses itself): exactly
+    ``sensed_pairs(P, [obstacles; P], radius, self_offset=M)``, or ``sensed_pairs(P, obstacles,
+    radius)`` without ``robots``. The obstacles' tree is built once; the robots' pairs come
+    from one tree over the robots (each unordered pair found once, then mirrored).
+    """
+
+    def __init__(self, obstacles: ArrayLike, radius: float, robots: bool = True) -> None:
+        self.obstacles = _points(obstacles, "obstacles")
+        self.radius = float(radius)
+        self.robots = robots
+        self._tree: cKDTree | None = None
+
+    def pairs(self, positions: ArrayLike, method: Method = "auto",
+              ) -> tuple[IndexArray, IndexArray]:
+        """(rows, cols) of every sensed (robot, object) pair, sorted by robot, then column."""
+        pos = _points(positions, "positions")
+        n, m = pos.shape[0], self.obstacles.shape[0]
+        columns = m + n if self.robots else m
+        if not _use_tree(method, n, columns) or n == 0 or columns == 0:
+            targets = np.concatenate([self.obstacles, pos]) if self.robots else self.obstacles
+            return sensed_pairs(pos, targets, self.radius, self_offset=m, method="dense")
+        r_sq, reach = self.radius * self.radius, _reach(self.radius)
+        robot_tree = cKDTree(pos)
+        keys = []
+        if m:
+            if self._tree is None:
+                self._tree = cKDTree(self.obstacles)
+            found = robot_tree.sparse_distance_matrix(self._tree, reach, output_type="ndarray")
+            rows, cols = found["i"].astype(np.intp), found["j"].astype(np.intp)
+            dx = pos[rows, 0] - self.obstacles[cols, 0]
+            dy = pos[rows, 1] - self.obstacles[cols, 1]
+            keep = dx * dx + dy * dy <= r_sq
+            keys.append(rows[keep] * columns + cols[keep])
+        if self.robots:
+            pairs = robot_tree.query_pairs(reach, output_type="ndarray").astype(np.intp)
+            i, j = pairs[:, 0], pairs[:, 1]
+            dx, dy = pos[i, 0] - pos[j, 0], pos[i, 1] - pos[j, 1]
+            keep = dx * dx + dy * dy <= r_sq  # the same value for (i, j) and (j, i)
+            i, j = i[keep], j[keep]
+            keys += [i * columns + (j + m), j * columns + (i + m)]
+        rows, cols = np.divmod(np.sort(np.concatenate(keys)), columns)
+        return rows, cols

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ccbf_env.cbf.sensing import DENSE_MAX_PAIRS, nearest_within, sensed_pairs
+from ccbf_env.cbf.sensing import DENSE_MAX_PAIRS, ObjectSensing, nearest_within, sensed_pairs
 
 METHODS = ("dense", "tree", "auto")
 
@@ -152,3 +152,19 @@ def test_bad_inputs_are_refused():
         nearest_within(np.zeros((3, 2)), np.zeros((2, 2)), 1.0, 2, method="kd")
     with pytest.raises(ValueError, match="k must"):
         nearest_within(np.zeros((3, 2)), np.zeros((2, 2)), 1.0, -1)
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("robots", [True, False])
+@pytest.mark.parametrize("kind", ["uniform", "lattice"])
+def test_object_sensing_is_sensed_pairs_over_obstacles_then_robots(method, robots, kind):
+    rng = np.random.default_rng(3)
+    for n, m in ((0, 4), (5, 0), (1, 1), (30, 40), (80, 200)):
+        robots_xy, obstacles = point_sets(rng, n, m, kind)
+        sensing = ObjectSensing(obstacles, 2.0, robots=robots)
+        for _ in range(2):  # the second call reuses the obstacles' tree
+            targets = np.concatenate([obstacles, robots_xy]) if robots else obstacles
+            assert_same(sensing.pairs(robots_xy, method=method),
+                        brute_pairs(robots_xy, targets, 2.0, m))
+            robots_xy = robots_xy + (rng.integers(-1, 2, robots_xy.shape) if kind == "lattice"
+                                     else rng.normal(0, 0.5, robots_xy.shape))
