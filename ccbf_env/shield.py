@@ -354,6 +354,7 @@ class SafetyShield:
         converged = outcome.termination == "converged"
         corrections = self.model.mass[:, None] * np.array([c.u for c in outcome.commands])
         certs = []
+        min_h, n_rows = step.min_h.tolist(), step.n_rows.tolist()  # Python numbers, once
         for i, (cmd, corr) in enumerate(zip(outcome.commands, corrections, strict=True)):
             reason = outcome.uncertified.get(i, "")
             safe = cmd.feasible and cmd.fallback is None and not reason
@@ -362,8 +363,8 @@ class SafetyShield:
                 certified=bool(safe and (converged or not outcome.needs_convergence)),
                 converged=converged, termination=outcome.termination, feasible=cmd.feasible,
                 rounds=outcome.rounds, rounds_checked=outcome.rounds_checked,
-                min_h=float(step.min_h[i]) if step.n_rows[i] else None,
-                correction=corr, fallback=cmd.fallback, n_constraints=int(step.n_rows[i]),
+                min_h=min_h[i] if n_rows[i] else None,
+                correction=corr, fallback=cmd.fallback, n_constraints=n_rows[i],
                 message=cmd.solver_message or reason,
             )
             if outcome.extras is not None:
