@@ -23,6 +23,7 @@ import numpy as np
 from gymnasium.utils import seeding
 from numpy.typing import NDArray
 
+from ccbf_env.cbf.sensing import nearest_within
 from ccbf_env.errors import ConfigError
 from ccbf_env.scenarios import Scenario
 from ccbf_env.shield import BatchShieldOutput, ShieldBatch
@@ -140,13 +141,9 @@ def _nearest_slots(dist_sq: FloatArray, sensing_radius: float | None,
     else:
         sensed = dist_sq <= sensing_radius * sensing_radius  # inf is never within it
         keys = np.where(sensed, dist_sq, np.inf)
-    if k < keys.shape[1]:  # the k smallest in O(columns), then sorted among themselves
-        part = np.argpartition(keys, k - 1, axis=1)[:, :k]
-        rows = np.arange(keys.shape[0])[:, None]
-        order = part[rows, np.argsort(keys[rows, part], axis=1, kind="stable")]
-    else:
-        order = np.argsort(keys, axis=1, kind="stable")
-    return order, sensed[np.arange(dist_sq.shape[0])[:, None], order]
+    # Ties in index order, as :func:`ccbf_env.cbf.sensing.nearest_within` breaks them.
+    order = np.argsort(keys, axis=1, kind="stable")[:, :k]
+    return order, np.take_along_axis(sensed, order, axis=1)
 
 
 def batch_observations(positions: FloatArray, velocities: FloatArray, scenario: Scenario,
@@ -171,7 +168,9 @@ def batch_observations(positions: FloatArray, velocities: FloatArray, scenario: 
     if scenario.goal is not None:
         obs[:, layout.GOAL_VECTOR] = scenario.goal - P
     row_start = (np.arange(robots) * n)[:, None]  # flat index of each row of an (R, n) array
-    if n_neighbors:
+    if n_formations == 1:  # one formation, perhaps a large one: sensing.py's k-d trees
+        _fill_observation_slots(obs, layout, P, V, scenario)
+    elif n_neighbors:
         # Per-axis (K, N, N) offsets p_j - p_i within each formation, as (K N, N) rows.
         dx = (positions[:, None, :, 0] - positions[:, :, 0:1]).reshape(robots, n)
         dy = (positions[:, None, :, 1] - positions[:, :, 1:2]).reshape(robots, n)
@@ -187,7 +186,7 @@ def batch_observations(positions: FloatArray, velocities: FloatArray, scenario: 
         block[:, :slots, 2:4] = (V[first + order] - V[:, None, :]) * on[..., None]
         block[:, :slots, 4] = on
     m = scenario.n_obstacles
-    if n_obstacles and m:
+    if n_obstacles and m and n_formations > 1:
         dx = scenario.obstacles[None, :, 0] - P[:, 0:1]  # p_o - p_i, per axis
         dy = scenario.obstacles[None, :, 1] - P[:, 1:2]
         order, mask = _nearest_slots(dx * dx + dy * dy, scenario.sensing_radius, n_obstacles)
@@ -200,6 +199,30 @@ def batch_observations(positions: FloatArray, velocities: FloatArray, scenario: 
         block[:, :slots, 3] = on
     obs[:, layout.correction] = scaled_corrections.reshape(robots, 2)
     return obs.reshape(n_formations, n, layout.size)
+
+
+def _fill_observation_slots(obs: NDArray[np.float32], layout: ObservationLayout, P: FloatArray,
+                            V: FloatArray, scenario: Scenario) -> None:
+    """The neighbour and obstacle slots of one formation's observations, sensed through
+    :func:`~ccbf_env.cbf.sensing.nearest_within` (the same slots as the dense pass)."""
+    n = P.shape[0]
+    if layout.n_neighbors:
+        order, mask = nearest_within(P, P, scenario.sensing_radius, layout.n_neighbors,
+                                     exclude_self=True)
+        slots, on = order.shape[1], mask.astype(np.float64)[..., None]
+        block = obs[:, layout.neighbors].reshape(n, layout.n_neighbors, layout.NEIGHBOR_FEATURES)
+        block[:, :slots, 0:2] = (P[order] - P[:, None, :]) * on
+        block[:, :slots, 2:4] = (V[order] - V[:, None, :]) * on
+        block[:, :slots, 4] = on[..., 0]
+    if layout.n_obstacles and scenario.n_obstacles:
+        centres = scenario.obstacles[:, :2]
+        order, mask = nearest_within(P, centres, scenario.sensing_radius, layout.n_obstacles)
+        slots, on = order.shape[1], mask.astype(np.float64)
+        block = obs[:, layout.obstacles].reshape(n, layout.n_obstacles,
+                                                 layout.OBSTACLE_FEATURES)
+        block[:, :slots, 0:2] = (centres[order] - P[:, None, :]) * on[..., None]
+        block[:, :slots, 2] = scenario.obstacles[order, 2] * on
+        block[:, :slots, 3] = on
 
 
 def agent_observations(positions: FloatArray, velocities: FloatArray, scenario: Scenario,

@@ -22,6 +22,7 @@ from ccbf_env.cbf.barriers import Gains, agent_rows, braking_rows, neighbor_effe
 from ccbf_env.cbf.config import ShieldConfig
 from ccbf_env.cbf.model import edge_formation_acceleration, edge_stiffness_blocks
 from ccbf_env.cbf.params import BarrierParams, FormationModel, FormationSetting
+from ccbf_env.cbf.sensing import ObjectSensing
 
 FloatArray = NDArray[np.float64]
 
@@ -305,7 +306,8 @@ class ConstraintBuilder:
         self.gains = Gains(barrier.alpha0, barrier.alpha1, barrier.alpha2)
         self.scale = (barrier.tau if config.neighbor_accel_scaling == "kinematic_tau"
                       else 1.0 / barrier.tau)
-        self.radius_sq = None if barrier.sensing_radius is None else barrier.sensing_radius**2
+        r = barrier.sensing_radius
+        self.radius_sq = None if r is None else float(r) * float(r)  # as sensing.py tests it
         # Columns: obstacles 0..M-1, then robots M..M+N-1.
         self.object_r = np.concatenate([
             obstacles[:, 2], np.full(n, barrier.agent_safety_distance)]) + \
@@ -320,6 +322,9 @@ class ConstraintBuilder:
         self.communicates[:, m:] = model.graph
         self.fixed_pairs = None if self.radius_sq is not None else self._pairs(candidate)
         self._stacked: dict[int, _Stacked] = {}
+        self.sensing = (None if barrier.sensing_radius is None else
+                        ObjectSensing(self.obstacle_xy, barrier.sensing_radius,
+                                      config.inter_agent_rows))
 
     @classmethod
     def from_setting(cls, setting: FormationSetting, config: ShieldConfig) -> ConstraintBuilder:
@@ -363,8 +368,16 @@ class ConstraintBuilder:
                               np.bincount(st.ei, SV_e[:, 1], robots)])
         lb, ub = correction_box(Wf, a_bar, model, self.config.box, st.mass)
 
-        if st.pairs is None:
-            # Per-axis (K, N, M + N) differences: much cheaper than a (..., 2) broadcast.
+        if st.pairs is None and n_formations == 1:
+            # One formation, perhaps a large one: k-d trees beyond a few thousand pairs
+            # (sensing.py), the same pairs as the dense test below.
+            rows, cols = self.sensing.pairs(Pf)
+            bounds = np.searchsorted(rows, np.arange(robots + 1))
+            talks = self.communicates.ravel()[rows * (m + n) + cols]
+            robot = cols >= m
+            d = Pf[rows] - np.concatenate([self.obstacle_xy, Pf])[cols]
+        elif st.pairs is None:
+            # K small formations: per-axis (K, N, M + N) differences, dense.
             dx = np.concatenate([P[:, :, 0:1] - self.obstacle_xy[None, None, :, 0],
                                  P[:, :, None, 0] - P[:, None, :, 0]], axis=2)
             dy = np.concatenate([P[:, :, 1:2] - self.obstacle_xy[None, None, :, 1],
