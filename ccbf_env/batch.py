@@ -23,7 +23,7 @@ import numpy as np
 from gymnasium.utils import seeding
 from numpy.typing import NDArray
 
-from ccbf_env.cbf.sensing import nearest_within
+from ccbf_env.cbf.sensing import DENSE_MAX_PAIRS, nearest_within
 from ccbf_env.errors import ConfigError
 from ccbf_env.scenarios import Scenario
 from ccbf_env.shield import BatchShieldOutput, ShieldBatch
@@ -143,7 +143,8 @@ def _nearest_slots(dist_sq: FloatArray, sensing_radius: float | None,
         keys = np.where(sensed, dist_sq, np.inf)
     # Ties in index order, as :func:`ccbf_env.cbf.sensing.nearest_within` breaks them.
     order = np.argsort(keys, axis=1, kind="stable")[:, :k]
-    return order, np.take_along_axis(sensed, order, axis=1)
+    rows, columns = keys.shape
+    return order, sensed.ravel()[order + (np.arange(rows) * columns)[:, None]]
 
 
 def batch_observations(positions: FloatArray, velocities: FloatArray, scenario: Scenario,
@@ -168,7 +169,8 @@ def batch_observations(positions: FloatArray, velocities: FloatArray, scenario: 
     if scenario.goal is not None:
         obs[:, layout.GOAL_VECTOR] = scenario.goal - P
     row_start = (np.arange(robots) * n)[:, None]  # flat index of each row of an (R, n) array
-    if n_formations == 1:  # one formation, perhaps a large one: sensing.py's k-d trees
+    if n_formations == 1 and n * (n + scenario.n_obstacles) > DENSE_MAX_PAIRS:
+        # One large formation: sensing.py's k-d trees (the same slots as the dense pass).
         _fill_observation_slots(obs, layout, P, V, scenario)
     elif n_neighbors:
         # Per-axis (K, N, N) offsets p_j - p_i within each formation, as (K N, N) rows.
@@ -186,7 +188,7 @@ def batch_observations(positions: FloatArray, velocities: FloatArray, scenario: 
         block[:, :slots, 2:4] = (V[first + order] - V[:, None, :]) * on[..., None]
         block[:, :slots, 4] = on
     m = scenario.n_obstacles
-    if n_obstacles and m and n_formations > 1:
+    if n_obstacles and m and not (n_formations == 1 and n * (n + m) > DENSE_MAX_PAIRS):
         dx = scenario.obstacles[None, :, 0] - P[:, 0:1]  # p_o - p_i, per axis
         dy = scenario.obstacles[None, :, 1] - P[:, 1:2]
         order, mask = _nearest_slots(dx * dx + dy * dy, scenario.sensing_radius, n_obstacles)

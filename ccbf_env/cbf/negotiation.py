@@ -67,8 +67,9 @@ class Adjustment:
 
 def satisfies(G: FloatArray, h: FloatArray, lb: FloatArray, ub: FloatArray, u: FloatArray) -> bool:
     """``u`` keeps the rows ``G u <= h`` and the box, within :data:`ROW_TOL`."""
-    return bool(np.all(G @ u <= h + ROW_TOL * (1.0 + np.abs(h)))
-                and np.all(u >= lb - ROW_TOL) and np.all(u <= ub + ROW_TOL))
+    # ndarray methods, not np.all: this runs several times per robot and step.
+    return bool((u >= lb - ROW_TOL).all() and (u <= ub + ROW_TOL).all()
+                and (G @ u <= h + ROW_TOL * (1.0 + np.abs(h))).all())
 
 
 @dataclass
@@ -342,7 +343,8 @@ def negotiate(problems: list[LocalProblem], config: ShieldConfig,
     bus = MessageBus(len(problems), config.message_loss, config.message_delay, rng)
     # Under message faults a round can look idle while messages are in flight: no stall test.
     detect_stall = config.message_loss == 0.0 and config.message_delay == 0
-    state = _fingerprint(agents) if detect_stall else None
+    # Fresh agents: no shares, marks, commitments or point (what _fingerprint gives them).
+    state = (((), (), (), None),) * len(agents) if detect_stall else None
     rounds = 0
     for r in range(1, config.max_rounds + 1):
         requests = [req for a in agents for req in a.make_requests(a.capability())]

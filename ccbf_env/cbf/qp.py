@@ -81,7 +81,7 @@ def _solve(P: FloatArray | None, c: FloatArray, G: FloatArray, h: FloatArray, lb
     if x is None:
         return QpResult("infeasible", message=f"{solver} found no solution")
     x = np.asarray(x, dtype=np.float64)
-    if x.shape != c.shape or not np.all(np.isfinite(x)):
+    if x.shape != c.shape or not np.isfinite(x).all():
         return QpResult("error", message=f"{solver} returned a non-finite or mis-shaped point")
     viol = max(float((lb - x).max()), float((x - ub).max()))
     if G.shape[0]:

@@ -192,3 +192,25 @@ def test_build_batch_rows_equal_each_formation_built_alone(name, config):
             for name_ in ("lb", "ub", "G1", "h1", "B", "q", "h", "labels", "A", "own_G",
                           "stop_G", "stop_h"):
                 np.testing.assert_array_equal(getattr(a, name_), getattr(b, name_))
+
+
+def test_one_large_formation_senses_as_the_dense_batch_pass():
+    # One formation of N = 150 takes sensing.py's k-d tree path (observations and rows); the
+    # same formation twice in a batch takes the dense pass: the answers must be identical.
+    from ccbf_env.batch import batch_observations
+
+    scen = make_scenario("random", n_agents=150, seed=4)
+    rng = np.random.default_rng(1)
+    P = scen.initial_positions + rng.normal(0, 0.3, (150, 2))
+    V, W, C = (rng.normal(0, 1, (150, 2)) for _ in range(3))
+    alone = batch_observations(P[None], V[None], scen, C[None], 4, 4)[0]
+    pair = batch_observations(np.stack([P, P]), np.stack([V, V]), scen, np.stack([C, C]), 4, 4)
+    np.testing.assert_array_equal(alone, pair[1])
+    builder = ConstraintBuilder.from_setting(scen, ShieldConfig())
+    one = builder.build(P, V, W)
+    two = builder.build_batch(np.stack([P, P]), np.stack([V, V]), np.stack([W, W])).formation(1)
+    assert one.n_rows.sum() > 150  # robots sense obstacles and each other
+    for i in range(150):
+        for name in ("G1", "h1", "B", "q", "labels"):
+            np.testing.assert_array_equal(getattr(one.problem(i), name),
+                                          getattr(two.problem(i), name))
