@@ -7,26 +7,44 @@ physics, and the shield's call as the shield reports it (``ShieldOutput.timings`
 rows, solving (the mode's LPs, QPs and negotiation messages) and the rest); the rest of a step
 is observation, reward and infos. Nothing is wrapped or patched.
 
+Two more kinds of row share the table (``batch`` says how many envs one ``step`` call
+advances; agent-steps/s = steps/s x agents x batch):
+
+- batched cases (``env`` ``ccbf-vec``): K formations stepped together through
+  ``gymnasium.make_vec("ccbf_env/CentralFormation-v0", vectorization_mode="vector_entry_point")``,
+  measured when this checkout's env has a vector entry point (``--batch K`` picks the K);
+- with ``--peers`` (the ``peers`` extra), MPE2's ``simple_spread_v4`` and
+  ``simple_formation_v2`` parallel envs and VMAS's ``navigation`` (one env and batched, CPU),
+  N = 3, random actions sampled before the timed blocks. They are imported here only, and only
+  then; their split columns are blank.
+
     ccbf bench --quick --out bench-out
+    ccbf bench --peers --quick
     python -m ccbf_env.bench --out bench-out
 
 Writes ``bench.json`` (one row per case plus machine information), ``bench.md`` and
-``bench_scaling.png`` (time per step vs N, log-log; needs the ``render`` extra).
+``bench_scaling.png`` (time per step vs N, log-log, and agent-steps/s vs batch size when batched
+cases ran; needs the ``render`` extra).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import platform
 import sys
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ccbf_env.errors import ConfigError, DependencyNotInstalled, missing_dependency
 from ccbf_env.formation_v0 import parallel_env
 from ccbf_env.plotting import new_figure
 from ccbf_env.shield import SHIELD_MODES
@@ -36,6 +54,71 @@ QUICK_SIZES = (3, 10)
 DISTRIBUTED_MAX_N = 10  # robots: the distributed shield's default bench cases stop here
 # FormationEnv.step_timings entries summed over the timed blocks [s]
 TIMED = ("physics", "shield_rows", "shield_solve", "shield_total")
+# The split of our PettingZoo rows: blank (None) in every other row
+SPLIT = ("physics_us", "shield_us", "shield_rows_us", "shield_solve_us", "shield_other_us",
+         "obs_reward_us", "solve_share_of_shield", "shield_over_solve")
+
+BATCH_ENV_ID = "ccbf_env/CentralFormation-v0"
+BATCH_MODE = "vector_entry_point"  # gymnasium.make_vec's vectorization_mode for batched cases
+BATCH_SIZES = (1, 64)  # K of the default batched cases
+BATCH_SCENARIO = "paper"
+BATCH_SHIELDS = ("none", "collaborative")
+
+PEER_N = 3  # robots / agents of every peer case
+PEER_BATCH = 256  # VMAS's batched case: envs per step call, CPU
+ACTION_POOL = 64  # pre-sampled actions per peer case, cycled through
+PEER_PACKAGES = {"mpe2": "MPE2", "vmas": "VMAS"}
+
+
+@dataclass(frozen=True)
+class PeerCase:
+    """One peer row: ``package``'s ``scenario`` with ``batch`` envs per step call."""
+
+    package: str
+    scenario: str
+    batch: int = 1
+
+
+PEER_CASES = (PeerCase("mpe2", "simple_spread_v4"), PeerCase("mpe2", "simple_formation_v2"),
+              PeerCase("vmas", "navigation"), PeerCase("vmas", "navigation", PEER_BATCH))
+
+
+def _time_blocks(step: Callable[[int], Any], steps: int, repeats: int, warmup: int,
+                 after: Callable[[], None] | None = None) -> tuple[list[float], float]:
+    """Call ``step(i)`` ``warmup`` times, then ``repeats`` timed blocks of ``steps`` calls
+    (``after()`` after each timed call, inside the clock); return each block's calls per second
+    and the seconds of all blocks."""
+    for i in range(warmup):
+        step(i)
+    rates = []
+    start_total = time.perf_counter()
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for i in range(steps):
+            step(i)
+            if after is not None:
+                after()
+        rates.append(steps / (time.perf_counter() - start))
+    return rates, time.perf_counter() - start_total
+
+
+def _rates(rates: list[float], total: float, n_steps: int, n_agents: int,
+           batch: int) -> dict[str, Any]:
+    """The columns every row has: step calls per second (median, min, max), envs per call,
+    env-steps/s and agent-steps/s (of the median) and microseconds per call."""
+    median = float(np.median(rates))
+    return {"n_agents": n_agents, "batch": batch, "steps_per_s_median": median,
+            "steps_per_s_min": float(min(rates)), "steps_per_s_max": float(max(rates)),
+            "env_steps_per_s": median * batch, "agent_steps_per_s": median * batch * n_agents,
+            "step_us": 1e6 * total / n_steps}
+
+
+def _other_row(env: str, scenario: str, shield: str | None, rates: list[float], total: float,
+               steps: int, repeats: int, n_agents: int, batch: int) -> dict[str, Any]:
+    """A batched or peer row: our split columns blank."""
+    return {"env": env, "scenario": scenario, "shield": shield, "n_obstacles": None,
+            "sensing_radius": None, **_rates(rates, total, steps * repeats, n_agents, batch),
+            **dict.fromkeys(SPLIT), "steps": steps, "repeats": repeats}
 
 
 def _case_env(scenario: str, n_agents: int | None, shield: str) -> Any:
@@ -54,29 +137,23 @@ def run_case(scenario: str, n_agents: int | None, shield: str, steps: int, repea
     scen = base.scenario
     actions = {a: np.zeros(2, np.float32) for a in env.possible_agents}
     actions["agent_0"] = (scen.leader_command / scen.u_max).astype(np.float32)
-    for _ in range(warmup):
-        env.step(actions)
-    rates = []
     seconds = dict.fromkeys(TIMED, 0.0)
-    start_total = time.perf_counter()
-    for _ in range(repeats):
-        start = time.perf_counter()
-        for _ in range(steps):
-            env.step(actions)
-            timings = base.step_timings
-            for name in TIMED:
-                seconds[name] += timings[name]
-        rates.append(steps / (time.perf_counter() - start))
-    total = time.perf_counter() - start_total
+
+    def add_timings() -> None:
+        timings = base.step_timings
+        for name in TIMED:
+            seconds[name] += timings[name]
+
+    rates, total = _time_blocks(lambda _: env.step(actions), steps, repeats, warmup,
+                                add_timings)
     n_steps = steps * repeats
     per_step_us = {name: 1e6 * value / n_steps for name, value in seconds.items()}
     shield_us, solve_us = per_step_us["shield_total"], per_step_us["shield_solve"]
-    step_us = 1e6 * total / n_steps
+    common = _rates(rates, total, n_steps, scen.n_agents, 1)
+    step_us = common["step_us"]
     return {
-        "scenario": scenario, "n_agents": scen.n_agents, "n_obstacles": scen.n_obstacles,
-        "sensing_radius": scen.sensing_radius, "shield": shield,
-        "steps_per_s_median": float(np.median(rates)), "steps_per_s_min": float(min(rates)),
-        "steps_per_s_max": float(max(rates)), "step_us": step_us,
+        "env": "ccbf", "scenario": scenario, "shield": shield,
+        "n_obstacles": scen.n_obstacles, "sensing_radius": scen.sensing_radius, **common,
         "physics_us": per_step_us["physics"], "shield_us": shield_us,
         "shield_rows_us": per_step_us["shield_rows"], "shield_solve_us": solve_us,
         "shield_other_us": max(shield_us - per_step_us["shield_rows"] - solve_us, 0.0),
@@ -87,8 +164,103 @@ def run_case(scenario: str, n_agents: int | None, shield: str, steps: int, repea
     }
 
 
+def batched_core_available() -> bool:
+    """Whether :data:`BATCH_ENV_ID` has a vector entry point (the batched core) here."""
+    import gymnasium
+
+    import ccbf_env  # noqa: F401  (registers the env ids)
+
+    spec = gymnasium.envs.registry.get(BATCH_ENV_ID)
+    return spec is not None and getattr(spec, "vector_entry_point", None) is not None
+
+
+def run_batched_case(scenario: str, shield: str, k: int, steps: int, repeats: int,
+                     warmup: int) -> dict[str, Any]:
+    """Measure K formations stepped together by ``gymnasium.make_vec`` (``num_envs=K``), the
+    leader's nominal pull in every one of them (as :func:`run_case`)."""
+    import gymnasium
+
+    from ccbf_env.scenarios import make_scenario
+
+    scen = make_scenario(scenario)
+    envs = gymnasium.make_vec(BATCH_ENV_ID, num_envs=k, vectorization_mode=BATCH_MODE,
+                              shield=shield, scenario=scenario, goal=None, max_cycles=10**9)
+    try:
+        envs.reset(seed=0)
+        action = np.zeros((k,) + envs.single_action_space.shape, np.float32)
+        action[:, :2] = scen.leader_command / scen.u_max
+        rates, total = _time_blocks(lambda _: envs.step(action), steps, repeats, warmup)
+    finally:
+        envs.close()
+    return _other_row("ccbf-vec", scenario, shield, rates, total, steps, repeats,
+                      scen.n_agents, k)
+
+
+def _import_peer(package: str) -> Any | None:
+    """``package`` imported, or None when it is not installed."""
+    try:
+        return importlib.import_module(package)
+    except ImportError:
+        return None
+
+
+def _mpe2_stepper(case: PeerCase, seed: int) -> tuple[Callable[[int], Any], int]:
+    module = importlib.import_module(f"mpe2.{case.scenario}")
+    env = module.parallel_env(N=PEER_N, max_cycles=10**9, continuous_actions=True)
+    env.reset(seed=seed)
+    spaces = {agent: env.action_space(agent) for agent in env.possible_agents}
+    for i, space in enumerate(spaces.values()):
+        space.seed(seed + i)
+    pool = [{agent: space.sample() for agent, space in spaces.items()}
+            for _ in range(ACTION_POOL)]
+    return (lambda i: env.step(pool[i % ACTION_POOL])), len(spaces)
+
+
+def _vmas_stepper(case: PeerCase, seed: int) -> tuple[Callable[[int], Any], int]:
+    import torch
+    import vmas
+
+    env = vmas.make_env(case.scenario, num_envs=case.batch, device="cpu",
+                        continuous_actions=True, seed=seed, n_agents=PEER_N)
+    env.reset()
+    generator = torch.Generator().manual_seed(seed)
+
+    def sample(space: Any) -> Any:
+        low, high = torch.as_tensor(space.low), torch.as_tensor(space.high)
+        u = torch.rand((case.batch,) + tuple(space.shape), generator=generator)
+        return low + (high - low) * u
+
+    pool = [[sample(space) for space in env.action_space] for _ in range(ACTION_POOL)]
+    return (lambda i: env.step(pool[i % ACTION_POOL])), env.n_agents
+
+
+def run_peer_case(case: PeerCase, steps: int, repeats: int, warmup: int,
+                  seed: int = 0) -> dict[str, Any]:
+    """Measure one peer case (its package must be installed): random actions, no render."""
+    make = _mpe2_stepper if case.package == "mpe2" else _vmas_stepper
+    step, n_agents = make(case, seed)
+    rates, total = _time_blocks(step, steps, repeats, warmup)
+    return _other_row(case.package, case.scenario, None, rates, total, steps, repeats,
+                      n_agents, case.batch)
+
+
+def peer_cases(report: Callable[[str], None] = print) -> list[PeerCase]:
+    """The peer cases whose package is installed. None installed: raise
+    :class:`ccbf_env.errors.DependencyNotInstalled` naming the ``peers`` extra; some: ``report``
+    one line per package skipped."""
+    missing = [p for p in PEER_PACKAGES if _import_peer(p) is None]
+    if len(missing) == len(PEER_PACKAGES):
+        raise missing_dependency("ccbf bench --peers needs MPE2 and VMAS (mpe2, vmas)", "peers")
+    for package in missing:
+        names = ", ".join(sorted({c.scenario for c in PEER_CASES if c.package == package}))
+        report(f"ccbf bench --peers: {package} is not installed, skipping "
+               f"{PEER_PACKAGES[package]} ({names}); install the peers extra to run it")
+    return [c for c in PEER_CASES if c.package not in missing]
+
+
 def machine_info() -> dict[str, Any]:
-    """CPU model, cores and the versions that decide the numbers."""
+    """CPU model, cores and the versions that decide the numbers (the peers' too, where
+    installed, and torch's CPU threads once a VMAS case has loaded torch)."""
     import pymunk
     import qpsolvers
 
@@ -98,11 +270,18 @@ def machine_info() -> dict[str, Any]:
             cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
     except (OSError, StopIteration):
         pass
-    from importlib.metadata import version
-
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
-            "numpy": np.__version__, "pymunk": pymunk.version, "qpsolvers": qpsolvers.__version__,
-            "daqp": version("daqp"), "platform": platform.platform()}
+    info = {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "numpy": np.__version__, "pymunk": pymunk.version,
+            "qpsolvers": qpsolvers.__version__, "daqp": version("daqp"),
+            "platform": platform.platform()}
+    for package in ("gymnasium", "pettingzoo", *PEER_PACKAGES, "torch"):
+        try:
+            info[package] = version(package)
+        except PackageNotFoundError:
+            pass
+    if "torch" in sys.modules:
+        info["torch_threads"] = sys.modules["torch"].get_num_threads()
+    return info
 
 
 def cases(quick: bool) -> list[tuple[str, int | None]]:
@@ -117,34 +296,84 @@ def _steps_for(n_agents: int | None, quick: bool) -> tuple[int, int, int]:
     return (steps // 2 if quick else steps), (3 if quick else 5), max(steps // 5, 5)
 
 
-def to_markdown(rows: list[dict[str, Any]], machine: dict[str, Any]) -> str:
-    """``bench.md``: the machine and one table row per case."""
-    head = ("| scenario | N | shield | steps/s (median, min-max) | step us | physics | shield | "
-            "rows | solve | other | obs+reward | shield/solve |")
-    lines = [f"Machine: {machine['cpu']}, {machine['cores']} cores, Python {machine['python']}, "
-             f"numpy {machine['numpy']}, pymunk {machine['pymunk']}, daqp {machine['daqp']}.", "",
-             "Times are microseconds per env step (means over the timed blocks); the shield's "
-             "split (rows, solve, other) is its own ShieldOutput.timings.", "", head,
-             "|" + "---|" * 12]
+def _batch_steps_for(k: int, quick: bool) -> tuple[int, int, int]:
+    """(steps per block, blocks, warm-up) of a batched case: fewer step calls as K grows."""
+    steps, repeats, warmup = _steps_for(3, quick)
+    scale = max(1, int(np.sqrt(k)))
+    return max(steps // scale, 10), repeats, max(warmup // scale, 3)
+
+
+def _fmt(value: float | None, digits: int = 0) -> str:
+    return "" if value is None else f"{value:.{digits}f}"
+
+
+def batch_speedups(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Each batched row (batch K > 1) against the same env, scenario and shield at batch 1 of
+    the same run: env-steps/s of K envs per call over env-steps/s of one env per call (the
+    rate of K single envs stepped in turn)."""
+    single = {(r["env"], r["scenario"], r["shield"]): r for r in rows if r["batch"] == 1}
+    out = []
     for r in rows:
-        ratio = "-" if r["shield_over_solve"] is None else f"{r['shield_over_solve']:.1f}"
+        ref = single.get((r["env"], r["scenario"], r["shield"]))
+        if r["batch"] > 1 and ref is not None:
+            out.append({"env": r["env"], "scenario": r["scenario"], "shield": r["shield"],
+                        "batch": r["batch"], "env_steps_per_s": r["env_steps_per_s"],
+                        "single_env_steps_per_s": ref["env_steps_per_s"],
+                        "speedup": r["env_steps_per_s"] / ref["env_steps_per_s"]})
+    return out
+
+
+def to_markdown(rows: list[dict[str, Any]], machine: dict[str, Any]) -> str:
+    """``bench.md``: the machine and one table row per case (ours, batched and peers')."""
+    head = ("| env | scenario | N | shield | batch | steps/s (median, min-max) | agent-steps/s | "
+            "step us | physics | shield | rows | solve | other | obs+reward | shield/solve |")
+    peers = ", ".join(f"{p} {machine[p]}" for p in (*PEER_PACKAGES, "torch")
+                      if p in machine and any(r["env"] in PEER_PACKAGES for r in rows))
+    lines = [f"Machine: {machine['cpu']}, {machine['cores']} cores, Python {machine['python']}, "
+             f"numpy {machine['numpy']}, pymunk {machine['pymunk']}, daqp {machine['daqp']}"
+             + (f"; {peers}" if peers else "") + ".", "",
+             "steps/s counts step calls; each advances `batch` envs (agent-steps/s = steps/s x "
+             "N x batch). Times are microseconds per step call (means over the timed blocks); "
+             "the shield's split (rows, solve, other) is its own ShieldOutput.timings, blank "
+             "for batched and peer rows.", "", head, "|" + "---|" * 15]
+    for r in rows:
+        ratio = "-" if r["env"] == "ccbf" and r["shield_over_solve"] is None else _fmt(
+            r["shield_over_solve"], 1)
         lines.append(
-            f"| {r['scenario']} | {r['n_agents']} | {r['shield']} | "
-            f"{r['steps_per_s_median']:.0f} ({r['steps_per_s_min']:.0f}-"
-            f"{r['steps_per_s_max']:.0f}) | {r['step_us']:.0f} | {r['physics_us']:.0f} | "
-            f"{r['shield_us']:.0f} | {r['shield_rows_us']:.0f} | {r['shield_solve_us']:.0f} | "
-            f"{r['shield_other_us']:.0f} | {r['obs_reward_us']:.0f} | {ratio} |")
+            f"| {r['env']} | {r['scenario']} | {r['n_agents']} | {r['shield'] or '-'} | "
+            f"{r['batch']} | {r['steps_per_s_median']:.0f} ({r['steps_per_s_min']:.0f}-"
+            f"{r['steps_per_s_max']:.0f}) | {r['agent_steps_per_s']:.0f} | {r['step_us']:.0f} | "
+            f"{_fmt(r['physics_us'])} | {_fmt(r['shield_us'])} | {_fmt(r['shield_rows_us'])} | "
+            f"{_fmt(r['shield_solve_us'])} | {_fmt(r['shield_other_us'])} | "
+            f"{_fmt(r['obs_reward_us'])} | {ratio} |")
+    speedups = batch_speedups(rows)
+    if speedups:
+        lines += ["", "Batched against one env per step call (same run): env-steps/s.", "",
+                  "| env | scenario | shield | batch K | K envs per call | 1 env per call | "
+                  "ratio |", "|" + "---|" * 7]
+        lines += [f"| {s['env']} | {s['scenario']} | {s['shield'] or '-'} | {s['batch']} | "
+                  f"{s['env_steps_per_s']:.0f} | {s['single_env_steps_per_s']:.0f} | "
+                  f"{s['speedup']:.1f}x |" for s in speedups]
     return "\n".join(lines) + "\n"
 
 
 def plot_scaling(rows: list[dict[str, Any]], path: Path) -> None:
-    """``bench_scaling.png``: time per env step against N on the random fields, log-log."""
-    fig = new_figure(figsize=(6, 4))
-    ax = fig.subplots()
+    """``bench_scaling.png``: time per env step against N on the random fields, log-log; beside
+    it, when batched cases ran, agent-steps/s against the batch size."""
+    groups: dict[tuple[str, str, str | None], list[tuple[int, float]]] = {}
+    for r in rows:
+        if r["env"] != "ccbf":
+            groups.setdefault((r["env"], r["scenario"], r["shield"]), []).append(
+                (r["batch"], r["agent_steps_per_s"]))
+    batched = {key: sorted(pts) for key, pts in groups.items() if max(pts)[0] > 1}
+    fig = new_figure(figsize=(11, 4) if batched else (6, 4))
+    axes = fig.subplots(1, 2 if batched else 1, squeeze=False)[0]
+    ax = axes[0]
     plotted = False
     for shield in SHIELD_MODES:
         pts = sorted((r["n_agents"], r["step_us"] / 1e3) for r in rows
-                     if r["scenario"] == "random" and r["shield"] == shield)
+                     if r["env"] == "ccbf" and r["scenario"] == "random"
+                     and r["shield"] == shield)
         if pts:
             ax.loglog(*zip(*pts, strict=True), marker="o", label=shield)
             plotted = True
@@ -156,6 +385,15 @@ def plot_scaling(rows: list[dict[str, Any]], path: Path) -> None:
     else:
         ax.text(0.5, 0.5, "no random-field cases in this run", ha="center",
                 transform=ax.transAxes)
+    if batched:
+        ax = axes[1]
+        for (env, scenario, shield), pts in batched.items():
+            label = f"{env} {scenario}" + (f" {shield}" if shield else "")
+            ax.loglog(*zip(*pts, strict=True), marker="o", label=label)
+        ax.set_xlabel("batch size (envs per step call)")
+        ax.set_ylabel("agent-steps/s")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize="small")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 
@@ -170,26 +408,58 @@ def bench_cases(quick: bool, shields: tuple[str, ...] | None = None,
             if shields is not None or sh != "distributed" or (n or 3) <= DISTRIBUTED_MAX_N]
 
 
+def batch_cases(shields: tuple[str, ...] | None = None,
+                sizes: tuple[int, ...] | None = None) -> list[tuple[str, str, int]]:
+    """(scenario, shield, K) of the batched cases: the paper scenario, :data:`BATCH_SHIELDS`
+    (or ``shields``) x :data:`BATCH_SIZES` (or ``sizes``); none without the batched core
+    (``sizes`` named then: :class:`ConfigError`)."""
+    if not batched_core_available():
+        if sizes:
+            raise ConfigError(f"--batch: {BATCH_ENV_ID} has no vector entry point in this "
+                              "checkout (the batched core is not installed)")
+        return []
+    return [(BATCH_SCENARIO, sh, k) for sh in (shields or BATCH_SHIELDS)
+            for k in (sizes or BATCH_SIZES)]
+
+
 def run_bench(out_dir: str | Path = "bench-out", quick: bool = False,
-              shields: tuple[str, ...] | None = None, progress: bool = True) -> list[dict]:
-    """Run the cases of :func:`bench_cases`, write bench.json, bench.md and
+              shields: tuple[str, ...] | None = None, progress: bool = True,
+              peers: bool = False, batch_sizes: tuple[int, ...] | None = None) -> list[dict]:
+    """Run the cases of :func:`bench_cases`, the batched cases of :func:`batch_cases` and, with
+    ``peers``, the installed :data:`PEER_CASES`; write bench.json, bench.md and
     bench_scaling.png; return the rows."""
+    say = print if progress else (lambda _: None)
+    todo: list[Callable[[], dict[str, Any]]] = []
+    peer_todo = peer_cases(say) if peers else []  # before any timing: fail fast
+    for scenario, n, shield in bench_cases(quick, shields):
+        todo.append(lambda s=scenario, n=n, sh=shield: run_case(s, n, sh, *_steps_for(n, quick)))
+    for scenario, shield, k in batch_cases(shields, batch_sizes):
+        todo.append(lambda s=scenario, sh=shield, k=k:
+                    run_batched_case(s, sh, k, *_batch_steps_for(k, quick)))
+    for case in peer_todo:
+        todo.append(lambda c=case: run_peer_case(c, *_steps_for(PEER_N, quick)))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
-    todo = bench_cases(quick, shields)
-    for k, (scenario, n, shield) in enumerate(todo, 1):
-        steps, repeats, warmup = _steps_for(n, quick)
-        row = run_case(scenario, n, shield, steps, repeats, warmup)
+    for i, run in enumerate(todo, 1):
+        row = run()
         rows.append(row)
-        if progress:
-            print(f"ccbf bench [{k}/{len(todo)}] {scenario} N={row['n_agents']} {shield}: "
-                  f"{row['steps_per_s_median']:.0f} steps/s", flush=True)
+        say(f"ccbf bench [{i}/{len(todo)}] {row['env']} {row['scenario']} N={row['n_agents']} "
+            f"{row['shield'] or '-'} batch={row['batch']}: {row['steps_per_s_median']:.0f} "
+            f"steps/s, {row['agent_steps_per_s']:.0f} agent-steps/s")
     machine = machine_info()
-    (out / "bench.json").write_text(json.dumps({"machine": machine, "cases": rows}, indent=2))
+    (out / "bench.json").write_text(json.dumps(
+        {"machine": machine, "cases": rows, "batch_speedups": batch_speedups(rows)}, indent=2))
     (out / "bench.md").write_text(to_markdown(rows, machine))
     plot_scaling(rows, out / "bench_scaling.png")
     return rows
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -201,12 +471,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shield", action="append", choices=SHIELD_MODES, dest="shields",
                         help="shield mode to measure (repeatable; default: all, the distributed "
                              f"one up to N = {DISTRIBUTED_MAX_N})")
+    parser.add_argument("--peers", action="store_true",
+                        help="also run MPE2 simple_spread_v4 and simple_formation_v2 and VMAS "
+                             f"navigation (1 and {PEER_BATCH} envs, CPU), N = {PEER_N}, in the "
+                             "same table (the peers extra)")
+    parser.add_argument("--batch", action="append", type=_positive, dest="batch_sizes",
+                        metavar="K",
+                        help="batch size of the batched cases (repeatable; default "
+                             f"{', '.join(map(str, BATCH_SIZES))}; needs the batched core)")
 
 
 def command(args: argparse.Namespace) -> int:
     """Run ``ccbf bench`` from parsed arguments; return 0."""
     shields = tuple(args.shields) if args.shields else None
-    rows = run_bench(args.out, quick=args.quick, shields=shields)
+    batch_sizes = tuple(args.batch_sizes) if getattr(args, "batch_sizes", None) else None
+    rows = run_bench(args.out, quick=args.quick, shields=shields,
+                     peers=getattr(args, "peers", False), batch_sizes=batch_sizes)
     print(f"wrote {len(rows)} cases to {args.out}/bench.json, bench.md, bench_scaling.png")
     return 0
 
@@ -215,7 +495,11 @@ def main(argv: list[str] | None = None) -> int:
     """``python -m ccbf_env.bench [options]``: the options of ``ccbf bench``."""
     parser = argparse.ArgumentParser(prog="python -m ccbf_env.bench")
     add_arguments(parser)
-    return command(parser.parse_args(sys.argv[1:] if argv is None else argv))
+    try:
+        return command(parser.parse_args(sys.argv[1:] if argv is None else argv))
+    except (ConfigError, DependencyNotInstalled) as exc:
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

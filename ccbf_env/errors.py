@@ -31,6 +31,7 @@ INSTALL_COMMANDS = {
     "render": 'pip install -e ".[render]"',
     "train": f'{TORCH_CPU} && pip install -e ".[train]"',
     "ray": f'{TORCH_CPU} && pip install -e ".[ray]"',
+    "peers": f'{TORCH_CPU} && pip install -e ".[peers]"',
 }
 """Optional extra -> the command that installs it, run in a clone of the repository."""
 

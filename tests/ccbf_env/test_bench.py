@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import ast
 import json
+import sys
+from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
@@ -11,6 +14,7 @@ from ccbf_app.cli import main
 from ccbf_env import bench, env, shield
 from ccbf_env.cbf import constraints
 from ccbf_env.env import FormationEnv
+from ccbf_env.errors import ConfigError
 from ccbf_env.sim import FormationWorld
 
 
@@ -64,3 +68,125 @@ def test_default_cases_measure_the_distributed_shield_on_small_formations_only()
     assert ("random", 100, "centralized") in default
     named = bench.bench_cases(quick=False, shields=("distributed",))
     assert ("random", 100, "distributed") in named
+
+
+def _tiny(monkeypatch, peers=(), batch=False):
+    """A run of one paper case per shield named, short blocks, the given peer cases."""
+    monkeypatch.setattr(bench, "cases", lambda quick: [("paper", None)])
+    monkeypatch.setattr(bench, "_steps_for", lambda n, quick: (4, 2, 1))
+    monkeypatch.setattr(bench, "_batch_steps_for", lambda k, quick: (3, 2, 1))
+    monkeypatch.setattr(bench, "PEER_CASES", tuple(peers))
+    if not batch:
+        monkeypatch.setattr(bench, "batched_core_available", lambda: False)
+
+
+ROW_KEYS = {"env", "scenario", "n_agents", "shield", "batch", "steps_per_s_median",
+            "steps_per_s_min", "steps_per_s_max", "env_steps_per_s", "agent_steps_per_s",
+            "step_us", *bench.SPLIT, "steps", "repeats"}
+
+
+def test_every_row_has_the_same_columns_and_agent_steps(tmp_path, monkeypatch):
+    _tiny(monkeypatch)
+    rows = bench.run_bench(tmp_path, quick=True, shields=("none",), progress=False)
+    data = json.loads((tmp_path / "bench.json").read_text())
+    assert data["cases"] == rows and data["batch_speedups"] == []
+    (row,) = rows
+    assert ROW_KEYS <= set(row)
+    assert (row["env"], row["batch"], row["n_agents"]) == ("ccbf", 1, 3)
+    assert row["agent_steps_per_s"] == pytest.approx(3 * row["steps_per_s_median"])
+
+
+def _hide_peers(monkeypatch, *packages):
+    for name in packages:
+        monkeypatch.setitem(sys.modules, name, None)  # import fails as if not installed
+
+
+def test_peers_without_mpe2_and_vmas_name_the_extra_and_exit_2(tmp_path, monkeypatch, capsys):
+    _tiny(monkeypatch, peers=bench.PEER_CASES)
+    _hide_peers(monkeypatch, "mpe2", "vmas")
+    assert main(["bench", "--peers", "--quick", "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert 'pip install -e ".[peers]"' in err and "mpe2" in err and "vmas" in err
+    assert not (tmp_path / "out").exists()  # nothing ran
+    assert bench.main(["--peers", "--out", str(tmp_path / "out")]) == 2
+
+
+def test_peers_run_what_is_installed_and_say_what_was_skipped(tmp_path, monkeypatch, capsys):
+    pytest.importorskip("mpe2")
+    _tiny(monkeypatch, peers=[bench.PeerCase("mpe2", "simple_spread_v4"),
+                              bench.PeerCase("vmas", "navigation")])
+    _hide_peers(monkeypatch, "vmas")
+    assert main(["bench", "--peers", "--quick", "--out", str(tmp_path), "--shield", "none"]) == 0
+    out = capsys.readouterr().out
+    assert "vmas is not installed, skipping VMAS (navigation)" in out
+    cases = json.loads((tmp_path / "bench.json").read_text())["cases"]
+    assert [(c["env"], c["scenario"]) for c in cases] == [("ccbf", "paper"),
+                                                         ("mpe2", "simple_spread_v4")]
+
+
+@pytest.mark.parametrize("case", bench.PEER_CASES[:3] + (bench.PeerCase("vmas", "navigation", 4),),
+                         ids=lambda c: f"{c.package}-{c.scenario}-{c.batch}")
+def test_a_peer_case_fills_the_shared_columns_and_leaves_the_split_blank(case):
+    pytest.importorskip(case.package)
+    row = bench.run_peer_case(case, steps=3, repeats=2, warmup=1)
+    assert ROW_KEYS <= set(row)
+    assert (row["env"], row["n_agents"], row["batch"], row["shield"]) == (
+        case.package, bench.PEER_N, case.batch, None)
+    assert all(row[key] is None for key in bench.SPLIT)
+    assert row["agent_steps_per_s"] == pytest.approx(
+        row["steps_per_s_median"] * bench.PEER_N * case.batch)
+
+
+def test_peer_rows_share_the_table_and_the_plot(tmp_path, monkeypatch):
+    pytest.importorskip("vmas")
+    _tiny(monkeypatch, peers=[bench.PeerCase("vmas", "navigation"),
+                              bench.PeerCase("vmas", "navigation", 4)])
+    bench.run_bench(tmp_path, quick=True, shields=("none",), progress=False, peers=True)
+    data = json.loads((tmp_path / "bench.json").read_text())
+    assert {"vmas", "torch"} <= set(data["machine"])
+    (speedup,) = data["batch_speedups"]
+    assert (speedup["env"], speedup["batch"]) == ("vmas", 4)
+    table = (tmp_path / "bench.md").read_text()
+    assert "| vmas | navigation | 3 | - | 4 |" in table
+    assert (tmp_path / "bench_scaling.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_batched_cases_are_rows_with_their_batch_size(tmp_path, monkeypatch):
+    # The batched core's make_vec mode stood in by gymnasium's sync vector env: the rows,
+    # actions and ratio are the bench's own either way.
+    _tiny(monkeypatch, batch=True)
+    monkeypatch.setattr(bench, "batched_core_available", lambda: True)
+    monkeypatch.setattr(bench, "BATCH_MODE", "sync")
+    rows = bench.run_bench(tmp_path, quick=True, shields=("none",), progress=False,
+                           batch_sizes=(1, 3))
+    assert [(r["env"], r["batch"]) for r in rows] == [("ccbf", 1), ("ccbf-vec", 1),
+                                                      ("ccbf-vec", 3)]
+    assert rows[2]["agent_steps_per_s"] == pytest.approx(9 * rows[2]["steps_per_s_median"])
+    (speedup,) = json.loads((tmp_path / "bench.json").read_text())["batch_speedups"]
+    assert (speedup["env"], speedup["shield"], speedup["batch"]) == ("ccbf-vec", "none", 3)
+    assert "| ccbf-vec | paper | 3 | none | 3 |" in (tmp_path / "bench.md").read_text()
+
+
+def test_batch_sizes_without_the_batched_core_are_a_config_error(monkeypatch):
+    monkeypatch.setattr(bench, "batched_core_available", lambda: False)
+    assert bench.batch_cases() == []
+    with pytest.raises(ConfigError, match="vector entry point"):
+        bench.batch_cases(sizes=(64,))
+
+
+def test_only_the_bench_imports_the_peers_and_only_inside_functions():
+    peers = {"mpe2", "vmas", "torch"}
+    found: dict[str, list[bool]] = {}  # module -> whether each peer import is at module level
+    for path in sorted(Path(bench.__file__).parent.rglob("*.py")):
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                names = [node.module or ""]
+            else:
+                continue
+            if any(name.split(".")[0] in peers for name in names):
+                found.setdefault(path.name, []).append(node in tree.body)
+    assert set(found) == {"bench.py"} and not any(found["bench.py"])
