@@ -15,8 +15,9 @@ advances; agent-steps/s = steps/s x agents x batch):
   measured when this checkout's env has a vector entry point (``--batch K`` picks the K);
 - with ``--peers`` (the ``peers`` extra), MPE2's ``simple_spread_v4`` and
   ``simple_formation_v2`` parallel envs and VMAS's ``navigation`` (one env and batched, CPU),
-  N = 3, random actions sampled before the timed blocks. They are imported here only, and only
-  then; their split columns are blank.
+  N = 3, random actions sampled before the timed blocks, VMAS on one torch thread (as every
+  other row runs on one). They are imported here only, and only then; their split columns are
+  blank.
 
     ccbf bench --quick --out bench-out
     ccbf bench --peers --quick
@@ -67,6 +68,9 @@ BATCH_SHIELDS = ("none", "collaborative")
 PEER_N = 3  # robots / agents of every peer case
 PEER_BATCH = 256  # VMAS's batched case: envs per step call, CPU
 ACTION_POOL = 64  # pre-sampled actions per peer case, cycled through
+# torch's CPU threads in the VMAS cases: one, as every other row (our env and MPE2 run on one
+# thread); torch's default (one per core) collapses when anything else shares the cores.
+VMAS_TORCH_THREADS = 1
 PEER_PACKAGES = {"mpe2": "MPE2", "vmas": "VMAS"}
 
 
@@ -237,11 +241,23 @@ def _vmas_stepper(case: PeerCase, seed: int) -> tuple[Callable[[int], Any], int]
 def run_peer_case(case: PeerCase, steps: int, repeats: int, warmup: int,
                   seed: int = 0) -> dict[str, Any]:
     """Measure one peer case (its package must be installed): random actions, no render."""
-    make = _mpe2_stepper if case.package == "mpe2" else _vmas_stepper
-    step, n_agents = make(case, seed)
-    rates, total = _time_blocks(step, steps, repeats, warmup)
-    return _other_row(case.package, case.scenario, None, rates, total, steps, repeats,
-                      n_agents, case.batch)
+    if case.package == "mpe2":
+        step, n_agents = _mpe2_stepper(case, seed)
+        rates, total = _time_blocks(step, steps, repeats, warmup)
+        extra = {}
+    else:
+        import torch
+
+        threads = torch.get_num_threads()
+        torch.set_num_threads(VMAS_TORCH_THREADS)
+        try:
+            step, n_agents = _vmas_stepper(case, seed)
+            rates, total = _time_blocks(step, steps, repeats, warmup)
+        finally:
+            torch.set_num_threads(threads)
+        extra = {"torch_threads": VMAS_TORCH_THREADS}
+    return {**_other_row(case.package, case.scenario, None, rates, total, steps, repeats,
+                         n_agents, case.batch), **extra}
 
 
 def peer_cases(report: Callable[[str], None] = print) -> list[PeerCase]:
@@ -260,7 +276,7 @@ def peer_cases(report: Callable[[str], None] = print) -> list[PeerCase]:
 
 def machine_info() -> dict[str, Any]:
     """CPU model, cores and the versions that decide the numbers (the peers' too, where
-    installed, and torch's CPU threads once a VMAS case has loaded torch)."""
+    installed)."""
     import pymunk
     import qpsolvers
 
@@ -279,8 +295,6 @@ def machine_info() -> dict[str, Any]:
             info[package] = version(package)
         except PackageNotFoundError:
             pass
-    if "torch" in sys.modules:
-        info["torch_threads"] = sys.modules["torch"].get_num_threads()
     return info
 
 
@@ -335,7 +349,9 @@ def to_markdown(rows: list[dict[str, Any]], machine: dict[str, Any]) -> str:
              "steps/s counts step calls; each advances `batch` envs (agent-steps/s = steps/s x "
              "N x batch). Times are microseconds per step call (means over the timed blocks); "
              "the shield's split (rows, solve, other) is its own ShieldOutput.timings, blank "
-             "for batched and peer rows.", "", head, "|" + "---|" * 15]
+             "for batched and peer rows." + (
+                 f" VMAS runs on {VMAS_TORCH_THREADS} torch CPU thread(s)."
+                 if any(r["env"] == "vmas" for r in rows) else ""), "", head, "|" + "---|" * 15]
     for r in rows:
         ratio = "-" if r["env"] == "ccbf" and r["shield_over_solve"] is None else _fmt(
             r["shield_over_solve"], 1)

@@ -134,6 +134,8 @@ def test_a_peer_case_fills_the_shared_columns_and_leaves_the_split_blank(case):
     assert (row["env"], row["n_agents"], row["batch"], row["shield"]) == (
         case.package, bench.PEER_N, case.batch, None)
     assert all(row[key] is None for key in bench.SPLIT)
+    assert row.get("torch_threads") == (bench.VMAS_TORCH_THREADS if case.package == "vmas"
+                                        else None)
     assert row["agent_steps_per_s"] == pytest.approx(
         row["steps_per_s_median"] * bench.PEER_N * case.batch)
 
