@@ -313,7 +313,7 @@ def _steps_for(n_agents: int | None, quick: bool) -> tuple[int, int, int]:
 def _batch_steps_for(k: int, quick: bool) -> tuple[int, int, int]:
     """(steps per block, blocks, warm-up) of a batched case: fewer step calls as K grows."""
     steps, repeats, warmup = _steps_for(3, quick)
-    scale = max(1, int(np.sqrt(k)))
+    scale = max(1, int(k ** 0.25))
     return max(steps // scale, 10), repeats, max(warmup // scale, 3)
 
 
@@ -330,10 +330,15 @@ def batch_speedups(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     for r in rows:
         ref = single.get((r["env"], r["scenario"], r["shield"]))
         if r["batch"] > 1 and ref is not None:
+            # ccbf-vec also against our PettingZoo env of the same scenario and shield
+            pz = (single.get(("ccbf", r["scenario"], r["shield"])) if r["env"] == "ccbf-vec"
+                  else None)
             out.append({"env": r["env"], "scenario": r["scenario"], "shield": r["shield"],
                         "batch": r["batch"], "env_steps_per_s": r["env_steps_per_s"],
                         "single_env_steps_per_s": ref["env_steps_per_s"],
-                        "speedup": r["env_steps_per_s"] / ref["env_steps_per_s"]})
+                        "speedup": r["env_steps_per_s"] / ref["env_steps_per_s"],
+                        "speedup_over_pettingzoo": (None if pz is None else
+                                                    r["env_steps_per_s"] / pz["env_steps_per_s"])})
     return out
 
 
@@ -364,12 +369,16 @@ def to_markdown(rows: list[dict[str, Any]], machine: dict[str, Any]) -> str:
             f"{_fmt(r['obs_reward_us'])} | {ratio} |")
     speedups = batch_speedups(rows)
     if speedups:
-        lines += ["", "Batched against one env per step call (same run): env-steps/s.", "",
+        lines += ["", "Batched against one env per step call of the same env (K single envs "
+                  "stepped in turn), same run: env-steps/s; ccbf-vec also against the PettingZoo "
+                  "env (ccbf rows).", "",
                   "| env | scenario | shield | batch K | K envs per call | 1 env per call | "
-                  "ratio |", "|" + "---|" * 7]
+                  "ratio | ratio to PettingZoo env |", "|" + "---|" * 8]
         lines += [f"| {s['env']} | {s['scenario']} | {s['shield'] or '-'} | {s['batch']} | "
                   f"{s['env_steps_per_s']:.0f} | {s['single_env_steps_per_s']:.0f} | "
-                  f"{s['speedup']:.1f}x |" for s in speedups]
+                  f"{s['speedup']:.1f}x | "
+                  + ("" if s["speedup_over_pettingzoo"] is None
+                     else f"{s['speedup_over_pettingzoo']:.1f}x") + " |" for s in speedups]
     return "\n".join(lines) + "\n"
 
 

@@ -8,6 +8,8 @@ import sys
 from pathlib import Path
 from types import SimpleNamespace
 
+import gymnasium
+import numpy as np
 import pytest
 
 from ccbf_app.cli import main
@@ -15,6 +17,7 @@ from ccbf_env import batch, bench, shield
 from ccbf_env.cbf import constraints
 from ccbf_env.env import FormationEnv
 from ccbf_env.errors import ConfigError
+from ccbf_env.scenarios import make_scenario
 from ccbf_env.sim import WorldBatch
 
 
@@ -52,6 +55,7 @@ def test_run_case_reports_the_split_of_a_step(monkeypatch):
 def test_bench_command_writes_json_markdown_and_plot(tmp_path, monkeypatch):
     monkeypatch.setattr(bench, "cases", lambda quick: [("paper", None)])
     monkeypatch.setattr(bench, "_steps_for", lambda n, quick: (4, 2, 1))
+    monkeypatch.setattr(bench, "batched_core_available", lambda: False)
     assert main(["bench", "--quick", "--out", str(tmp_path), "--shield", "none",
                  "--shield", "independent"]) == 0
     data = json.loads((tmp_path / "bench.json").read_text())
@@ -155,19 +159,42 @@ def test_peer_rows_share_the_table_and_the_plot(tmp_path, monkeypatch):
 
 
 def test_batched_cases_are_rows_with_their_batch_size(tmp_path, monkeypatch):
-    # The batched core's make_vec mode stood in by gymnasium's sync vector env: the rows,
-    # actions and ratio are the bench's own either way.
     _tiny(monkeypatch, batch=True)
-    monkeypatch.setattr(bench, "batched_core_available", lambda: True)
-    monkeypatch.setattr(bench, "BATCH_MODE", "sync")
-    rows = bench.run_bench(tmp_path, quick=True, shields=("none",), progress=False,
-                           batch_sizes=(1, 3))
+    assert bench.batched_core_available()
+    assert bench.batch_cases() == [("paper", sh, k) for sh in ("none", "collaborative")
+                                   for k in (1, 64)]
+    assert main(["bench", "--quick", "--out", str(tmp_path), "--shield", "collaborative",
+                 "--batch", "1", "--batch", "3"]) == 0
+    rows = json.loads((tmp_path / "bench.json").read_text())["cases"]
     assert [(r["env"], r["batch"]) for r in rows] == [("ccbf", 1), ("ccbf-vec", 1),
                                                       ("ccbf-vec", 3)]
+    assert ROW_KEYS <= set(rows[2]) and all(rows[2][key] is None for key in bench.SPLIT)
     assert rows[2]["agent_steps_per_s"] == pytest.approx(9 * rows[2]["steps_per_s_median"])
     (speedup,) = json.loads((tmp_path / "bench.json").read_text())["batch_speedups"]
-    assert (speedup["env"], speedup["shield"], speedup["batch"]) == ("ccbf-vec", "none", 3)
-    assert "| ccbf-vec | paper | 3 | none | 3 |" in (tmp_path / "bench.md").read_text()
+    assert (speedup["env"], speedup["shield"], speedup["batch"]) == ("ccbf-vec", "collaborative",
+                                                                     3)
+    assert speedup["speedup_over_pettingzoo"] == pytest.approx(
+        rows[2]["env_steps_per_s"] / rows[0]["env_steps_per_s"])
+    assert "| ccbf-vec | paper | 3 | collaborative | 3 |" in (tmp_path / "bench.md").read_text()
+
+
+def test_a_batched_case_pulls_every_leader(monkeypatch):
+    # The action run_batched_case steps: the leader's nominal pull in each formation, 0 else.
+    seen = []
+    real_make_vec = gymnasium.make_vec
+
+    def recording_make_vec(*args, **kwargs):
+        envs = real_make_vec(*args, **kwargs)
+        step = envs.step
+        envs.step = lambda action: (seen.append(np.array(action)), step(action))[1]
+        return envs
+
+    monkeypatch.setattr(gymnasium, "make_vec", recording_make_vec)
+    bench.run_batched_case("paper", "none", 2, steps=1, repeats=1, warmup=0)
+    scen = make_scenario("paper")
+    expected = np.zeros((2, 2 * scen.n_agents), np.float32)
+    expected[:, :2] = scen.leader_command / scen.u_max
+    np.testing.assert_array_equal(seen[0], expected)
 
 
 def test_batch_sizes_without_the_batched_core_are_a_config_error(monkeypatch):
