@@ -50,9 +50,11 @@ from ccbf_env.formation_v0 import parallel_env
 from ccbf_env.plotting import new_figure
 from ccbf_env.shield import SHIELD_MODES
 
-FULL_SIZES = (3, 10, 30, 100)
+FULL_SIZES = (3, 10, 30, 100, 1000)
 QUICK_SIZES = (3, 10)
-DISTRIBUTED_MAX_N = 10  # robots: the distributed shield's default bench cases stop here
+# Robots up to which a mode's default bench cases run (beyond, one case takes minutes: the
+# distributed shield's rounds, the centralized QP's dense (rows, 2N) matrix).
+MAX_N = {"distributed": 10, "centralized": 100}
 # FormationEnv.step_timings entries summed over the timed blocks [s]
 TIMED = ("physics", "shield_rows", "shield_solve", "shield_total")
 # The split of our PettingZoo rows: blank (None) in every other row
@@ -306,7 +308,7 @@ def cases(quick: bool) -> list[tuple[str, int | None]]:
 def _steps_for(n_agents: int | None, quick: bool) -> tuple[int, int, int]:
     """(steps per block, blocks, warm-up) sized so a case takes a few seconds."""
     n = n_agents or 3
-    steps = 300 if n <= 10 else (100 if n <= 30 else 30)
+    steps = 300 if n <= 10 else (100 if n <= 30 else (30 if n <= 100 else 10))
     return (steps // 2 if quick else steps), (3 if quick else 5), max(steps // 5, 5)
 
 
@@ -367,6 +369,12 @@ def to_markdown(rows: list[dict[str, Any]], machine: dict[str, Any]) -> str:
             f"{_fmt(r['physics_us'])} | {_fmt(r['shield_us'])} | {_fmt(r['shield_rows_us'])} | "
             f"{_fmt(r['shield_solve_us'])} | {_fmt(r['shield_other_us'])} | "
             f"{_fmt(r['obs_reward_us'])} | {ratio} |")
+    growth = scaling_ratios(rows)
+    if growth:
+        lines += ["", "Time per step against N on the random field, same run (10x the robots "
+                  "is 10x the work at fixed density):", ""]
+        lines += [f"- {g['shield']}: t(N={g['n_large']}) / t(N={g['n_small']}) = "
+                  f"{g['ratio']:.1f}" for g in growth]
     speedups = batch_speedups(rows)
     if speedups:
         lines += ["", "Batched against one env per step call of the same env (K single envs "
@@ -380,6 +388,21 @@ def to_markdown(rows: list[dict[str, Any]], machine: dict[str, Any]) -> str:
                   + ("" if s["speedup_over_pettingzoo"] is None
                      else f"{s['speedup_over_pettingzoo']:.1f}x") + " |" for s in speedups]
     return "\n".join(lines) + "\n"
+
+
+def scaling_ratios(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per shield, the time per step at the largest random-field N over that at N = 100 (the
+    smallest N above 10 if 100 did not run); empty without two such sizes."""
+    out = []
+    for shield in SHIELD_MODES:
+        times = {r["n_agents"]: r["step_us"] for r in rows if r["env"] == "ccbf"
+                 and r["scenario"] == "random" and r["shield"] == shield}
+        small = 100 if 100 in times else min((n for n in times if n > 10), default=None)
+        large = max(times, default=None)
+        if small is not None and large is not None and large > small:
+            out.append({"shield": shield, "n_small": small, "n_large": large,
+                        "ratio": times[large] / times[small]})
+    return out
 
 
 def plot_scaling(rows: list[dict[str, Any]], path: Path) -> None:
@@ -426,11 +449,11 @@ def plot_scaling(rows: list[dict[str, Any]], path: Path) -> None:
 def bench_cases(quick: bool, shields: tuple[str, ...] | None = None,
                 ) -> list[tuple[str, int | None, str]]:
     """(scenario, N, shield) of a run. Without ``shields``: every mode, the distributed one up
-    to :data:`DISTRIBUTED_MAX_N` robots (beyond, one of its cases takes minutes; name it with
-    ``--shield distributed`` to measure it at every N)."""
+    to N = 10 and the centralized one up to N = 100 (:data:`MAX_N`; beyond, one of their cases
+    takes minutes; name the mode with ``--shield`` to measure it at every N)."""
     chosen = SHIELD_MODES if shields is None else shields
     return [(s, n, sh) for s, n in cases(quick) for sh in chosen
-            if shields is not None or sh != "distributed" or (n or 3) <= DISTRIBUTED_MAX_N]
+            if shields is not None or (n or 3) <= MAX_N.get(sh, 10**9)]
 
 
 def batch_cases(shields: tuple[str, ...] | None = None,
@@ -474,7 +497,8 @@ def run_bench(out_dir: str | Path = "bench-out", quick: bool = False,
             f"steps/s, {row['agent_steps_per_s']:.0f} agent-steps/s")
     machine = machine_info()
     (out / "bench.json").write_text(json.dumps(
-        {"machine": machine, "cases": rows, "batch_speedups": batch_speedups(rows)}, indent=2))
+        {"machine": machine, "cases": rows, "batch_speedups": batch_speedups(rows),
+         "scaling_ratios": scaling_ratios(rows)}, indent=2))
     (out / "bench.md").write_text(to_markdown(rows, machine))
     plot_scaling(rows, out / "bench_scaling.png")
     return rows
@@ -495,7 +519,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="bench-out", help="output folder (default ./bench-out)")
     parser.add_argument("--shield", action="append", choices=SHIELD_MODES, dest="shields",
                         help="shield mode to measure (repeatable; default: all, the distributed "
-                             f"one up to N = {DISTRIBUTED_MAX_N})")
+                             f"one up to N = {MAX_N['distributed']} and the centralized one up "
+                             f"to N = {MAX_N['centralized']})")
     parser.add_argument("--peers", action="store_true",
                         help="also run MPE2 simple_spread_v4 and simple_formation_v2 and VMAS "
                              f"navigation (1 and {PEER_BATCH} envs, CPU), N = {PEER_N}, in the "

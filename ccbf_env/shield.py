@@ -24,6 +24,17 @@ the obstacles is enough.
 >>> bool(out.corrections[0, 0] > 0), out.certified  # the front robot brakes
 (True, True)
 
+Many formations of one setting at once: :class:`ShieldBatch` builds every robot's rows in one
+array pass and runs a mode's solvers only in the formations that need them; formation k's output
+equals that of a SafetyShield given formation k alone.
+
+>>> from ccbf_env.shield import ShieldBatch
+>>> batch = ShieldBatch(scen, "collaborative", n_formations=8)
+>>> P = np.repeat(scen.initial_positions[None], 8, axis=0)
+>>> out = batch.filter(P, np.zeros_like(P), np.repeat(u_nom[None], 8, axis=0))
+>>> out.u_applied.shape, bool(out.certificates.certified.all())
+((8, 3, 2), True)
+
 Units: positions [m], velocities [m/s], commands and corrections [N] (forces added on top of
 the formation's spring-damper force). ``u_applied = u_nominal - correction``.
 """

@@ -64,6 +64,7 @@ class _FormationVectorEnv(VectorEnv):
     """The shared plumbing of the two views: the core, seeding, autoreset and infos."""
 
     metadata = {"render_modes": ["rgb_array"], "autoreset_mode": NEXT_STEP}
+    _renderer: Any = None  # also when __init__ raised: Gymnasium's __del__ still calls close()
 
     def __init__(self, num_envs: int = 1, render_mode: str | None = None,
                  autoreset_mode: Any = NEXT_STEP, **kwargs: Any) -> None:
@@ -93,7 +94,6 @@ class _FormationVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
-        self._renderer: Any = None
         none = CertificateArrays.from_certificates(
             [Certificate(mode="none", certified=False, converged=False, feasible=False)] * n)
         self._reset_certificate = {key: value[0] for key, value in none.flat().items()}

@@ -12,7 +12,7 @@ from ccbf_env.cbf.constraints import ConstraintBuilder
 from ccbf_env.gym_envs import CentralFormationEnv, LeaderFormationEnv
 from ccbf_env.scenarios import make_scenario
 from ccbf_env.shield import SHIELD_MODES
-from ccbf_env.vector_envs import CentralFormationVectorEnv, LeaderFormationVectorEnv
+from ccbf_env.vector_envs import SAME_STEP, CentralFormationVectorEnv, LeaderFormationVectorEnv
 
 # A small random field where every shield acts within a few steps: robots start close to
 # obstacles and random actions push them around. Short episodes force autoresets.
@@ -141,7 +141,7 @@ def test_same_step_autoreset_returns_the_final_observation():
     np.testing.assert_array_equal(infos["final_obs"][0], s_obs)
     assert infos["_final_obs"].all()
     np.testing.assert_array_equal(obs[0], single.reset()[0])  # the next episode's start
-    assert envs.metadata["autoreset_mode"] == gymnasium.vector.AutoresetMode.SAME_STEP
+    assert envs.metadata["autoreset_mode"] == SAME_STEP
 
 
 def test_make_vec_defaults_to_the_batched_env_and_passes_keywords():

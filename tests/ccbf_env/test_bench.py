@@ -65,11 +65,13 @@ def test_bench_command_writes_json_markdown_and_plot(tmp_path, monkeypatch):
     assert (tmp_path / "bench_scaling.png").read_bytes()[:4] == b"\x89PNG"
 
 
-def test_default_cases_measure_the_distributed_shield_on_small_formations_only():
+def test_default_cases_cap_the_costly_modes_and_reach_1000_robots():
     default = bench.bench_cases(quick=False)
-    sizes = {n for _, n, shield in default if shield == "distributed"}
-    assert sizes and max(n or 3 for n in sizes) <= bench.DISTRIBUTED_MAX_N
+    for mode, cap in bench.MAX_N.items():
+        sizes = {n for _, n, shield in default if shield == mode}
+        assert sizes and max(n or 3 for n in sizes) == cap
     assert ("random", 100, "centralized") in default
+    assert ("random", 1000, "collaborative") in default and ("random", 1000, "none") in default
     named = bench.bench_cases(quick=False, shields=("distributed",))
     assert ("random", 100, "distributed") in named
 
@@ -219,3 +221,13 @@ def test_only_the_bench_imports_the_peers_and_only_inside_functions():
             if any(name.split(".")[0] in peers for name in names):
                 found.setdefault(path.name, []).append(node in tree.body)
     assert set(found) == {"bench.py"} and not any(found["bench.py"])
+
+
+def test_scaling_ratios_compare_the_largest_field_with_n_100():
+    rows = [{"env": "ccbf", "scenario": "random", "shield": "none", "n_agents": n,
+             "step_us": us} for n, us in ((10, 50.0), (100, 200.0), (1000, 1000.0))]
+    rows.append({"env": "ccbf", "scenario": "paper", "shield": "none", "n_agents": 3,
+                 "step_us": 1.0})
+    assert bench.scaling_ratios(rows) == [
+        {"shield": "none", "n_small": 100, "n_large": 1000, "ratio": 5.0}]
+    assert bench.scaling_ratios(rows[:1]) == []
