@@ -4,7 +4,10 @@
 yields a :class:`Step` for the reset and for every control period, so a caller can render,
 report progress or accumulate its own statistics between steps. :func:`run_episode` collects the
 steps into an :class:`EpisodeRecord` of arrays, which the pure functions of
-:mod:`ccbf_env.metrics` turn into numbers.
+:mod:`ccbf_env.metrics` turn into numbers. :func:`run_episodes` is the same loop over K
+formations of one :class:`~ccbf_env.batch.FormationBatch` (each its own policy and seed): K
+records equal to K :func:`run_episode` calls, apart from the timings, with each step one array
+pass over all formations still running.
 
 The runner imports no policy: a policy is any callable ``observations -> actions``; if it has
 ``reset(seed)`` (:class:`EpisodePolicy`, structurally ``policies.Policy``), that is called at the
@@ -24,14 +27,17 @@ start of the episode.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
+from ccbf_env.batch import FormationBatch
+from ccbf_env.errors import ActionError
 from ccbf_env.scenarios import Scenario
+from ccbf_env.shield import FLAT_CODES
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -248,3 +254,133 @@ def run_episode(env: Any, policy: AnyPolicy, seed: int | None = None,
         desired_distances=base.scenario.rest_lengths.copy() if desired is None
         else np.asarray(desired, dtype=np.float64),
     )
+
+
+def run_episodes(core: FormationBatch, policies: Sequence[AnyPolicy],
+                 seeds: Sequence[int | None]) -> list[EpisodeRecord]:
+    """Run K episodes together, one per formation of ``core``, and return their records.
+
+    Formation k is reset with ``seeds[k]`` and driven by ``policies[k]`` (its own instance:
+    ``reset(seeds[k])`` first, if it has one, then called with formation k's observation dict
+    each step); the K episodes end at their own times, and a finished formation is no longer
+    stepped (``core.step(..., active=...)``). Record k equals that of
+    ``run_episode(env, policies[k], seeds[k])`` in an env of the same keywords (the tests
+    check every field to 1e-9) except the timings: ``shield_ms`` and ``step_ms`` are the
+    batch step's shield time and its whole time (``core.step`` and the observations) divided
+    by the number of formations it stepped.
+
+    Parameters
+    ----------
+    core : K formations of one scenario (``ccbf_env.env.make_core(K, ...)``).
+    policies, seeds : K each.
+
+    Raises
+    ------
+    ActionError
+        If a policy's actions do not stack to finite (N, 2) values for its agents (the
+        formation is named); actions are clipped to [-1, 1] as the env clips them.
+    """
+    k_all, n = core.n_formations, core.scenario.n_agents
+    if len(policies) != k_all or len(seeds) != k_all:
+        raise ValueError(f"the batch has {k_all} formations; got {len(policies)} policies "
+                         f"and {len(seeds)} seeds")
+    agents = [f"agent_{i}" for i in range(n)]
+    for k, (policy, seed) in enumerate(zip(policies, seeds, strict=True)):
+        core.reset(k, seed)
+        reset = getattr(policy, "reset", None)
+        if reset is not None:
+            reset(seed)
+    observations = core.observations()
+    columns: dict[str, list[Any]] = {name: [] for name in _BATCH_COLUMNS}
+    columns["positions"].append(core.positions.copy())
+    ends = np.zeros(k_all, dtype=np.int64)
+    terminated = np.zeros(k_all, dtype=bool)
+    truncated = np.zeros(k_all, dtype=bool)
+    active = np.ones(k_all, dtype=bool)
+    commands = np.zeros((k_all, n, 2))
+    t = 0
+    while active.any():
+        running = np.flatnonzero(active).tolist()
+        for k in running:
+            commands[k] = _commands(policies[k](dict(zip(agents, observations[k], strict=True))),
+                                    agents, k)
+        start = time.perf_counter()
+        result = core.step(commands, active=None if len(running) == k_all else active)
+        observations = core.observations()
+        share = 1e3 / len(running)  # [s] of the whole batch -> [ms] per formation stepped
+        step_ms = share * (time.perf_counter() - start)
+        t += 1
+        certs = result.shield.certificates
+        columns["positions"].append(core.positions.copy())
+        columns["u_nominal"].append(core.u_nominal.copy())
+        columns["u_applied"].append(core.u_applied.copy())
+        columns["certified"].append(certs.certified.copy())
+        columns["converged"].append(certs.converged.copy())
+        columns["fallback"].append(certs.fallback > 0)  # code 0: None; UNKNOWN_CODE reads None
+        for name in ("rounds", "rounds_checked"):
+            columns[name].append(certs.arrays[name].max(axis=1))
+        for name, key in (("requests", "requests_sent"), ("compromises", "compromises"),
+                          ("messages_sent", "messages_sent"),
+                          ("messages_lost", "messages_lost")):
+            columns[name].append(certs.arrays[key].sum(axis=1))
+        columns["termination"].append(certs.termination[:, 0].copy())
+        columns["contacts"].append([world.contact_events_this_step for world in core.worlds])
+        columns["rewards"].append(result.rewards.copy())
+        columns["shield_ms"].append(share * core.step_timings.get("shield_total", 0.0))
+        columns["step_ms"].append(step_ms)
+        done = active & (result.terminated | result.truncated)
+        ends[done] = t
+        terminated[done], truncated[done] = result.terminated[done], result.truncated[done]
+        active &= ~done
+
+    stacked = {name: np.asarray(values) for name, values in columns.items()}
+    codes = FLAT_CODES["termination"]
+    records = []
+    for k, (policy, seed) in enumerate(zip(policies, seeds, strict=True)):
+        steps = int(ends[k])
+
+        def take(name: str, dtype: Any, k: int = k, steps: int = steps) -> NDArray[Any]:
+            return np.array(stacked[name][:steps, k], dtype=dtype)
+
+        u_nominal, u_applied = take("u_nominal", np.float64), take("u_applied", np.float64)
+        desired = getattr(policy, "desired_distances", None)
+        records.append(EpisodeRecord(
+            scenario=core.scenario, shield=core.shield.mode, seed=seed,
+            positions=np.array(stacked["positions"][:steps + 1, k], dtype=np.float64),
+            u_nominal=u_nominal, u_applied=u_applied, corrections=u_nominal - u_applied,
+            certified=take("certified", bool), converged=take("converged", bool),
+            fallback=take("fallback", bool),
+            rounds=take("rounds", np.int64), rounds_checked=take("rounds_checked", np.int64),
+            requests=take("requests", np.int64), compromises=take("compromises", np.int64),
+            messages_sent=take("messages_sent", np.int64),
+            messages_lost=take("messages_lost", np.int64),
+            termination=np.asarray([codes[c] if c >= 0 else None
+                                    for c in stacked["termination"][:steps, k].tolist()],
+                                   dtype=str),
+            contacts=take("contacts", np.int64), rewards=take("rewards", np.float64),
+            terminated=bool(terminated[k]), truncated=bool(truncated[k]),
+            shield_ms=np.array(stacked["shield_ms"][:steps], dtype=np.float64),
+            step_ms=np.array(stacked["step_ms"][:steps], dtype=np.float64),
+            desired_distances=core.scenario.rest_lengths.copy() if desired is None
+            else np.asarray(desired, dtype=np.float64),
+        ))
+    return records
+
+
+_BATCH_COLUMNS = ("positions", "u_nominal", "u_applied", "certified", "converged", "fallback",
+                  "rounds", "rounds_checked", "requests", "compromises", "messages_sent",
+                  "messages_lost", "termination", "contacts", "rewards", "shield_ms", "step_ms")
+
+
+def _commands(actions: Mapping[str, Any], agents: list[str], k: int) -> FloatArray:
+    """Formation k's (N, 2) actions clipped to [-1, 1], as the env takes them."""
+    try:
+        commands = np.array([actions[agent] for agent in agents], dtype=np.float64)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ActionError(f"formation {k}: actions must give a numeric (2,) action for each "
+                          f"of {agents}: {exc!r}") from exc
+    if len(actions) != len(agents) or commands.shape != (len(agents), 2) or not np.all(
+            np.isfinite(commands)):
+        raise ActionError(f"formation {k}: actions must stack to ({len(agents)}, 2) finite "
+                          f"values for {agents}, got {len(actions)} of shape {commands.shape}")
+    return np.clip(commands, -1.0, 1.0)

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+from dataclasses import fields
+
 import numpy as np
 import pytest
 
-from ccbf_env import formation_v0
+from ccbf_env import ActionError, formation_v0
+from ccbf_env.env import make_core
 from ccbf_env.metrics import episode_metrics
-from ccbf_env.runner import run_episode, run_steps
-from policies import ConsensusFormationPolicy, ConstantLeaderPolicy
+from ccbf_env.runner import EpisodeRecord, run_episode, run_episodes, run_steps
+from policies import ConsensusFormationPolicy, ConstantLeaderPolicy, make_policy
 from tests.problems import PUSH
 
 
@@ -63,3 +66,63 @@ def test_plain_callables_need_no_reset() -> None:
     record = run_episode(env, lambda observations: dict.fromkeys(observations, PUSH), seed=1)
     assert record.steps == 4 and record.rewards.shape == (4,)
     np.testing.assert_allclose(record.u_nominal[:, :, 0], env.scenario.u_max)
+
+
+def _assert_records_equal(single: EpisodeRecord, batched: EpisodeRecord) -> None:
+    """Every field equal (floats to 1e-9) but the timings; the scenario is the same object's
+    value."""
+    for field in fields(EpisodeRecord):
+        if field.name in ("shield_ms", "step_ms", "scenario"):
+            continue
+        a, b = getattr(single, field.name), getattr(batched, field.name)
+        if isinstance(a, np.ndarray):
+            assert a.shape == b.shape and a.dtype == b.dtype, field.name
+            if a.dtype.kind == "f":
+                np.testing.assert_allclose(b, a, rtol=0, atol=1e-9, err_msg=field.name)
+            else:
+                np.testing.assert_array_equal(b, a, err_msg=field.name)
+        else:
+            assert a == b, field.name
+    assert batched.scenario.name == single.scenario.name
+    assert batched.shield_ms.shape == batched.step_ms.shape == (batched.steps,)
+
+
+@pytest.mark.parametrize(("kwargs", "policy", "params"), [
+    # Episodes that end at different steps (the start jitter), reaching the goal.
+    ({"scenario": "crossing", "shield": "centralized"}, "consensus",
+     {"shape": "wedge", "assign": "index"}),
+    ({"scenario": "crossing", "shield": "collaborative"}, "goal_seeking", {}),
+    ({"scenario": "crossing", "shield": "none"}, "constant_leader", {}),
+    # Truncated together; a policy with its own draws.
+    ({"scenario": "paper", "shield": "independent", "max_cycles": 30}, "random", {}),
+    ({"scenario": "tow_help", "shield": "distributed", "max_cycles": 20}, "goal_seeking", {}),
+])
+def test_run_episodes_equals_one_run_episode_per_seed(kwargs: dict, policy: str,
+                                                      params: dict) -> None:
+    kwargs = {**kwargs, "init_noise": 0.05}
+    seeds = [0, 1, 2]
+    single = []
+    for seed in seeds:
+        env = formation_v0.parallel_env(**kwargs)
+        single.append(run_episode(env, make_policy(policy, env.scenario, **params), seed=seed))
+    core = make_core(len(seeds), **kwargs)
+    batched = run_episodes(core, [make_policy(policy, core.scenario, **params) for _ in seeds],
+                           seeds)
+    for a, b in zip(single, batched, strict=True):
+        _assert_records_equal(a, b)
+    if kwargs["scenario"] == "crossing":
+        assert all(r.terminated for r in batched)
+        if kwargs["shield"] != "none":  # the shielded episodes end at different steps
+            assert len({r.steps for r in batched}) > 1
+
+
+def test_run_episodes_checks_its_arguments_and_the_actions() -> None:
+    core = make_core(2, scenario="paper", shield="none", max_cycles=3)
+    idle = ConstantLeaderPolicy(core.scenario)
+    with pytest.raises(ValueError, match="2 formations"):
+        run_episodes(core, [idle], [0, 1])
+    with pytest.raises(ActionError, match="formation 1"):
+        run_episodes(core, [idle, lambda observations: {"agent_0": [0.0, 0.0]}], [0, 1])
+    with pytest.raises(ActionError, match="formation 0"):
+        run_episodes(core, [lambda observations: dict.fromkeys(observations, [np.nan, 0.0]),
+                            idle], [0, 1])
