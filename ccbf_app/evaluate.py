@@ -75,6 +75,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"start every shield but none from this preset unless its spec "
                              f"names config= (among {', '.join(sorted(PRESETS))})")
     add_ray_address_argument(parser, "--backend ray")
+    parser.add_argument("--no-batch", action="store_true",
+                        help="one env per episode: do not step the seeds of a combination "
+                             "together as one batch (local backend; the rows are the same but "
+                             "for the timings)")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -122,6 +126,8 @@ def jobs_from_args(args: argparse.Namespace) -> tuple[list[Job], dict[str, Any]]
         argv += ["--backend", args.backend]
     if args.ray_address is not None:
         argv += ["--ray-address", args.ray_address]
+    if args.no_batch:
+        argv += ["--no-batch"]
     meta = {"command": " ".join(argv), "suite": args.suite, "seeds": seeds,
             "suite_description": None if suite is None else suite.description}
     return expand(blocks, seeds), meta
@@ -132,7 +138,7 @@ def command(args: argparse.Namespace) -> int:
     jobs, meta = jobs_from_args(args)
     results = evaluate(jobs, args.out, workers=args.workers, progress=not args.no_progress,
                        plots=not args.no_plots, meta=meta, backend=args.backend,
-                       ray_address=args.ray_address)
+                       ray_address=args.ray_address, batch=not args.no_batch)
     print(shield_table(results["shields"]))
     print(f"\n{len(jobs)} episodes in {results['meta']['wall_s']:.0f} s; wrote results.json, "
           f"results.md{'' if args.no_plots else ' and plots'} in {args.out}")

@@ -37,6 +37,18 @@ Backends
 ``local`` (default) runs the episodes in this process, or in ``--workers`` spawned processes;
 ``ray`` runs each episode as a Ray task (:mod:`evaluation.ray_backend`, the ``ray`` extra) on a
 local Ray instance or on the cluster at ``--ray-address``.
+
+Batches
+-------
+The local backend runs jobs that differ only in the seed (the same env keywords and policy spec:
+every seed of a non-generated scenario; a generated one's seed picks another field) as one
+:class:`ccbf_env.batch.FormationBatch` of up to :data:`MAX_BATCH` formations, each with its own
+policy instance (:func:`ccbf_env.runner.run_episodes`); with ``--workers`` > 1 the batches are
+split until every worker has one. The rows are those of one episode per job except the timings:
+a batched episode's ``ms_per_step`` and ``env_ms_per_step`` are its share of each batch step
+(the step's time divided by the formations it stepped) and its ``wall_s`` the batch's wall time
+divided by its episodes. ``batch=False`` (``ccbf eval --no-batch``) and the ``ray`` backend run
+one env per episode (:func:`run_job`).
 """
 
 from __future__ import annotations
@@ -52,12 +64,13 @@ from pathlib import Path
 from typing import Any
 
 from ccbf_env.cbf.config import PRESETS, ShieldConfig
+from ccbf_env.env import make_core
 from ccbf_env.errors import ConfigError, ShieldWarning
 from ccbf_env.formation_v0 import parallel_env
 from ccbf_env.metrics import episode_metrics
 from ccbf_env.progress import Progress
 from ccbf_env.provenance import run_metadata, scenario_parameters, shield_parameters
-from ccbf_env.runner import run_episode
+from ccbf_env.runner import EpisodeRecord, run_episode, run_episodes
 from ccbf_env.scenarios import SCENARIOS
 from ccbf_env.shield import SHIELD_MODES, resolve_config
 from evaluation.report import aggregate, check_plotting, shield_summary, write_markdown, write_plots
@@ -69,6 +82,7 @@ KEY_ALIASES = {"N": "n_agents"}
 TIMING_KEYS = ("ms_per_step", "env_ms_per_step", "wall_s")
 EVAL_OUT = "runs/eval"  # the default output folder
 EVAL_BACKENDS = ("local", "ray")
+MAX_BATCH = 64  # formations of one batch (jobs that differ only in the seed)
 
 
 @dataclass(frozen=True)
@@ -189,11 +203,58 @@ def run_job(job: Job) -> dict[str, Any]:
         env = parallel_env(**env_kwargs(job.scenario, job.shield, job.seed))
         policy = make_policy(job.policy.name, env.scenario, **dict(job.policy.params))
         record = run_episode(env, policy, seed=job.seed)
+    return _row(job, record, env.shield, time.perf_counter() - start)
+
+
+def run_batch(jobs: Sequence[Job]) -> list[dict[str, Any]]:
+    """Rows of jobs that differ only in the seed (:func:`batches`), run as one batch of
+    ``len(jobs)`` formations; each row equals :func:`run_job`'s but for the timings (module
+    docstring, Batches)."""
+    start = time.perf_counter()
+    first = jobs[0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ShieldWarning)  # as in run_job
+        core = make_core(len(jobs), **env_kwargs(first.scenario, first.shield, first.seed))
+        policies = [make_policy(first.policy.name, core.scenario, **dict(first.policy.params))
+                    for _ in jobs]
+        records = run_episodes(core, policies, [job.seed for job in jobs])
+    wall = (time.perf_counter() - start) / len(jobs)
+    return [_row(job, record, core.shield, wall)
+            for job, record in zip(jobs, records, strict=True)]
+
+
+def _row(job: Job, record: EpisodeRecord, shield: Any, wall_s: float) -> dict[str, Any]:
+    """A job's row from its episode record and the shield that ran it."""
     return {"scenario": job.scenario.label, "shield": job.shield.label,
-            "policy": job.policy.label, "seed": job.seed, "n_agents": env.scenario.n_agents,
-            "shield_mode": env.shield.mode, "tau": env.scenario.tau,
-            "neighbor_accel_scaling": env.shield.config.neighbor_accel_scaling,
-            **episode_metrics(record), "wall_s": time.perf_counter() - start}
+            "policy": job.policy.label, "seed": job.seed, "n_agents": record.scenario.n_agents,
+            "shield_mode": shield.mode, "tau": record.scenario.tau,
+            "neighbor_accel_scaling": shield.config.neighbor_accel_scaling,
+            **episode_metrics(record), "wall_s": wall_s}
+
+
+def batches(jobs: Sequence[Job], workers: int = 1,
+            max_batch: int = MAX_BATCH) -> list[list[Job]]:
+    """``jobs`` in batches of jobs that differ only in the seed (the same policy spec and the
+    same :func:`env_kwargs`), at most ``max_batch`` each, in job order within a batch; with
+    ``workers`` > 1 the largest batches are halved until there are ``workers`` of them (or
+    every batch is one job), largest first, so that every worker has work."""
+    groups: dict[tuple[Any, ...], list[Job]] = {}
+    for job in jobs:
+        kwargs = env_kwargs(job.scenario, job.shield, job.seed)
+        key = (job.policy, tuple(sorted((name, repr(value)) for name, value in kwargs.items())))
+        groups.setdefault(key, []).append(job)
+    out = [group[i:i + max_batch] for group in groups.values()
+           for i in range(0, len(group), max_batch)]
+    while len(out) < workers:
+        largest = max(range(len(out)), key=lambda i: len(out[i]))
+        piece = out[largest]
+        if len(piece) < 2:
+            break
+        half = (len(piece) + 1) // 2
+        out[largest:largest + 1] = [piece[:half], piece[half:]]
+    if workers > 1:
+        out.sort(key=len, reverse=True)
+    return out
 
 
 def expand(blocks: Sequence[tuple[Sequence[Spec], Sequence[Spec], Sequence[Spec]]],
@@ -256,38 +317,52 @@ def parameters(jobs: Sequence[Job]) -> dict[str, dict[str, Any]]:
 
 
 def run_jobs(jobs: Sequence[Job], workers: int = 1, progress: bool = True,
-             backend: str = "local", ray_address: str | None = None) -> list[dict[str, Any]]:
+             backend: str = "local", ray_address: str | None = None,
+             batch: bool = True) -> list[dict[str, Any]]:
     """Rows of ``jobs`` in job order.
 
-    ``backend="local"``: in this process, or in ``workers`` spawned processes;
-    ``backend="ray"``: one Ray task per job on the cluster at ``ray_address`` (None: Ray's
-    default, :mod:`evaluation.ray_backend`); ``workers`` must then be 1.
+    ``backend="local"``: in this process, or in ``workers`` spawned processes, the jobs that
+    differ only in the seed batched (:func:`batches`, :func:`run_batch`) unless ``batch`` is
+    False (then one env per job, :func:`run_job`); ``backend="ray"``: one Ray task per job on
+    the cluster at ``ray_address`` (None: Ray's default, :mod:`evaluation.ray_backend`), not
+    batched; ``workers`` must then be 1.
     """
     _check_backend(backend, workers, ray_address)
     rows: list[dict[str, Any] | None] = [None] * len(jobs)
+    pieces = (batches(jobs, workers) if batch and backend == "local"
+              else [[job] for job in jobs])
+    run = run_batch if batch else _run_one
     with Progress(len(jobs), "ccbf eval", "episode", progress) as bar:
         if backend == "ray":
             from evaluation.ray_backend import run_tasks
 
             rows = list(run_tasks(run_job, jobs, ray_address, on_result=bar.update))
         elif workers == 1:
-            for job in jobs:
-                rows[job.index] = run_job(job)
-                bar.update()
+            for piece in pieces:
+                for job, row in zip(piece, run(piece), strict=True):
+                    rows[job.index] = row
+                bar.update(len(piece))
         else:
             context = multiprocessing.get_context("spawn")
             with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-                futures = {pool.submit(run_job, job): job.index for job in jobs}
+                futures = {pool.submit(run, piece): piece for piece in pieces}
                 for future in as_completed(futures):
-                    rows[futures[future]] = future.result()
-                    bar.update()
+                    piece = futures[future]
+                    for job, row in zip(piece, future.result(), strict=True):
+                        rows[job.index] = row
+                    bar.update(len(piece))
     return [row for row in rows if row is not None]
+
+
+def _run_one(jobs: Sequence[Job]) -> list[dict[str, Any]]:
+    """:func:`run_job` of a one-job piece (the unbatched path of :func:`run_jobs`)."""
+    return [run_job(job) for job in jobs]
 
 
 def evaluate(jobs: Sequence[Job], out_dir: str | Path = EVAL_OUT, workers: int = 1,
              progress: bool = True, plots: bool = True,
              meta: dict[str, Any] | None = None, backend: str = "local",
-             ray_address: str | None = None) -> dict[str, Any]:
+             ray_address: str | None = None, batch: bool = True) -> dict[str, Any]:
     """Run ``jobs`` and write ``results.json``, ``results.md`` and (with ``plots``) the plots.
 
     Parameters
@@ -300,6 +375,7 @@ def evaluate(jobs: Sequence[Job], out_dir: str | Path = EVAL_OUT, workers: int =
     meta : extra metadata for ``results.json`` and ``results.md`` (the command, the suite).
     backend : ``"local"`` or ``"ray"`` (:func:`run_jobs`).
     ray_address : the Ray cluster of the ``ray`` backend (None: Ray's default).
+    batch : batch the jobs that differ only in the seed (local backend; :func:`run_jobs`).
 
     Returns
     -------
@@ -328,12 +404,13 @@ def evaluate(jobs: Sequence[Job], out_dir: str | Path = EVAL_OUT, workers: int =
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    rows = run_jobs(jobs, workers, progress, backend, ray_address)
+    rows = run_jobs(jobs, workers, progress, backend, ray_address, batch)
     wall = time.perf_counter() - start
     groups = aggregate(rows)
     results = {
         "meta": {**(meta or {}), **run_metadata(), "episodes": len(rows),
-                 "workers": workers, "backend": backend, "wall_s": wall,
+                 "workers": workers, "backend": backend,
+                 "batched": batch and backend == "local", "wall_s": wall,
                  "default_init_noise_m": DEFAULT_INIT_NOISE, "parameters": parameters(jobs)},
         "episodes": rows, "groups": groups, "shields": shield_summary(rows),
     }

@@ -179,8 +179,9 @@ def write_markdown(results: dict[str, Any], path: Path) -> None:
         f"Command: `{meta.get('command', 'evaluation.evaluate.evaluate(...)')}`  \n"
         f"ccbf-env {meta['version']}{_commit(meta.get('git'))}; {meta['episodes']} episodes "
         f"in {meta['wall_s']:.0f} s "
-        f"wall time with {meta['workers']} worker(s) on {machine['cpus']} CPUs "
-        f"({machine['platform']}, Python {machine['python']}).",
+        f"wall time with {meta['workers']} worker(s)"
+        f"{', the seeds of each combination batched' if meta.get('batched') else ''} on "
+        f"{machine['cpus']} CPUs ({machine['platform']}, Python {machine['python']}).",
     ]
     if meta.get("suite_description"):
         intro.append(f"Suite `{meta['suite']}`: {meta['suite_description']}")

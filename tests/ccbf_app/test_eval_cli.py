@@ -41,7 +41,15 @@ def test_cli_eval_writes_results(tmp_path: Path, capsys: pytest.CaptureFixture[s
     meta = json.loads((out / "results.json").read_text())["meta"]
     assert meta["command"].startswith("ccbf eval --scenarios crossing:max_cycles=20")
     assert meta["command"].endswith("--out eval")  # not the machine's absolute path
-    assert not list(out.glob("*.png"))
+    assert not list(out.glob("*.png")) and meta["batched"]
+    rows = json.loads((out / "results.json").read_text())["episodes"]
+    assert cli.main(["eval", "--scenarios", "crossing:max_cycles=20", "--shields",
+                     "none,independent", "--seeds", "1", "--out", str(out), "--no-plots",
+                     "--no-progress", "--no-batch"]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert results["meta"]["command"].endswith("--out eval --no-batch")
+    assert not results["meta"]["batched"]
+    assert [r["steps"] for r in results["episodes"]] == [r["steps"] for r in rows]
 
 
 @pytest.mark.parametrize(("argv", "message"), [

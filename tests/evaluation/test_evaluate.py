@@ -13,6 +13,7 @@ from ccbf_env import ConfigError
 from evaluation.evaluate import (
     DEFAULT_INIT_NOISE,
     TIMING_KEYS,
+    batches,
     env_kwargs,
     evaluate,
     expand,
@@ -126,6 +127,38 @@ def test_workers_give_the_same_rows(tmp_path: Path) -> None:
     for a, b in zip(serial, parallel, strict=True):
         assert {k: v for k, v in a.items() if k not in TIMING_KEYS} == {
             k: v for k, v in b.items() if k not in TIMING_KEYS}
+
+
+def _untimed(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    return [{k: v for k, v in row.items() if k not in TIMING_KEYS} for row in rows]
+
+
+def test_batched_rows_equal_one_env_per_episode() -> None:
+    """2 scenarios x 2 shields x 3 seeds: the seeds of crossing run as one batch (episodes that
+    reach the goal at different steps), the generated field's seeds alone; every row but the
+    timings is the one-env-per-episode row, serially and over 2 workers."""
+    jobs = expand([(parse_list("crossing,random:N=3:max_cycles=60", "scenarios"),
+                    parse_list("independent,collaborative", "shields"),
+                    parse_list("goal_seeking", "policies"))], seeds=3)
+    pieces = batches(jobs)
+    assert sorted(len(p) for p in pieces) == [1] * 6 + [3, 3]
+    assert all(len({(j.scenario, j.shield, j.policy) for j in p}) == 1 for p in pieces)
+    unbatched = run_jobs(jobs, progress=False, batch=False)
+    batched = run_jobs(jobs, progress=False)
+    assert [r["seed"] for r in batched] == [j.seed for j in jobs]
+    assert _untimed(batched) == _untimed(unbatched)
+    crossing = [r for r in batched if r["scenario"] == "crossing"]
+    assert all(r["finished"] for r in crossing) and len({r["steps"] for r in crossing}) > 1
+    assert set(batched[0]) == set(unbatched[0])
+    assert _untimed(run_jobs(jobs, workers=2, progress=False)) == _untimed(unbatched)
+
+
+def test_batches_cap_and_split_for_the_workers() -> None:
+    jobs = expand([(parse_list("paper", "s"), parse_list("none", "s"),
+                    parse_list("constant_leader", "p"))], seeds=5)
+    assert [[j.seed for j in p] for p in batches(jobs, max_batch=2)] == [[0, 1], [2, 3], [4]]
+    assert [[j.seed for j in p] for p in batches(jobs, workers=3)] == [[0, 1], [3, 4], [2]]
+    assert len(batches(jobs, workers=8)) == 5
 
 
 def test_aggregate_rates_and_spread() -> None:
