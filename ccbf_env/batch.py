@@ -24,7 +24,7 @@ from gymnasium.utils import seeding
 from numpy.typing import NDArray
 
 from ccbf_env.cbf.sensing import DENSE_MAX_PAIRS, nearest_within
-from ccbf_env.errors import ConfigError
+from ccbf_env.errors import ActionError, ConfigError
 from ccbf_env.scenarios import Scenario
 from ccbf_env.shield import BatchShieldOutput, ShieldBatch
 from ccbf_env.sim import FormationWorld, WorldBatch
@@ -376,8 +376,8 @@ class FormationBatch:
         self.step_timings = {}
 
     def step(self, actions: FloatArray, active: NDArray[np.bool_] | None = None) -> BatchStep:
-        """One control period of every formation; ``actions`` (K, N, 2) in [-1, 1] (checked
-        by the caller), times ``u_max`` the nominal forces.
+        """One control period of every formation; ``actions`` (K, N, 2), clipped to [-1, 1],
+        times ``u_max`` the nominal forces.
 
         Formations where ``active`` (K,) is False (a vector env's just-reset sub-envs) stand
         still: no shield decision, no physics, no cycle; their rewards and flags are not
@@ -385,13 +385,17 @@ class FormationBatch:
 
         Raises
         ------
+        ActionError
+            If ``actions`` is not (K, N, 2) or an active formation's action is NaN or inf
+            (the formation and the agent are named), before anything moves.
         ConfigError
             If the physics left a robot's state non-finite or beyond :data:`DIVERGED` (the
             formation and the agent are named); the step's state is not passed on.
         """
         scen, w = self.scenario, self.reward_weights
-        u_nominal = actions * scen.u_max
-        out = self.shield.certify(self.positions, self.velocities, u_nominal, active)
+        u_nominal = self.checked_actions(actions, active) * scen.u_max
+        # Warnings point at the caller of the env's step (core.step <- env.step <- caller).
+        out = self.shield.certify(self.positions, self.velocities, u_nominal, active, 3)
         physics_start = time.perf_counter()
         self.physics.step(out.u_applied, active)
         self.step_timings = {"physics": time.perf_counter() - physics_start,
@@ -430,6 +434,27 @@ class FormationBatch:
         rewards = rewards + w.goal_bonus * reached
         return BatchStep(rewards, reached, truncated, out)
 
+    def checked_actions(self, actions: Any, active: NDArray[np.bool_] | None = None,
+                        ) -> FloatArray:
+        """``actions`` as (K, N, 2) float64 clipped to [-1, 1], an inactive formation's
+        ignored (0); an ActionError names the formation and agent of a NaN or inf."""
+        shape = (self.n_formations, self.scenario.n_agents, 2)
+        try:
+            array = np.asarray(actions, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ActionError(f"actions must be numeric, got {actions!r}") from exc
+        if array.shape != shape:
+            raise ActionError(f"actions must have shape {shape} (formations, robots, xy), got "
+                              f"{array.shape}")
+        if active is not None:
+            array = np.where(active[:, None, None], array, 0.0)
+        finite = np.isfinite(array).all(axis=2)
+        if not finite.all():
+            k, i = (int(x) for x in np.argwhere(~finite)[0])
+            raise ActionError(f"formation {k}, agent_{i}: action contains NaN or inf: "
+                              f"{array[k, i]}")
+        return np.clip(array, -1.0, 1.0)
+
     def observations(self) -> NDArray[np.float32]:
         """(K, N, D) float32 observations of the current states."""
         return batch_observations(self.positions, self.velocities, self.scenario,
@@ -466,7 +491,7 @@ class FormationBatch:
         if not bad.any():
             return
         k, i = (int(x) for x in np.argwhere(bad)[0])
-        where = f"formation {k}: " if self.n_formations > 1 else ""
+        where = f"formation {k}: " if self.n_formations > 1 else ""  # a vector env's sub-env k
         raise ConfigError(
             f"{where}agent_{i}'s state diverged in step {self.cycles[k] + 1} (position "
             f"{state[k, i, :2]}, velocity {state[k, i, 2:]}): the physics is unstable for this "

@@ -155,6 +155,11 @@ def _optional_float(value: float | None) -> float | None:
     return None if value is None else float(value)
 
 
+def _finite_or_none(value: float) -> float | None:
+    # An agent whose ADMM round never completed (messages lost) has no residual: None, not NaN.
+    return float(value) if np.isfinite(value) else None
+
+
 @dataclass
 class ModeOutcome:
     """What a shield mode decided at one step, before the certificates are written.
@@ -219,8 +224,8 @@ def distributed_outcome(step: StepProblems, config: ShieldConfig, warm: list[War
     warm[:] = result.warm
     ran = result.iterations > 0
     extras = [{"iterations": result.iterations,
-               "primal_residual": result.primal_residual[i] if ran else None,
-               "dual_residual": result.dual_residual[i] if ran else None,
+               "primal_residual": _finite_or_none(result.primal_residual[i]) if ran else None,
+               "dual_residual": _finite_or_none(result.dual_residual[i]) if ran else None,
                **result.bus.traffic(i)}
               for i in range(len(step))]
     return ModeOutcome(result.commands, result.termination, result.iterations,
@@ -278,6 +283,8 @@ class CertificateArrays:
             self.arrays.update(zip(names, block, strict=True))
         self.arrays["correction"] = np.zeros((*shape, 2))
         self.messages_text: dict[tuple[int, int], str] = {}
+        #: (field, k, i) -> a ``termination`` or ``fallback`` string with no code (UNKNOWN_CODE).
+        self.custom_text: dict[tuple[str, int, int], str] = {}
 
     def __getattr__(self, name: str) -> NDArray[Any]:
         try:
@@ -317,7 +324,9 @@ class CertificateArrays:
             for name in (*_FLAGS, *_COUNTS):
                 a[name][0, i] = getattr(cert, name)
             for name in ("termination", "fallback"):
-                a[name][0, i] = _code(name, getattr(cert, name))
+                code = a[name][0, i] = _code(name, getattr(cert, name))
+                if code == UNKNOWN_CODE:  # a custom shield's own word: kept for dicts()
+                    out.custom_text[(name, 0, i)] = getattr(cert, name)
             for name in FLAT_OPTIONAL:
                 value = getattr(cert, name)
                 a[f"has_{name}"][0, i] = value is not None
@@ -334,7 +343,8 @@ class CertificateArrays:
         columns.update(zip(_INT_FIELDS, ints, strict=True))
         for name in ("termination", "fallback"):
             codes = FLAT_CODES[name]
-            columns[name] = [codes[c] if c >= 0 else None for c in columns[name]]
+            columns[name] = [codes[c] if c >= 0 else self.custom_text.get((name, k, i))
+                             for i, c in enumerate(columns[name])]
         for name, values in zip(FLAT_OPTIONAL, floats, strict=True):
             columns[name] = [v if has else None
                              for v, has in zip(values, columns[f"has_{name}"], strict=True)]
@@ -499,19 +509,24 @@ class ShieldBatch:
         """Certified commands of every formation; arrays (K, N, 2), validated as in
         :meth:`SafetyShield.filter` (a ConfigError names the formation and the agent)."""
         n, k_all = self.model.n_agents, self.n_formations
+        for name, value in (("positions", positions), ("velocities", velocities),
+                            ("u_nominal", u_nominal)):
+            shape = np.shape(value)
+            if shape != (k_all, n, 2):
+                raise ConfigError(f"{name} must have shape ({k_all}, {n}, 2) (formations, "
+                                  f"robots, xy), got {shape}")
         P, V, W = validated_state(n, positions=positions, velocities=velocities,
                                   u_nominal=u_nominal)
-        if P.shape[0] != k_all or V.shape[0] != k_all or W.shape[0] != k_all:
-            raise ConfigError(f"the batch has {k_all} formations; got arrays of shapes "
-                              f"{P.shape}, {V.shape}, {W.shape}")
-        return self.certify(P, V, W)
+        return self.certify(P, V, W, warn_skip=2)
 
     def certify(self, P: FloatArray, V: FloatArray, W: FloatArray,
-                active: NDArray[np.bool_] | None = None) -> BatchShieldOutput:
+                active: NDArray[np.bool_] | None = None, warn_skip: int = 1,
+                ) -> BatchShieldOutput:
         """:meth:`filter` for arrays already known to be (K, N, 2) finite float64 (the
         batched core's own state): nothing is checked. Formations where ``active`` (K,) is
         False are not decided (no solver, no message draw, no count): their commands pass
-        unchanged with the default certificate."""
+        unchanged with the default certificate. A :class:`ShieldWarning` is attributed to the
+        frame ``warn_skip`` levels above this call (1: its caller)."""
         start = time.perf_counter()
         n, k_all = self.model.n_agents, self.n_formations
         certs = CertificateArrays(self.mode, (k_all, n))
@@ -530,7 +545,7 @@ class ShieldBatch:
         certs.arrays["min_h"][:] = np.where(has_rows, rows.min_h, 0.0)
         self._solve(rows, certs, active)
         solved = time.perf_counter()
-        self._count(certs, active)
+        self._count(certs, active, warn_skip + 2)
         corrections = certs.arrays["correction"]
         timings = {"rows": built - start, "solve": solved - built,
                    "total": time.perf_counter() - start}
@@ -568,7 +583,8 @@ class ShieldBatch:
                 outcome = distributed_outcome(step, cfg, state.warm, state.rng)
             certs.write(k, outcome, self.model.mass)
 
-    def _count(self, certs: CertificateArrays, active: NDArray[np.bool_] | None) -> None:
+    def _count(self, certs: CertificateArrays, active: NDArray[np.bool_] | None,
+               stacklevel: int) -> None:
         """Update every formation's ``episode_stats``; warn at a formation's first uncertified
         step of its episode."""
         a = certs.arrays
@@ -598,7 +614,7 @@ class ShieldBatch:
                     f"{where}{self.mode} shield could not certify agent_{i} at step "
                     f"{stats['steps']} ({reason}{': ' + c['message'] if c['message'] else ''}"
                     "); later uncertified steps this episode are counted in "
-                    "shield.episode_stats, not warned"), stacklevel=4)
+                    "shield.episode_stats, not warned"), stacklevel=stacklevel)
 
 
 class CustomShieldBatch:
@@ -618,7 +634,8 @@ class CustomShieldBatch:
         return self.certify(positions, velocities, u_nominal)
 
     def certify(self, positions: NDArray, velocities: NDArray, u_nominal: NDArray,
-                active: NDArray[np.bool_] | None = None) -> BatchShieldOutput:
+                active: NDArray[np.bool_] | None = None, warn_skip: int = 1,
+                ) -> BatchShieldOutput:
         out = self.shield.filter(positions[0], velocities[0], u_nominal[0])
         certs = CertificateArrays.from_certificates(list(out.certificates))
         return BatchShieldOutput(np.asarray(out.u_applied, dtype=np.float64)[None],
@@ -693,6 +710,6 @@ class SafetyShield:
         for name, arr in (("positions", P), ("velocities", V), ("u_nominal", W)):
             if arr.shape != (n, 2):
                 raise ConfigError(f"{name} must have shape ({n}, 2), got {arr.shape}")
-        out = self.batch.filter(P[None], V[None], W[None])
+        out = self.batch.certify(P[None], V[None], W[None], warn_skip=2)
         return ShieldOutput(out.u_applied[0], out.corrections[0],
                             out.certificates.certificates(0), out.timings)

@@ -106,10 +106,6 @@ class FormationWorld:
         self.scenario = scenario
         start_positions = scenario.initial_positions if positions is None else positions
         start_velocities = scenario.initial_velocities if velocities is None else velocities
-        # The spring graph is fixed: index its edges once for the per-substep force.
-        self._ei, self._ej = model.edges(scenario.stiffness)
-        self._k_e = scenario.stiffness[self._ei, self._ej]
-        self._R_e = scenario.rest_lengths[self._ei, self._ej]
         self.space = pymunk.Space()
         self.space.gravity = (0.0, 0.0)
         self.space.damping = 1.0
@@ -158,7 +154,8 @@ class FormationWorld:
         self.obstacle_contacts_total = 0
         self.robot_contacts_total = 0
         self._positions, self._velocities = self._read_state()
-        self._solo: WorldBatch | None = None
+        # The batch whose row k holds this world's state (its arrays are views of that row).
+        self._owner: tuple[WorldBatch, int] | None = None
 
     # -- state ----------------------------------------------------------------------------------
     @property
@@ -176,9 +173,15 @@ class FormationWorld:
 
         The formation force is recomputed before every substep, at the upcoming positions.
         """
-        if self._solo is None:
-            self._solo = WorldBatch(self.scenario, [self])
-        self._solo.step(np.asarray(command_forces, dtype=np.float64)[None])
+        if self._owner is None:
+            WorldBatch(self.scenario, [self])  # a batch of one becomes the owner
+        assert self._owner is not None
+        batch, k = self._owner
+        forces = np.zeros_like(batch.positions)
+        forces[k] = command_forces
+        # Through the batch that holds this world's row, so that batch sees the new state.
+        active = None if len(batch.worlds) == 1 else np.arange(len(batch.worlds)) == k
+        batch.step(forces, active)
 
     # -- internals ------------------------------------------------------------------------------
     def _begin_step(self) -> None:
@@ -274,17 +277,24 @@ class WorldBatch:
         self._mass = np.tile(scenario.mass, k)
         self.positions = np.zeros((k, n, 2))
         self.velocities = np.zeros((k, n, 2))
-        self.worlds: list[FormationWorld] = []
-        for world in worlds:
-            self.worlds.append(world)
+        self.worlds: list[FormationWorld] = list(worlds)
         for i, world in enumerate(worlds):
-            self.replace(i, world)
+            self._adopt(i, world)
 
     def replace(self, k: int, world: FormationWorld) -> None:
-        """Make ``world`` formation k's (its state becomes row k)."""
+        """Make ``world`` formation k's (its state becomes row k). The world it replaces keeps
+        a copy of its last state and leaves the batch."""
+        old = self.worlds[k]
+        if old is not world and old._owner == (self, k):
+            old._positions, old._velocities = old._positions.copy(), old._velocities.copy()
+            old._owner = None
+        self.worlds[k] = world
+        self._adopt(k, world)
+
+    def _adopt(self, k: int, world: FormationWorld) -> None:
         self.positions[k], self.velocities[k] = world._positions, world._velocities
         world._positions, world._velocities = self.positions[k], self.velocities[k]
-        self.worlds[k] = world
+        world._owner = (self, k)
 
     def step(self, command_forces: FloatArray, active: NDArray[np.bool_] | None = None) -> None:
         """Advance every world one control period with ``command_forces`` (K, N, 2) [N] held;

@@ -14,12 +14,16 @@ shield's solvers run only in the formations that need them.
                                  action (K, 2N) (robot i at [2i, 2i + 2)).
 ============================== =================================================================
 
-Autoreset follows Gymnasium 1.x (``metadata["autoreset_mode"]``): by default ``NEXT_STEP``,
+Sub-env k is the core's formation k (errors name it so). Autoreset follows Gymnasium 1.x (``metadata["autoreset_mode"]``): by default ``NEXT_STEP``,
 where the step after an episode's end resets that sub-env (its action is ignored; reward 0,
 terminated and truncated False) and returns the new episode's first observation;
 ``autoreset_mode="SameStep"`` resets in the ending step and puts the last observation in
-``infos["final_obs"]`` and its infos in ``infos["final_info"]`` (masks ``"_final_obs"``,
-``"_final_info"``), as ``SyncVectorEnv`` does.
+``infos["final_obs"]`` (an object array) and that step's infos in ``infos["final_info"]`` (a
+dict of arrays whose masks are the ending sub-envs), as ``SyncVectorEnv`` does;
+``"Disabled"`` never resets on its own (``reset(options={"reset_mask": m})`` restarts the
+sub-envs where m is True). ``make_vec``'s ``max_episode_steps`` is ``max_cycles``. After a
+sub-env's physics diverged (a ``ConfigError`` naming it) every ``step`` raises until
+``reset()``.
 
 Infos hold per-formation arrays with a leading K, each with its ``"_<key>"`` mask:
 ``position``, ``velocity``, ``u_nominal``, ``u_applied`` (K, N, 2), ``contacts`` (K, N) and the
@@ -53,9 +57,10 @@ try:  # Gymnasium >= 1.1 names the modes; 1.0 has next-step autoreset only
     from gymnasium.vector import AutoresetMode
 
     NEXT_STEP, SAME_STEP = AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP
+    DISABLED = AutoresetMode.DISABLED
 except ImportError:  # pragma: no cover - Gymnasium 1.0
     AutoresetMode = None
-    NEXT_STEP, SAME_STEP = "NextStep", "SameStep"
+    NEXT_STEP, SAME_STEP, DISABLED = "NextStep", "SameStep", "Disabled"
 
 ObsArray = NDArray[np.float32]
 
@@ -74,7 +79,12 @@ class _FormationVectorEnv(VectorEnv):
             raise ConfigError(f"render_mode must be None or one of "
                               f"{self.metadata['render_modes']}, got {render_mode!r}")
         mode = _autoreset_mode(autoreset_mode)
-        kwargs.pop("max_episode_steps", None)  # make_vec's spec field; max_cycles sets it
+        steps = kwargs.pop("max_episode_steps", None)  # make_vec's name for max_cycles
+        if steps is not None:
+            if kwargs.get("max_cycles") not in (None, steps):
+                raise ConfigError(f"max_episode_steps={steps} and max_cycles="
+                                  f"{kwargs['max_cycles']} disagree; give one")
+            kwargs["max_cycles"] = steps
         info_format = kwargs.pop("info_format", "flat")
         if info_format != "flat":
             raise ConfigError("the vector envs' infos are flat per-formation arrays; "
@@ -94,6 +104,7 @@ class _FormationVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
+        self._diverged = False
         none = CertificateArrays.from_certificates(
             [Certificate(mode="none", certified=False, converged=False, feasible=False)] * n)
         self._reset_certificate = {key: value[0] for key, value in none.flat().items()}
@@ -113,44 +124,62 @@ class _FormationVectorEnv(VectorEnv):
     # -- VectorEnv API --------------------------------------------------------------------------
     def reset(self, *, seed: int | list[int | None] | None = None,
               options: dict[str, Any] | None = None) -> tuple[ObsArray, dict[str, Any]]:
-        """Reset every sub-env; ``seed`` an int (sub-env k gets ``seed + k``), a list of K
-        seeds, or None (the generators continue). ``options`` are accepted, unused."""
+        """Reset the sub-envs; ``seed`` an int (sub-env k gets ``seed + k``), a list of K
+        seeds, or None (the generators continue). ``options={"reset_mask": m}`` (a (K,) bool
+        array, as Gymnasium 1.x) resets only the sub-envs where m is True; the infos' masks
+        say which. Other options are accepted, unused."""
         seeds = self._seeds(seed)
+        mask = np.ones(self.num_envs, dtype=bool)
+        if options is not None and options.get("reset_mask") is not None:
+            mask = np.asarray(options["reset_mask"])
+            if mask.shape != (self.num_envs,) or mask.dtype != np.bool_:
+                raise ConfigError(f"options['reset_mask'] must be a ({self.num_envs},) bool "
+                                  f"array, got {mask!r}")
         super().reset(seed=seed if isinstance(seed, (int, np.integer)) else None)
-        for k in range(self.num_envs):
+        for k in np.nonzero(mask)[0].tolist():
             self.core.reset(k, seeds[k])
-        self._autoreset[:] = False
-        fresh = np.ones(self.num_envs, dtype=bool)
-        return self._view(self.core.observations()), self._infos(None, fresh)
+        self._autoreset[mask] = False
+        if mask.all():
+            self._diverged = False
+        return self._view(self.core.observations()), self._infos(None, mask, mask)
 
     def step(self, actions: Any) -> tuple[ObsArray, NDArray[np.float64], NDArray[np.bool_],
                                           NDArray[np.bool_], dict[str, Any]]:
         """One control period of every sub-env (autoreset: see the module docstring)."""
-        commands = self._commands(actions)
+        if self._diverged:
+            raise RuntimeError("a sub-env's physics diverged in an earlier step (the "
+                               "ConfigError said which); call reset()")
         core = self.core
         restarting = self._autoreset.copy()
+        # Checked before anything resets: an ActionError leaves every sub-env as it was.
+        commands = core.checked_actions(self._commands(actions), ~restarting)
         for k in np.nonzero(restarting)[0].tolist():
             core.reset(k)
-        result = core.step(commands, active=~restarting)
+        try:
+            result = core.step(commands, active=~restarting)
+        except ConfigError:
+            self._diverged = True
+            raise
         rewards = np.where(restarting, 0.0, result.rewards)
         terminated = result.terminated & ~restarting
         truncated = result.truncated & ~restarting
         done = terminated | truncated
         observations = core.observations()
-        infos = self._infos(result.shield.certificates, restarting)
-        if self.metadata["autoreset_mode"] == SAME_STEP and done.any():
+        every = np.ones(self.num_envs, dtype=bool)
+        infos = self._infos(result.shield.certificates, restarting, every)
+        mode = self.metadata["autoreset_mode"]
+        if mode == SAME_STEP and done.any():
             final_obs = np.empty(self.num_envs, dtype=object)
-            final_info = np.empty(self.num_envs, dtype=object)
+            final_info = {key: value for key, value in infos.items() if not key.startswith("_")}
+            final_info.update({f"_{key}": done.copy() for key in list(final_info)})
             for k in np.nonzero(done)[0].tolist():
                 final_obs[k] = self._view(observations[k:k + 1])[0]
-                final_info[k] = {key: value[k] for key, value in infos.items()
-                                 if not key.startswith("_")}
                 core.reset(k)
             observations = core.observations()
-            infos = self._infos(result.shield.certificates, done)
+            infos = self._infos(result.shield.certificates, done, every)
             infos.update(final_obs=final_obs, _final_obs=done.copy(), final_info=final_info,
                          _final_info=done.copy())
-        else:
+        elif mode == NEXT_STEP:
             self._autoreset = done
         return self._view(observations), rewards, terminated, truncated, infos
 
@@ -190,8 +219,8 @@ class _FormationVectorEnv(VectorEnv):
         return seeds
 
     def _checked(self, actions: Any, shape: tuple[int, ...]) -> NDArray[np.float64]:
-        """``actions`` as finite float64 of ``shape``, clipped to [-1, 1]; an ActionError names
-        the first sub-env with a bad action."""
+        """``actions`` as float64 of ``shape`` (the core then checks that every sub-env not
+        being reset has finite values, naming it, and clips to [-1, 1])."""
         try:
             array = np.asarray(actions, dtype=np.float64)
         except (TypeError, ValueError) as exc:
@@ -199,15 +228,12 @@ class _FormationVectorEnv(VectorEnv):
         if array.shape != shape:
             raise ActionError(f"actions must have shape {shape} (num_envs, ...), got "
                               f"{array.shape}")
-        finite = np.isfinite(array).reshape(self.num_envs, -1).all(axis=1)
-        if not finite.all():
-            k = int(np.argmin(finite))
-            raise ActionError(f"sub-env {k}: action contains NaN or inf: {array[k]}")
-        return np.clip(array, -1.0, 1.0)
+        return array
 
-    def _infos(self, certificates: CertificateArrays | None,
-               fresh: NDArray[np.bool_]) -> dict[str, Any]:
-        """Per-formation info arrays; the ``fresh`` sub-envs (just reset) get reset infos."""
+    def _infos(self, certificates: CertificateArrays | None, fresh: NDArray[np.bool_],
+               present: NDArray[np.bool_]) -> dict[str, Any]:
+        """Per-formation info arrays; the ``fresh`` sub-envs (just reset) get reset infos;
+        ``present`` is every key's ``_key`` mask."""
         core = self.core
         infos: dict[str, Any] = {
             "position": core.positions.copy(), "velocity": core.velocities.copy(),
@@ -224,18 +250,17 @@ class _FormationVectorEnv(VectorEnv):
                 value = np.broadcast_to(reset_value, (self.num_envs, *reset_value.shape)).copy()
             infos[key] = value
         infos["contacts"][fresh] = 0
-        mask = np.ones(self.num_envs, dtype=bool)
         for key in list(infos):
-            infos[f"_{key}"] = mask
+            infos[f"_{key}"] = present.copy()
         return infos
 
 
 def _autoreset_mode(mode: Any) -> Any:
-    """The autoreset mode for ``mode`` (an AutoresetMode or its value); NEXT_STEP or SAME_STEP."""
-    for known in (NEXT_STEP, SAME_STEP):
+    """The autoreset mode for ``mode`` (an AutoresetMode or its value)."""
+    for known in (NEXT_STEP, SAME_STEP, DISABLED):
         if mode == known or getattr(known, "value", known) == mode:
             return known
-    raise ConfigError(f"autoreset_mode must be NextStep or SameStep, got {mode!r}")
+    raise ConfigError(f"autoreset_mode must be NextStep, SameStep or Disabled, got {mode!r}")
 
 
 class LeaderFormationVectorEnv(_FormationVectorEnv):

@@ -159,7 +159,7 @@ def test_bad_actions_and_arguments_name_the_problem():
     envs.reset(seed=0)
     bad = np.zeros((2, 6))
     bad[1, 3] = np.nan
-    with pytest.raises(ActionError, match="sub-env 1"):
+    with pytest.raises(ActionError, match="formation 1"):
         envs.step(bad)
     with pytest.raises(ActionError, match=r"shape \(2, 6\)"):
         envs.step(np.zeros((3, 6)))
@@ -214,3 +214,126 @@ def test_one_large_formation_senses_as_the_dense_batch_pass():
         for name in ("G1", "h1", "B", "q", "labels"):
             np.testing.assert_array_equal(getattr(one.problem(i), name),
                                           getattr(two.problem(i), name))
+
+
+# -- what a review found (each test failed before its fix) -------------------------------------
+def test_stepping_env_sim_directly_moves_the_env_and_old_worlds_keep_their_state():
+    from ccbf_env.formation_v0 import parallel_env
+
+    env = parallel_env(scenario="paper", shield="none")
+    env.reset(seed=0)
+    env.sim.step(np.ones((3, 2)))  # through the env's batch: the env sees it
+    np.testing.assert_array_equal(env.state()[:6], env.sim.positions.ravel().astype(np.float32))
+    _, _, _, _, infos = env.step({a: np.array([0.5, 0.0]) for a in env.agents})
+    np.testing.assert_array_equal(infos["agent_0"]["position"], env.sim.positions[0])
+    assert infos["agent_0"]["velocity"][0] > 0
+    old = env.sim
+    last = old.positions
+    env.reset(seed=0)
+    np.testing.assert_array_equal(old.positions, last)  # not the new episode's start
+    np.testing.assert_array_equal(old.positions[0], tuple(old._robot_bodies[0].position))
+
+
+def test_same_step_final_info_has_sync_vector_env_layout():
+    kw = {**KW, "max_cycles": 3}
+    sync = gymnasium.make_vec("ccbf_env/CentralFormation-v0", num_envs=2,
+                              vectorization_mode="sync", info_format="flat",
+                              vector_kwargs={"autoreset_mode": SAME_STEP}, **kw)
+    ours = CentralFormationVectorEnv(num_envs=2, autoreset_mode=SAME_STEP, **kw)
+    sync.reset(seed=1)
+    ours.reset(seed=1)
+    action = np.zeros((2, 8))
+    for _ in range(3):
+        *_, s_info = sync.step(action)
+        *_, o_info = ours.step(action)
+    assert isinstance(o_info["final_info"], dict)
+    for key, value in s_info["final_info"].items():
+        np.testing.assert_allclose(o_info["final_info"][key], value, atol=1e-9, err_msg=key)
+    np.testing.assert_allclose(np.stack(o_info["final_obs"]), np.stack(s_info["final_obs"]))
+
+
+def test_make_vec_max_episode_steps_is_max_cycles():
+    envs = gymnasium.make_vec("ccbf_env/LeaderFormation-v0", num_envs=2, shield="none",
+                              max_episode_steps=3)
+    envs.reset(seed=0)
+    for _ in range(3):
+        _, _, _, truncated, _ = envs.step(np.zeros((2, 2)))
+    assert truncated.all()
+    with pytest.raises(ConfigError, match="disagree"):
+        LeaderFormationVectorEnv(num_envs=1, max_episode_steps=3, max_cycles=5)
+
+
+def test_reset_mask_restarts_only_the_masked_sub_envs_and_autoreset_can_be_disabled():
+    envs = CentralFormationVectorEnv(num_envs=2, autoreset_mode="Disabled", **KW)
+    envs.reset(seed=0)
+    for _ in range(3):
+        envs.step(np.ones((2, 8)))
+    before = envs.core.positions.copy()
+    _, infos = envs.reset(options={"reset_mask": np.array([False, True])})
+    np.testing.assert_array_equal(envs.core.positions[0], before[0])
+    assert not np.array_equal(envs.core.positions[1], before[1])
+    assert infos["_position"].tolist() == [False, True]
+    assert infos["_position"] is not infos["_velocity"]
+    for _ in range(KW["max_cycles"]):
+        *_, truncated, _ = envs.step(np.zeros((2, 8)))
+    assert envs.core.cycles[0] == 3 + KW["max_cycles"]  # never reset on its own
+
+
+def test_a_nan_action_is_ignored_for_a_sub_env_being_reset_and_named_otherwise():
+    envs = CentralFormationVectorEnv(num_envs=2, **{**KW, "max_cycles": 1})
+    envs.reset(seed=0)
+    envs.step(np.zeros((2, 8)))  # both end: the next step resets them
+    envs.step(np.full((2, 8), np.nan))
+    with pytest.raises(ActionError, match="formation 1, agent_2"):
+        bad = np.zeros((2, 8))
+        bad[1, 5] = np.inf
+        envs.step(bad)
+
+
+def test_after_a_divergence_the_vector_env_asks_for_a_reset():
+    from ccbf_env.sim import FormationWorld
+
+    envs = CentralFormationVectorEnv(num_envs=2, shield="none", **KW)
+    envs.reset(seed=0)
+    scen = envs.scenario
+    envs.core.physics.replace(1, FormationWorld(scen, scen.initial_positions,
+                                                np.full((4, 2), 1e17)))
+    with pytest.raises(ConfigError, match="formation 1: agent_0's state diverged"):
+        envs.step(np.zeros((2, 8)))
+    with pytest.raises(RuntimeError, match="call reset"):
+        envs.step(np.zeros((2, 8)))
+    envs.reset(seed=0)
+    envs.step(np.zeros((2, 8)))
+
+
+def test_shield_batch_refuses_arrays_of_the_wrong_shape():
+    from ccbf_env.shield import ShieldBatch
+
+    scen = make_scenario("paper")
+    batch = ShieldBatch(scen, "collaborative", n_formations=3)
+    P = np.repeat(scen.initial_positions[None], 3, axis=0)
+    with pytest.raises(ConfigError, match=r"positions must have shape \(3, 3, 2\)"):
+        batch.filter(P[0], P[0], P[0])
+    with pytest.raises(ConfigError, match="u_nominal"):
+        batch.filter(P, P, P[None])
+
+
+def test_a_custom_shields_own_termination_and_fallback_words_reach_the_infos():
+    from ccbf_env import Certificate, FormationEnv, ShieldOutput
+
+    class Braking:
+        def reset(self, seed=None):
+            pass
+
+        def filter(self, P, V, W):
+            certs = [Certificate(mode="braking", termination="timeout", fallback="my_brake")
+                     for _ in range(len(P))]
+            return ShieldOutput(np.zeros_like(W), np.asarray(W, float), certs)
+
+    env = FormationEnv()
+    env.shield = Braking()
+    env.reset(seed=0)
+    *_, infos = env.step({a: np.zeros(2) for a in env.agents})
+    cert = infos["agent_0"]["certificate"]
+    assert (cert["mode"], cert["termination"], cert["fallback"]) == ("braking", "timeout",
+                                                                      "my_brake")
