@@ -14,9 +14,10 @@ shield's solvers run only in the formations that need them.
                                  action (K, 2N) (robot i at [2i, 2i + 2)).
 ============================== =================================================================
 
-Sub-env k is the core's formation k (errors name it so). Autoreset follows Gymnasium 1.x (``metadata["autoreset_mode"]``): by default ``NEXT_STEP``,
-where the step after an episode's end resets that sub-env (its action is ignored; reward 0,
-terminated and truncated False) and returns the new episode's first observation;
+Sub-env k is the core's formation k (errors name it so). Autoreset follows Gymnasium 1.x
+(``metadata["autoreset_mode"]``): by default ``NEXT_STEP``, where the step after an
+episode's end resets that sub-env (its action is ignored; reward 0, terminated and truncated
+False) and returns the new episode's first observation;
 ``autoreset_mode="SameStep"`` resets in the ending step and puts the last observation in
 ``infos["final_obs"]`` (an object array) and that step's infos in ``infos["final_info"]`` (a
 dict of arrays whose masks are the ending sub-envs), as ``SyncVectorEnv`` does;

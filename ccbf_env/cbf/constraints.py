@@ -45,6 +45,8 @@ class LocalProblem:
     stop_G, stop_h : (Ks, N, 2), (Ks,) formation stop rows sum_j stop_G[:, j] u_j <= stop_h
         over every robot's correction, one per sensed static obstacle (empty unless
         ``ShieldConfig.formation_stop_row``); only the joint modes can enforce them.
+    zero_admissible : u_i^s = 0 keeps the box and the own rows exactly (no tolerance), so any
+        tolerant check of u = 0 against them passes too (:class:`StepProblems`' flag).
     """
 
     agent: int
@@ -66,6 +68,7 @@ class LocalProblem:
     hb: FloatArray = field(default_factory=lambda: np.zeros(0))
     stop_G: FloatArray = field(default_factory=lambda: np.zeros((0, 0, 2)))
     stop_h: FloatArray = field(default_factory=lambda: np.zeros(0))
+    zero_admissible: bool = False
     _A: FloatArray | None = field(default=None, repr=False)
     _own: tuple[FloatArray, FloatArray] | None = field(default=None, repr=False)
 
@@ -181,7 +184,8 @@ class StepProblems:
                 agent=i, lb=self.lb[i], ub=self.ub[i], G1=a["G1"][s], h1=a["h1"][s],
                 B=a["B"][s], q=a["q"][s], h=a["h"][s], labels=a["labels"][s],
                 neighbors=b.neighbors[i], _d=a["d"][s], _S=self._S_edges[e],
-                _inv_m=float(b.inv_m[i]), _scale=b.scale, _exact=a["exact"][s], **extra,
+                _inv_m=float(b.inv_m[i]), _scale=b.scale, _exact=a["exact"][s],
+                zero_admissible=bool(self.zero_admissible[i]), **extra,
             )
         return self._cache[i]
 

@@ -83,7 +83,8 @@ class FinalCommand:
 
 
 def solve_with_fallback(G: FloatArray, h: FloatArray, own_G: FloatArray, own_h: FloatArray,
-                        lb: FloatArray, ub: FloatArray, config: ShieldConfig) -> FinalCommand:
+                        lb: FloatArray, ub: FloatArray, config: ShieldConfig,
+                        zero_ok: bool = False) -> FinalCommand:
     """Final per-agent QP (§6) with the documented fallback chain.
 
     1. min ||u||^2 over the box, the own first-order rows and every extra row in (G, h);
@@ -91,9 +92,11 @@ def solve_with_fallback(G: FloatArray, h: FloatArray, own_G: FloatArray, own_h: 
     3. ``config.final_fallback``: ``"box_only"``, min ||u||^2 over the box alone (the clipped
        nominal), or ``"least_violation"``, the point in the box that violates the own rows
        least. The box alone is always feasible, so a command always exists and is finite.
+
+    ``zero_ok``: u = 0 is already known to keep (G, h) and the box (it skips that check).
     """
     zero = np.zeros(lb.shape[0])
-    if satisfies(G, h, lb, ub, zero):
+    if zero_ok or satisfies(G, h, lb, ub, zero):
         return FinalCommand(zero, True, None)
     res = min_norm_point(G, h, lb, ub, config.solver)
     if res.found:
@@ -116,7 +119,8 @@ def solve_with_fallback(G: FloatArray, h: FloatArray, own_G: FloatArray, own_h: 
 def own_rows_command(p: LocalProblem, config: ShieldConfig) -> FinalCommand:
     """The agent's command over its box and own rows alone (the independent filter, and the
     joint modes' fallback once the coupled rows are dropped)."""
-    return solve_with_fallback(p.own_G, p.own_h, p.own_G, p.own_h, p.lb, p.ub, config)
+    return solve_with_fallback(p.own_G, p.own_h, p.own_G, p.own_h, p.lb, p.ub, config,
+                               p.zero_admissible)
 
 
 @dataclass
@@ -169,7 +173,8 @@ class NegotiatingAgent:
         zero = np.zeros(2)
         # Shortcut (§8.8): with the recommended LP, gamma* >= min q when u = 0 is admissible.
         if (cfg.capability_lp == "recommended" and not self.shares and p.q.min() >= 0.0
-                and satisfies(G, h, p.lb, p.ub, zero)):
+                and ((p.zero_admissible and not self.commitments)
+                     or satisfies(G, h, p.lb, p.ub, zero))):
             self.c_bar = p.q  # at u = 0, which is admissible
             return None
         q_lp = p.q if cfg.capability_lp == "recommended" else np.zeros_like(p.q)
@@ -295,7 +300,9 @@ class NegotiatingAgent:
         # commitment still held; otherwise the final QP and its fallback chain decide.
         if self.singleton is not None and satisfies(G, h, p.lb, p.ub, self.singleton):
             return FinalCommand(self.singleton, True, None)
-        return solve_with_fallback(G, h, p.own_G, p.own_h, p.lb, p.ub, cfg)
+        # Nothing added to the own rows: the step's exact check of u = 0 stands.
+        zero_ok = p.zero_admissible and G.shape[0] == p.own_G.shape[0]
+        return solve_with_fallback(G, h, p.own_G, p.own_h, p.lb, p.ub, cfg, zero_ok)
 
 
 @dataclass
