@@ -36,8 +36,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ccbf_env.env import FormationEnv, ObservationLayout
-from ccbf_env.metrics import is_safe, safety_margin
+from ccbf_env.metrics import distance_margins, is_safe
 from ccbf_env.runner import AnyPolicy, run_steps
+from ccbf_env.scenarios import Scenario
 
 SAFETY_KEY = "safety"
 INTERVENTION_THRESHOLD = 1e-6  # |correction| / u_max above which the shield counts as acting
@@ -51,15 +52,42 @@ def step_safety(env: FormationEnv, certificates: Sequence[Mapping[str, Any]]) ->
     env : the parallel env, just stepped.
     certificates : the N certificate dicts of that step, in agent order.
     """
-    scen = env.scenario
-    scaled = np.array([np.linalg.norm(c["correction"]) for c in certificates]) / scen.u_max
+    corrections = np.array([c["correction"] for c in certificates], dtype=np.float64)
+    certified = np.array([bool(c["certified"]) for c in certificates])
+    arrays = batch_safety(env.scenario, env.sim.positions[None],
+                          np.array([env.sim.contact_events_this_step]), certified[None],
+                          corrections[None])
+    return safety_dicts(arrays)[0]
+
+
+def batch_safety(scenario: Scenario, positions: NDArray[np.float64],
+                 contact_events: NDArray[np.int64], certified: NDArray[np.bool_],
+                 corrections: NDArray[np.float64]) -> dict[str, NDArray[Any]]:
+    """The ``info["safety"]`` entries of K formations after a step, one (K,) array per key.
+
+    Parameters
+    ----------
+    scenario : the formations' scenario (obstacles, safety distances, ``u_max``).
+    positions : (K, N, 2) positions after the step [m].
+    contact_events : (K,) contact events begun in the step.
+    certified : (K, N) the step's certificates' ``certified``.
+    corrections : (K, N, 2) the step's corrections [N].
+    """
+    scaled = np.sqrt((corrections * corrections).sum(axis=2)) / scenario.u_max
     return {
-        "contact_events": int(env.sim.contact_events_this_step),
-        "min_margin": safety_margin(env.sim.positions, scen),
-        "all_certified": all(bool(c["certified"]) for c in certificates),
-        "correction": float(scaled.mean()),
-        "intervened": bool(np.any(scaled > INTERVENTION_THRESHOLD)),
+        "contact_events": np.asarray(contact_events, dtype=np.int64),
+        "min_margin": distance_margins(positions, scenario.obstacles,
+                                       scenario.agent_safety_distance),
+        "all_certified": certified.all(axis=1),
+        "correction": scaled.mean(axis=1),
+        "intervened": (scaled > INTERVENTION_THRESHOLD).any(axis=1),
     }
+
+
+def safety_dicts(arrays: Mapping[str, NDArray[Any]]) -> list[dict[str, Any]]:
+    """The K ``info["safety"]`` dicts (Python scalars) of :func:`batch_safety`'s arrays."""
+    columns = {key: value.tolist() for key, value in arrays.items()}
+    return [dict(zip(columns, row, strict=True)) for row in zip(*columns.values(), strict=True)]
 
 
 @dataclass

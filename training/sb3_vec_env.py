@@ -1,29 +1,47 @@
-"""A stable-baselines3 ``VecEnv`` over the robots of several formation env copies.
+"""A stable-baselines3 ``VecEnv`` over the robots of K formations stepped as one batch.
 
 Parameter sharing: one policy acts for every robot, and SB3 sees each (env copy, agent) pair as
-one environment slot, ``slot = copy * n_agents + agent index`` (agents in ``possible_agents``
-order). With K copies of an N-robot env the VecEnv has K * N slots, so SB3's ``n_steps`` counts
-control periods per slot and a PPO rollout holds ``n_steps * K * N`` agent-steps.
+one environment slot, ``slot = copy * n_agents + agent index`` (agents ``agent_0 ...
+agent_{N-1}``). The K env copies are the K formations of one batched core
+(:class:`ccbf_env.batch.FormationBatch`, built by :func:`ccbf_env.env.make_core`): one
+``core.step`` per :meth:`FormationVecEnv.step_wait` steps every robot of every copy in array
+passes, and the observations are written into one preallocated (K * N, D) buffer. Copy c
+behaves exactly as a :class:`ccbf_env.env.FormationEnv` of the same keywords reset with the
+same seeds (tested to 1e-9 across automatic resets). With K copies of an N-robot formation the
+VecEnv has K * N slots, so SB3's ``n_steps`` counts control periods per slot and a PPO rollout
+holds ``n_steps * K * N`` agent-steps.
 
 We use this adapter instead of SuperSuit's ``pettingzoo_env_to_vec_env_v1`` +
 ``concat_vec_envs_v1`` because that path has no ``seed()`` (``PPO(seed=...)`` fails), never marks
 time-limit truncations (PPO would treat them as terminal and not bootstrap) and has no
 ``env_method``.
 
-Per step, every slot's info is the agent's info from the parallel env plus
-``TimeLimit.truncated``; when the episode of a copy ends (all its agents end together), every
-slot of the copy also gets ``terminal_observation`` and the copy is reset. The copy's first slot
-carries what belongs to the copy rather than to a robot: ``info["safety"]``
-(:func:`training.safety.step_safety`) every step, and at the episode end ``info["episode"]``
+**Infos** hold only what SB3 and the callbacks (:mod:`training.callbacks`) read. Every slot's
+info has ``TimeLimit.truncated`` (the time limit ended the episode, not the goal); when a copy's
+episode ends (all its agents end together), every slot of the copy also gets
+``terminal_observation`` and the copy is reset in the same step (SB3's convention). The copy's
+first slot carries what belongs to the copy rather than to a robot: ``info["safety"]``
+(:func:`training.safety.step_safety`'s dict, computed for all copies in one array pass by
+:func:`training.safety.batch_safety`) every step, and at the episode end ``info["episode"]``
 (``r``: the shared return, ``l``: the length, ``t``: seconds since construction, as SB3's
 ``Monitor`` writes it) and ``info["is_success"]`` (goal reached), so SB3 logs one return per
 episode, not one per robot.
+
+**Per-formation arrays** of the last step are attributes instead of per-agent info entries:
+``last_step`` (:class:`ccbf_env.batch.BatchStep`: ``rewards``, ``terminated``, ``truncated``
+(K,), and ``shield``, the :class:`ccbf_env.shield.BatchShieldOutput` with ``u_applied``,
+``corrections`` (K, N, 2) and ``certificates``, a :class:`ccbf_env.shield.CertificateArrays`
+of (K, N) arrays per certificate field), ``last_safety`` (:func:`training.safety.batch_safety`:
+one (K,) array per safety key) and ``last_positions``, ``last_velocities`` (K, N, 2): the
+states the step ended in, before any automatic reset. ``core`` is the batched core itself
+(its ``positions``, ``velocities``, ``u_nominal``, ``u_applied``, ``cycles`` are the current
+states, after the resets).
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from copy import deepcopy
 from typing import Any
 
@@ -37,65 +55,84 @@ from stable_baselines3.common.vec_env.base_vec_env import (
     VecEnvStepReturn,
 )
 
-from ccbf_env.env import FormationEnv
-from training.safety import SAFETY_KEY, mask_correction, step_safety
+from ccbf_env.batch import BatchStep, ObservationLayout, batch_observations, observation_bounds
+from ccbf_env.env import make_core
+from ccbf_env.errors import ActionError, ConfigError
+from training.safety import SAFETY_KEY, batch_safety, safety_dicts
+
+RENDER_MODES = ("rgb_array",)
 
 
 class FormationVecEnv(VecEnv):
-    """SB3 ``VecEnv`` whose slots are the (env copy, agent) pairs of formation envs.
+    """SB3 ``VecEnv`` whose slots are the (env copy, agent) pairs of K batched formations.
 
     Parameters
     ----------
-    env_fns : one callable per env copy, each returning a new :class:`FormationEnv` (the same
-        scenario size and spaces for all; a shared instance is refused).
+    n_copies : K, the env copies (formations stepped together).
     mask_correction : zero the correction entries (the last
         ``ObservationLayout.CORRECTION_FEATURES``) of every observation, terminal observations
         included; pair it with ``correction_weight=0`` in the env to switch the shield's
         feedback to the learner off.
+    render_mode : None or ``"rgb_array"`` (:meth:`get_images`: one frame per copy).
+    **env_kwargs : the keywords of :class:`ccbf_env.env.FormationEnv` (``scenario``,
+        ``shield``, ``max_cycles``, ``init_noise``, the reward weights, scenario overrides),
+        shared by every copy.
 
     Notes
     -----
     ``seed(s)`` gives copy c the seed ``s + c`` at the next ``reset()``; later automatic resets
-    continue each copy's generator, so a seeded run is reproducible. ``get_attr``,
-    ``set_attr``, ``env_method`` and ``env_is_wrapped`` take slot indices: each distinct copy
-    behind the slots is touched once, and its result is repeated for each of its slots.
-    ``get_images`` returns one frame per copy.
+    continue each copy's generators (start jitter and message faults), so a seeded run is
+    reproducible. ``set_options`` is accepted and, as in ``FormationEnv.reset``, unused.
+
+    There are no per-copy env objects: the copies share one batched core, and the attribute
+    and method access of SB3's ``VecEnv`` goes to it. ``get_attr(name, indices)`` reads
+    ``name`` from the core (``scenario``, ``n_obs_neighbors``, ``reward_weights``,
+    ``init_noise``, ...), or from this VecEnv if the core lacks it (``render_mode``), and
+    returns that one value once per slot. ``set_attr`` sets it on the core for every copy, so
+    ``indices`` must cover every slot (None) or it is refused (ValueError). ``env_method``
+    calls the core's method once and returns its result once per slot (``contacts_total``
+    takes the copy index, ``observations()`` gives (K, N, D)). ``env_is_wrapped`` is False for
+    every slot: nothing wraps the copies. For per-copy states read the arrays above.
     """
 
-    def __init__(self, env_fns: Sequence[Callable[[], FormationEnv]],
-                 mask_correction: bool = False) -> None:
-        if not env_fns:
-            raise ValueError("env_fns is empty: give one callable per env copy")
-        self.envs = [fn() for fn in env_fns]
-        if len({id(env) for env in self.envs}) != len(self.envs):
-            raise ValueError("env_fns returned the same env instance more than once; each "
-                             "callable must build a new env")
-        first = self.envs[0]
-        self.agents: list[str] = list(first.possible_agents)
-        observation_space = first.observation_space(self.agents[0])
-        action_space = first.action_space(self.agents[0])
-        for c, env in enumerate(self.envs):
-            if list(env.possible_agents) != self.agents:
-                raise ValueError(f"env copy {c} has agents {env.possible_agents}, copy 0 has "
-                                 f"{self.agents}")
-            for agent in self.agents:
-                if (env.observation_space(agent) != observation_space
-                        or env.action_space(agent) != action_space):
-                    raise ValueError(f"env copy {c}, {agent}: spaces differ from copy 0's "
-                                     f"{self.agents[0]} (parameter sharing needs one space)")
-        self.n_copies = len(self.envs)
-        self.n_agents = len(self.agents)
-        self.mask_correction = mask_correction
+    def __init__(self, n_copies: int, mask_correction: bool = False,
+                 render_mode: str | None = None, **env_kwargs: Any) -> None:
+        if not isinstance(n_copies, (int, np.integer)) or isinstance(n_copies, bool) or (
+                n_copies < 1):
+            raise ConfigError(f"n_copies must be an integer >= 1, got {n_copies!r}")
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise ConfigError(f"render_mode must be None or one of {list(RENDER_MODES)}, got "
+                              f"{render_mode!r}")
+        if env_kwargs.pop("info_format", "nested") not in ("nested", "flat"):
+            raise ConfigError("info_format must be 'nested' or 'flat' (the VecEnv's infos "
+                              "are its own either way)")
+        self.core = make_core(int(n_copies), **env_kwargs)
+        self.scenario = self.core.scenario
+        self.render_mode = render_mode
+        self.n_copies = int(n_copies)
+        self.n_agents = self.scenario.n_agents
+        self.agents = [f"agent_{i}" for i in range(self.n_agents)]
+        self.mask_correction = bool(mask_correction)
+        low, high = observation_bounds(self.scenario, self.core.n_obs_neighbors,
+                                       self.core.n_obs_obstacles)
+        observation_space = gymnasium.spaces.Box(low, high, dtype=np.float32)
+        action_space = gymnasium.spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
         super().__init__(self.n_copies * self.n_agents, observation_space, action_space)
+        self.observation_layout = ObservationLayout(self.core.n_obs_neighbors,
+                                                    self.core.n_obs_obstacles)
         self._copy_seeds: list[int | None] = [None] * self.n_copies
         self._copy_options: list[dict[str, Any]] = [{} for _ in range(self.n_copies)]
-        self._actions: NDArray[Any] = np.zeros((self.num_envs, *action_space.shape),
-                                               dtype=action_space.dtype)
-        self._obs = np.zeros((self.num_envs, *observation_space.shape),
-                             dtype=observation_space.dtype)
+        self._actions: NDArray[Any] = np.zeros((self.num_envs, 2), dtype=np.float32)
+        self._obs = np.zeros((self.num_envs, *observation_space.shape), dtype=np.float32)
+        self._obs3 = self._obs.reshape(self.n_copies, self.n_agents, -1)  # a view
         self._returns = np.zeros(self.n_copies)
         self._lengths = np.zeros(self.n_copies, dtype=np.int64)
         self._t_start = time.perf_counter()
+        self._renderer: Any = None
+        self.last_step: BatchStep | None = None
+        self.last_safety: dict[str, NDArray[Any]] = {}
+        self.last_positions = self.core.positions.copy()
+        self.last_velocities = self.core.velocities.copy()
 
     # -- slots ----------------------------------------------------------------------------------
     def slot(self, copy: int, agent: str) -> int:
@@ -109,13 +146,14 @@ class FormationVecEnv(VecEnv):
 
     # -- VecEnv API -----------------------------------------------------------------------------
     def reset(self) -> VecEnvObs:
-        """Reset every copy (with the seeds and options set since the last reset)."""
-        for c, env in enumerate(self.envs):
-            options = self._copy_options[c] or None
-            observations, infos = env.reset(seed=self._copy_seeds[c], options=options)
-            self._store(c, observations, infos)
-            self._returns[c] = 0.0
-            self._lengths[c] = 0
+        """Reset every copy (with the seeds set since the last reset)."""
+        for c in range(self.n_copies):
+            self.core.reset(c, self._copy_seeds[c])
+        self._returns[:] = 0.0
+        self._lengths[:] = 0
+        self._write_observations(self.core.observations())
+        self.last_positions = self.core.positions.copy()
+        self.last_velocities = self.core.velocities.copy()
         self._reset_seeds()
         self._reset_options()
         return self._obs.copy()
@@ -125,45 +163,50 @@ class FormationVecEnv(VecEnv):
         self._actions = np.asarray(actions)
 
     def step_wait(self) -> VecEnvStepReturn:
-        """Step every copy; auto-reset finished copies (see the module docstring)."""
-        rewards = np.zeros(self.num_envs, dtype=np.float32)
-        dones = np.zeros(self.num_envs, dtype=bool)
-        out_infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
-        for c, env in enumerate(self.envs):
-            base = c * self.n_agents
-            actions = {agent: self._actions[base + a] for a, agent in enumerate(self.agents)}
-            observations, step_rewards, terminations, truncations, infos = env.step(actions)
-            done = not env.agents
-            leader = self.agents[0]
-            self._returns[c] += step_rewards[leader]  # the reward is shared by all agents
-            self._lengths[c] += 1
-            for a, agent in enumerate(self.agents):
-                info = dict(infos[agent])
-                info["TimeLimit.truncated"] = bool(truncations[agent] and not terminations[agent])
-                if done:
-                    info["terminal_observation"] = self._masked(observations[agent])
-                rewards[base + a] = step_rewards[agent]
-                dones[base + a] = done
-                out_infos[base + a] = info
-            out_infos[base][SAFETY_KEY] = step_safety(
-                env, [infos[agent]["certificate"] for agent in self.agents])
-            if done:
-                out_infos[base]["episode"] = {
+        """Step every copy in one core step; reset finished copies (see the module docstring)."""
+        core, n = self.core, self.n_agents
+        result = core.step(self._commands())
+        terminated, truncated = result.terminated, result.truncated
+        done = terminated | truncated
+        positions = core.positions
+        self.last_step = result
+        self.last_positions, self.last_velocities = positions.copy(), core.velocities.copy()
+        certificates = result.shield.certificates
+        contact_events = np.array([w.contact_events_this_step for w in core.worlds])
+        self.last_safety = batch_safety(self.scenario, positions, contact_events,
+                                        certificates.certified, result.shield.corrections)
+        self._returns += result.rewards  # the reward is shared by a copy's agents
+        self._lengths += 1
+        self._write_observations(core.observations())
+        rewards = np.repeat(result.rewards.astype(np.float32), n)
+        dones = np.repeat(done, n)
+        time_limit = np.repeat(truncated & ~terminated, n).tolist()
+        infos: list[dict[str, Any]] = [{"TimeLimit.truncated": t} for t in time_limit]
+        for c, safety in enumerate(safety_dicts(self.last_safety)):
+            infos[c * n][SAFETY_KEY] = safety
+        ended = np.flatnonzero(done).tolist()
+        if ended:
+            for c in ended:
+                for a in range(n):
+                    infos[c * n + a]["terminal_observation"] = self._obs3[c, a].copy()
+                infos[c * n]["episode"] = {
                     "r": float(self._returns[c]), "l": int(self._lengths[c]),
                     "t": round(time.perf_counter() - self._t_start, 6)}
-                out_infos[base]["is_success"] = bool(terminations[leader])
+                infos[c * n]["is_success"] = bool(terminated[c])
                 self._returns[c] = 0.0
                 self._lengths[c] = 0
-                observations, reset_infos = env.reset()
-                self._store(c, observations, reset_infos)
-            else:
-                self._store(c, observations, None)
-        return self._obs.copy(), rewards, dones, out_infos
+                core.reset(c)
+            self._write_observations(batch_observations(
+                core.positions[ended], core.velocities[ended], self.scenario,
+                core.scaled_corrections[ended], core.n_obs_neighbors, core.n_obs_obstacles),
+                ended)
+        return self._obs.copy(), rewards, dones, infos
 
     def close(self) -> None:
-        """Close every copy."""
-        for env in self.envs:
-            env.close()
+        """Close the renderer, if any."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
 
     def seed(self, seed: int | None = None) -> Sequence[int | None]:
         """Seed copy c with ``seed + c`` at the next reset; returns the seed of each slot."""
@@ -174,7 +217,8 @@ class FormationVecEnv(VecEnv):
         return [self._copy_seeds[c] for c in range(self.n_copies) for _ in self.agents]
 
     def set_options(self, options: list[dict[str, Any]] | dict[str, Any] | None = None) -> None:
-        """Reset options for the next reset: one dict for all copies, or a list per copy."""
+        """Reset options for the next reset: one dict for all copies, or a list per copy
+        (accepted and, as in ``FormationEnv.reset``, unused)."""
         if options is None:
             options = {}
         if isinstance(options, dict):
@@ -192,52 +236,75 @@ class FormationVecEnv(VecEnv):
         self._copy_options = [{} for _ in range(self.n_copies)]
 
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
-        """``attr_name`` of the env copy behind each slot in ``indices``."""
-        return [getattr(self.envs[c], attr_name) for c in self._slot_copies(indices)]
+        """``attr_name`` of the shared core (else of this VecEnv), once per slot in
+        ``indices`` (see the class notes)."""
+        slots = self._get_indices(indices)
+        owner = self.core if hasattr(self.core, attr_name) else self
+        value = getattr(owner, attr_name)
+        return [value for _ in slots]
 
     def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
-        """Set ``attr_name`` on each distinct env copy behind ``indices``."""
-        for c in dict.fromkeys(self._slot_copies(indices)):
-            setattr(self.envs[c], attr_name, value)
+        """Set ``attr_name`` on the shared core, for every copy; ``indices`` must cover every
+        slot (see the class notes)."""
+        slots = set(self._get_indices(indices))
+        if slots != set(range(self.num_envs)):
+            raise ValueError(f"set_attr({attr_name!r}) sets the core that every env copy "
+                             f"shares: pass indices=None (every slot), not {sorted(slots)}")
+        setattr(self.core, attr_name, value)
 
     def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None,
                    **method_kwargs: Any) -> list[Any]:
-        """Call ``method_name`` once per distinct copy behind ``indices``; one result per slot."""
-        copies = self._slot_copies(indices)
-        results = {c: getattr(self.envs[c], method_name)(*method_args, **method_kwargs)
-                   for c in dict.fromkeys(copies)}
-        return [results[c] for c in copies]
+        """Call the shared core's ``method_name`` once; its result once per slot."""
+        slots = self._get_indices(indices)
+        result = getattr(self.core, method_name)(*method_args, **method_kwargs)
+        return [result for _ in slots]
 
     def env_is_wrapped(self, wrapper_class: type[gymnasium.Wrapper],
                        indices: VecEnvIndices = None) -> list[bool]:
-        """Whether the copy behind each slot is ``wrapper_class`` or wraps through one."""
-        return [_is_wrapped(self.envs[c], wrapper_class) for c in self._slot_copies(indices)]
+        """False for every slot in ``indices``: no wrapper sits around the batched copies."""
+        return [False for _ in self._get_indices(indices)]
 
     def get_images(self) -> Sequence[NDArray[np.uint8] | None]:
-        """One rendered frame per env copy (``render_mode="rgb_array"``)."""
-        return [env.render() for env in self.envs]
+        """One rendered frame per env copy (``render_mode="rgb_array"``; else Nones)."""
+        if self.render_mode is None:
+            return [None] * self.n_copies
+        if self._renderer is None:
+            from ccbf_env.render import FormationRenderer
+
+            self._renderer = FormationRenderer(self.scenario)
+        frames = []
+        for c in range(self.n_copies):
+            self._renderer.draw(self.core.positions[c].copy(), self.core.u_nominal[c].copy(),
+                                self.core.u_applied[c].copy())
+            frames.append(self._renderer.rgb_array())
+        return frames
 
     # -- internals ------------------------------------------------------------------------------
-    def _slot_copies(self, indices: VecEnvIndices) -> list[int]:
-        slots: Iterable[int] = self._get_indices(indices)
-        return [slot // self.n_agents for slot in slots]
+    def _get_indices(self, indices: VecEnvIndices) -> Iterable[int]:
+        return list(super()._get_indices(indices))
 
-    def _masked(self, observation: NDArray[np.float32]) -> NDArray[np.float32]:
-        return mask_correction(observation) if self.mask_correction else observation
+    def _commands(self) -> NDArray[np.float64]:
+        """The stored actions as (K, N, 2) float64 clipped to [-1, 1], as ``FormationEnv``
+        takes them; an ActionError names the first slot with a bad action."""
+        try:
+            actions = np.asarray(self._actions, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ActionError(f"actions must be numeric, got {self._actions!r}") from exc
+        if actions.shape != (self.num_envs, 2):
+            raise ActionError(f"actions must have shape ({self.num_envs}, 2) (one per slot), "
+                              f"got {actions.shape}")
+        finite = np.isfinite(actions).all(axis=1)
+        if not finite.all():
+            slot = int(np.argmin(finite))
+            copy, agent = self.slot_pair(slot)
+            raise ActionError(f"slot {slot} (copy {copy}, {agent}): action contains NaN or "
+                              f"inf: {actions[slot]}")
+        return np.clip(actions, -1.0, 1.0).reshape(self.n_copies, self.n_agents, 2)
 
-    def _store(self, copy: int, observations: dict[str, NDArray[np.float32]],
-               infos: dict[str, dict[str, Any]] | None) -> None:
-        base = copy * self.n_agents
-        for a, agent in enumerate(self.agents):
-            self._obs[base + a] = self._masked(observations[agent])
-            if infos is not None:
-                self.reset_infos[base + a] = infos[agent]
-
-
-def _is_wrapped(env: Any, wrapper_class: type) -> bool:
-    """Whether ``env`` or an env reached through ``.env`` attributes is a ``wrapper_class``."""
-    while env is not None:
-        if isinstance(env, wrapper_class):
-            return True
-        env = getattr(env, "env", None)
-    return False
+    def _write_observations(self, observations: NDArray[np.float32],
+                            copies: list[int] | None = None) -> None:
+        """Write (K', N, D) observations into the slot buffer (all copies, or ``copies``)."""
+        rows: Any = slice(None) if copies is None else copies
+        self._obs3[rows] = observations
+        if self.mask_correction:
+            self._obs3[rows, :, self.observation_layout.correction] = 0.0

@@ -60,8 +60,8 @@ def make_vec_env(config: TrainConfig, n_copies: int) -> VecEnv:
     """
     kwargs = config.env_kwargs
     if config.env == PETTINGZOO_ID:
-        return FormationVecEnv([partial(FormationEnv, **kwargs)] * n_copies,
-                               mask_correction=not config.correction_feedback)
+        return FormationVecEnv(n_copies, mask_correction=not config.correction_feedback,
+                               **kwargs)
     return DummyVecEnv([partial(_make_gym_env, config.env, kwargs, config.correction_feedback)
                         for _ in range(n_copies)])
 

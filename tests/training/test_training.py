@@ -35,8 +35,7 @@ def sb3() -> Any:
 def _vec_env(n_copies: int = 2, mask_correction: bool = False, **kwargs: Any) -> Any:
     from training.sb3_vec_env import FormationVecEnv
 
-    return FormationVecEnv([lambda: FormationEnv(**kwargs)] * n_copies,
-                           mask_correction=mask_correction)
+    return FormationVecEnv(n_copies, mask_correction=mask_correction, **kwargs)
 
 
 # -- configuration (no SB3 needed) ---------------------------------------------------------------
@@ -104,15 +103,115 @@ def test_adapter_maps_agents_to_slots(sb3: Any) -> None:
             np.testing.assert_array_equal(observations[venv.slot(copy, agent)], obs)
     actions = np.linspace(-0.9, 0.9, 12, dtype=np.float32).reshape(6, 2)
     _, rewards, dones, infos = venv.step(actions)
-    u_max = venv.envs[0].scenario.u_max
-    for slot in range(6):
-        np.testing.assert_allclose(infos[slot]["u_nominal"], actions[slot] * u_max, rtol=1e-6)
+    u_max = venv.scenario.u_max
+    np.testing.assert_allclose(venv.last_step.shield.u_applied.reshape(6, 2), actions * u_max,
+                               rtol=1e-6)  # shield "none": the nominal commands
+    assert set(infos[1]) == {"TimeLimit.truncated"}  # no per-agent copies in the infos
     assert rewards[0] == rewards[1] == rewards[2] and not dones.any()
     assert ["safety" in info for info in infos] == [True, False, False, True, False, False]
+    assert venv.last_safety["min_margin"].shape == (2,)
+    assert venv.last_positions.shape == (2, 3, 2)
+
+
+def test_adapter_attribute_access_goes_to_the_shared_core(sb3: Any) -> None:
+    venv = _vec_env(n_copies=2, scenario="paper", shield="none")
+    venv.reset()
     assert venv.get_attr("n_obs_neighbors", [0, 4]) == [4, 4]
-    states = venv.env_method("state", indices=[0, 1, 3])
-    assert len(states) == 3 and states[0] is states[1] and states[0].shape == (12,)
-    assert venv.env_is_wrapped(FormationEnv) == [True] * 6
+    assert venv.get_attr("render_mode") == [None] * 6  # the VecEnv's own, read by SB3
+    totals = venv.env_method("contacts_total", 1, indices=[0, 3])
+    assert totals == [0, 0]
+    observations = venv.env_method("observations", indices=[2])
+    assert observations[0].shape == (2, 3, 42)
+    venv.set_attr("init_noise", 0.1)
+    assert venv.core.init_noise == 0.1
+    with pytest.raises(ValueError, match="every slot"):
+        venv.set_attr("init_noise", 0.2, indices=[0])
+    assert venv.env_is_wrapped(FormationEnv) == [False] * 6
+    with pytest.raises(ConfigError, match="n_copies"):
+        _vec_env(n_copies=0)
+
+
+def _reference_rollout(n_copies: int, seed: int, actions: np.ndarray, mask: bool,
+                       **kwargs: Any) -> list[tuple[Any, ...]]:
+    """The adapter as it was before the batched core: K FormationEnvs stepped one by one,
+    reset in the step that ends their episode, with :func:`training.safety.step_safety`."""
+    from training.safety import mask_correction, step_safety
+
+    def masked(o: np.ndarray) -> np.ndarray:
+        return mask_correction(o) if mask else o
+
+    envs = [FormationEnv(**kwargs) for _ in range(n_copies)]
+    agents = envs[0].possible_agents
+    n = len(agents)
+    obs = np.zeros((n_copies * n, 42), np.float32)
+    for c, env in enumerate(envs):
+        first, _ = env.reset(seed=seed + c)
+        obs[c * n:(c + 1) * n] = [masked(first[a]) for a in agents]
+    out = [(obs.copy(),)]
+    for step_actions in actions:
+        rewards = np.zeros(n_copies * n, np.float32)
+        dones = np.zeros(n_copies * n, bool)
+        infos: list[dict[str, Any]] = [{} for _ in range(n_copies * n)]
+        for c, env in enumerate(envs):
+            o, r, term, trunc, info = env.step(
+                {a: step_actions[c * n + i] for i, a in enumerate(agents)})
+            done = not env.agents
+            for i, a in enumerate(agents):
+                rewards[c * n + i], dones[c * n + i] = r[a], done
+                infos[c * n + i]["TimeLimit.truncated"] = bool(trunc[a] and not term[a])
+                if done:
+                    infos[c * n + i]["terminal_observation"] = masked(o[a])
+            infos[c * n]["safety"] = step_safety(env, [info[a]["certificate"] for a in agents])
+            if done:
+                infos[c * n]["is_success"] = bool(term[agents[0]])
+                o, _ = env.reset()
+            obs[c * n:(c + 1) * n] = [masked(o[a]) for a in agents]
+        out.append((obs.copy(), rewards, dones, infos))
+    return out
+
+
+@pytest.mark.parametrize("shield, mask", [("none", False), ("collaborative", False),
+                                          ("collaborative", True)])
+def test_adapter_equals_k_formation_envs(sb3: Any, shield: str, mask: bool) -> None:
+    """The batched adapter gives what K FormationEnvs gave (the old adapter) to 1e-9: seeded
+    starts, observations, rewards, dones, truncation flags, terminal observations and the
+    safety info, across automatic resets (time limits, and goals reached at different steps
+    in the none run; the collaborative shield intervenes on many steps)."""
+    kwargs = {"scenario": "paper", "shield": shield, "max_cycles": 100, "init_noise": 0.3}
+    if shield == "none":
+        kwargs.update(goal=(-13.2, 0.0), goal_radius=0.5)  # 0.8 m ahead: episodes end early
+    k, steps = 3, 210
+    rng = np.random.default_rng(0)
+    actions = np.clip(PUSH + rng.uniform(-0.3, 0.3, size=(steps, k * 3, 2)), -1, 1)
+    actions = actions.astype(np.float32)
+    reference = _reference_rollout(k, 5, actions, mask, **kwargs)
+    venv = _vec_env(n_copies=k, mask_correction=mask, **kwargs)
+    venv.seed(5)
+    np.testing.assert_allclose(venv.reset(), reference[0][0], atol=1e-9, rtol=0)
+    ends = terminations = interventions = 0
+    for t, (obs_ref, rew_ref, done_ref, infos_ref) in enumerate(reference[1:]):
+        obs, rew, done, infos = venv.step(actions[t])
+        np.testing.assert_allclose(obs, obs_ref, atol=1e-9, rtol=0)
+        np.testing.assert_allclose(rew, rew_ref, atol=1e-9, rtol=0)
+        np.testing.assert_array_equal(done, done_ref)
+        for info, ref in zip(infos, infos_ref, strict=True):
+            assert info["TimeLimit.truncated"] == ref["TimeLimit.truncated"]
+            assert ("terminal_observation" in info) == ("terminal_observation" in ref)
+            if "terminal_observation" in ref:
+                np.testing.assert_allclose(info["terminal_observation"],
+                                           ref["terminal_observation"], atol=1e-9, rtol=0)
+            assert ("safety" in info) == ("safety" in ref)
+            if "safety" in ref:
+                assert info["safety"].keys() == ref["safety"].keys()
+                for key, value in ref["safety"].items():
+                    assert info["safety"][key] == pytest.approx(value, abs=1e-9), key
+                interventions += ref["safety"]["intervened"]
+            if "is_success" in ref:
+                assert info["is_success"] == ref["is_success"]
+                terminations += ref["is_success"]
+        ends += int(done_ref.sum()) // 3
+    assert ends >= 6 and (terminations >= 5) == (shield == "none")
+    assert (interventions > 50) == (shield == "collaborative")
 
 
 def test_adapter_marks_truncations_and_resets(sb3: Any) -> None:
