@@ -31,6 +31,8 @@ from training.config import (
     resolve_train_config,
 )
 
+N_ENVS = TrainConfig.n_envs  # the default env copies
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``ccbf train`` (run them with :func:`command`)."""
@@ -54,12 +56,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timesteps", type=int, default=None, metavar="N",
                         help="agent-steps to train for, rounded up to whole PPO rollouts of "
                              "n_steps control periods x env copies x robots agent-steps "
-                             f"({PPO_DEFAULTS['n_steps']} x 4 x 3 = "
-                             f"{PPO_DEFAULTS['n_steps'] * 4 * 3:,} with the defaults on the "
+                             f"({PPO_DEFAULTS['n_steps']} x {N_ENVS} x 3 = "
+                             f"{PPO_DEFAULTS['n_steps'] * N_ENVS * 3:,} with the defaults on the "
                              "paper's 3 robots; with --backend rllib times the env runners); "
                              "the run says how many it will train (default: 100000)")
     parser.add_argument("--n-envs", type=int, default=None, metavar="K",
-                        help="env copies (default: 4)")
+                        help=f"env copies (default: {N_ENVS})")
     parser.add_argument("--seed", type=int, default=None, metavar="S", help="seed (default: 0)")
     parser.add_argument("--max-cycles", type=int, default=None, metavar="N",
                         help="episode length in control periods (default: the scenario's)")

@@ -23,7 +23,7 @@ from training.train import train
 def main(out: Path) -> None:
     config = TrainConfig(scenario="tow_help", shield="collaborative", timesteps=4608, n_envs=2,
                          max_cycles=300, eval_freq=0, eval_episodes=1, checkpoint_freq=0,
-                         progress_bar=False)
+                         progress_bar=False, ppo={"n_steps": 256})
     metrics = train(config, out / "train")
     print(f"trained {metrics['timesteps']} agent-steps ({metrics['episodes']} episodes) in "
           f"{metrics['wall_s']:.1f} s; contacts during training: "

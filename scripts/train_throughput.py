@@ -3,8 +3,10 @@
     python scripts/train_throughput.py [--iterations 3] [--rounds 3] [--out docs/bench]
 
 Every configuration trains PPO on the paper scenario with the collaborative shield and the
-defaults of ``training.config`` (256 control periods x 4 env copies x 3 robots = 3,072
-agent-steps per rollout, 5 epochs of minibatches of 512): SB3 in this process, and RLlib with 0,
+defaults of ``training.config`` but for the env copies and rollout length, fixed here so that
+the backends compare on equal terms (256 control periods x 4 env copies x 3 robots = 3,072
+agent-steps per rollout, 5 epochs of minibatches of 512; ``ccbf train``'s defaults are 32 x 32
+x 3): SB3 in this process, and RLlib with 0,
 1 and 2 env runners (4 env copies in all). After one warm-up rollout, ``--iterations`` rollouts
 (SB3 ``learn``, RLlib ``algo.train()``) are timed; the rounds are interleaved and the medians
 reported. For RLlib the sampling phase of each iteration is timed, and the rest of its time
@@ -33,6 +35,7 @@ from ccbf_env import ShieldWarning
 
 N_AGENTS = 3  # the paper scenario's robots
 COPIES = 4  # env copies in every configuration
+N_STEPS = 256  # control periods per slot and rollout: 256 x 4 x 3 = 3,072 agent-steps
 CLUSTER_SIZES = (1, 2, 4, 8, 16, 32, 64)
 
 
@@ -41,7 +44,7 @@ def sb3_round(iterations: int) -> dict[str, float]:
     from training.config import TrainConfig
     from training.train import build_model, make_vec_env
 
-    config = TrainConfig(n_envs=COPIES, progress_bar=False)
+    config = TrainConfig(n_envs=COPIES, progress_bar=False, ppo={"n_steps": N_STEPS})
     env = make_vec_env(config, config.n_envs)
     model = build_model(config, env)
     rollout = config.ppo_kwargs["n_steps"] * env.num_envs
@@ -67,7 +70,8 @@ def rllib_round(iterations: int, runners: int) -> dict[str, float]:
     from training.rllib_train import build_algorithm
 
     config = TrainConfig(backend="rllib", env_runners=runners,
-                         n_envs=COPIES // max(runners, 1), progress_bar=False)
+                         n_envs=COPIES // max(runners, 1), progress_bar=False,
+                         ppo={"n_steps": N_STEPS})
     sample = ppo_module.synchronous_parallel_sample
     sampling_s = [0.0]
 
@@ -165,7 +169,7 @@ def main() -> None:
                           "python": platform.python_version(), "ray": ray.__version__,
                           "torch": torch.__version__},
               "iterations": args.iterations, "rounds": args.rounds,
-              "agent_steps_per_iteration": 256 * COPIES * N_AGENTS,
+              "agent_steps_per_iteration": N_STEPS * COPIES * N_AGENTS,
               "configurations": configurations,
               "ratio_rllib1_to_sb3": one["median_agent_steps_per_s"]
               / configurations["sb3"]["median_agent_steps_per_s"],

@@ -27,7 +27,7 @@ RLLIB_ONLY = ("env_runners", "policy_mapping", "ray_address")  # fields the SB3 
 ENV_IDS = (PETTINGZOO_ID, *GYMNASIUM_IDS)
 EVAL_SEED_OFFSET = 10_000  # evaluation starts are seeded away from the training copies'
 PPO_DEFAULTS: dict[str, Any] = {
-    "n_steps": 256,  # control periods per slot and rollout
+    "n_steps": 32,  # control periods per slot and rollout (32 x 32 copies x 3 robots = 3072)
     "batch_size": 512,
     "n_epochs": 5,
     "learning_rate": 3e-4,
@@ -95,7 +95,7 @@ class TrainConfig:
     reward: dict[str, float] = field(default_factory=dict)
     correction_feedback: bool = True
     timesteps: int = 100_000
-    n_envs: int = 4
+    n_envs: int = 32
     seed: int = 0
     eval_freq: int = 20_000
     eval_episodes: int = 2

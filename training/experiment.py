@@ -11,7 +11,8 @@ shields on the same seeded starts (deterministic actions), and writes to DIR (de
 - ``summary.md``: the tables of ``docs/training.md``;
 - ``shield_vs_none.png``: both learning curves.
 
-On a 2-core CPU it takes about 15 minutes.
+On a 2-core CPU it takes about 2 minutes (32 batched env copies; 7-15 minutes with the 4
+copies of the runs documented before the batched core).
 
 ``python -m training.experiment feedback [--out DIR] [--seeds S ...] [--timesteps N]`` trains
 with the collaborative shield with and without the correction feedback (observation and

@@ -129,15 +129,15 @@ def test_training_plan_says_how_many_agent_steps_and_why() -> None:
     from training.config import TrainConfig
 
     steps, why = training_plan(TrainConfig(timesteps=4000))
-    assert steps == 6144  # 2 rollouts of 256 periods x 4 copies x 3 robots
+    assert steps == 6144  # 2 rollouts of 32 periods x 32 copies x 3 robots
     assert why == ("training 6,144 agent-steps: --timesteps 4,000 rounded up to 2 whole PPO "
-                   "rollouts of 3,072 agent-steps (256 control periods x 4 env copies x 3 "
+                   "rollouts of 3,072 agent-steps (32 control periods x 32 env copies x 3 "
                    "robots)")
     assert training_plan(TrainConfig(timesteps=3072))[1].startswith(
         "training 3,072 agent-steps: 1 whole PPO rollout")
     view = TrainConfig(timesteps=1000, env="ccbf_env/LeaderFormation-v0", n_envs=1)
-    assert training_plan(view)[0] == 1024  # 4 rollouts of 256 periods x 1 copy x 1 slot
+    assert training_plan(view)[0] == 1024  # 32 rollouts of 32 periods x 1 copy x 1 slot
     five = TrainConfig(timesteps=100, scenario="random", scenario_kwargs={"n_agents": 5})
-    assert training_plan(five)[0] == 256 * 4 * 5
+    assert training_plan(five)[0] == 32 * 32 * 5
     rllib = TrainConfig(timesteps=100, backend="rllib")
-    assert training_plan(rllib, env_runners=2)[0] == 256 * 4 * 2 * 3
+    assert training_plan(rllib, env_runners=2)[0] == 32 * 32 * 2 * 3

@@ -303,8 +303,10 @@ def test_train_saves_reloads_and_evaluates(sb3: Any, tmp_path: Path) -> None:
 def test_cli_trains_a_gymnasium_view(sb3: Any, tmp_path: Path,
                                      capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "leader"
+    (tmp_path / "ppo.toml").write_text("[ppo]\nn_steps = 256\n")  # 256 x 2 copies: 1 rollout
     argv = ["train", "--env", "ccbf_env/LeaderFormation-v0", "--shield", "none",
-            "--timesteps", "1024", "--n-envs", "2", "--max-cycles", "200", "--eval-freq", "0",
+            "--config", str(tmp_path / "ppo.toml"), "--timesteps", "1024", "--n-envs", "2",
+            "--max-cycles", "200", "--eval-freq", "0",
             "--eval-episodes", "1", "--checkpoint-freq", "0", "--no-correction-feedback",
             "--no-progress", "--out", str(out)]
     assert main(argv) == 0
@@ -321,7 +323,9 @@ def test_cli_takes_a_scenario_spec_and_says_what_it_trains(
     """``--scenario random:N=5``-style specs as in ccbf eval; the rounding to whole rollouts is
     printed before the run; a short run still draws its learning curve."""
     out = tmp_path / "spec"
-    argv = ["train", "--scenario", "tow_help:n_agents=4", "--timesteps", "1000", "--n-envs", "1",
+    (tmp_path / "ppo.toml").write_text("[ppo]\nn_steps = 256\n")
+    argv = ["train", "--scenario", "tow_help:n_agents=4", "--config", str(tmp_path / "ppo.toml"),
+            "--timesteps", "1000", "--n-envs", "1",
             "--max-cycles", "60", "--eval-freq", "0", "--eval-episodes", "1",
             "--checkpoint-freq", "0", "--no-progress", "--out", str(out)]
     assert main(argv) == 0
