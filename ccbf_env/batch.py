@@ -273,6 +273,18 @@ def goal_distance(positions: FloatArray, scenario: Scenario) -> float | None:
     return None if distances is None else float(distances[0])
 
 
+def action_array(actions: Any, shape: tuple[int, ...], axes: str) -> FloatArray:
+    """``actions`` as a float64 array of ``shape``; an ActionError says what was wrong
+    (``axes`` names the dimensions in the message)."""
+    try:
+        array = np.asarray(actions, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ActionError(f"actions must be numeric, got {actions!r}") from exc
+    if array.shape != shape:
+        raise ActionError(f"actions must have shape {shape} ({axes}), got {array.shape}")
+    return array
+
+
 @dataclass
 class BatchStep:
     """What one :meth:`FormationBatch.step` gives, per formation.
@@ -339,6 +351,7 @@ class FormationBatch:
         self.cycles = np.zeros(k, dtype=np.int64)
         self._goal_distance = goal_distances(self.physics.positions, scenario)
         self.step_timings: dict[str, float] = {}
+        self._renderer: Any = None
 
     @property
     def positions(self) -> FloatArray:
@@ -438,14 +451,8 @@ class FormationBatch:
                         ) -> FloatArray:
         """``actions`` as (K, N, 2) float64 clipped to [-1, 1], an inactive formation's
         ignored (0); an ActionError names the formation and agent of a NaN or inf."""
-        shape = (self.n_formations, self.scenario.n_agents, 2)
-        try:
-            array = np.asarray(actions, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise ActionError(f"actions must be numeric, got {actions!r}") from exc
-        if array.shape != shape:
-            raise ActionError(f"actions must have shape {shape} (formations, robots, xy), got "
-                              f"{array.shape}")
+        array = action_array(actions, (self.n_formations, self.scenario.n_agents, 2),
+                             "formations, robots, xy")
         if active is not None:
             array = np.where(active[:, None, None], array, 0.0)
         finite = np.isfinite(array).all(axis=2)
@@ -460,6 +467,26 @@ class FormationBatch:
         return batch_observations(self.positions, self.velocities, self.scenario,
                                   self.scaled_corrections, self.n_obs_neighbors,
                                   self.n_obs_obstacles)
+
+    def frames(self) -> list[NDArray[np.uint8]]:
+        """One (H, W, 3) frame per formation (the ``render`` extra; the renderer is made on
+        the first call and kept until :meth:`close`)."""
+        if self._renderer is None:
+            from ccbf_env.render import FormationRenderer
+
+            self._renderer = FormationRenderer(self.scenario)
+        frames = []
+        for k in range(self.n_formations):
+            self._renderer.draw(self.positions[k].copy(), self.u_nominal[k].copy(),
+                                self.u_applied[k].copy())
+            frames.append(self._renderer.rgb_array())
+        return frames
+
+    def close(self) -> None:
+        """Close the renderer of :meth:`frames`, if any."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
 
     def contacts(self) -> NDArray[np.int64]:
         """(K, N) contacts of each robot that began in the last step."""

@@ -49,9 +49,9 @@ from gymnasium.vector import VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
-from ccbf_env.batch import observation_bounds
+from ccbf_env.batch import action_array, observation_bounds
 from ccbf_env.env import make_core
-from ccbf_env.errors import ActionError, ConfigError
+from ccbf_env.errors import ConfigError
 from ccbf_env.shield import Certificate, CertificateArrays
 
 try:  # Gymnasium >= 1.1 names the modes; 1.0 has next-step autoreset only
@@ -70,7 +70,6 @@ class _FormationVectorEnv(VectorEnv):
     """The shared plumbing of the two views: the core, seeding, autoreset and infos."""
 
     metadata = {"render_modes": ["rgb_array"], "autoreset_mode": NEXT_STEP}
-    _renderer: Any = None  # also when __init__ raised: Gymnasium's __del__ still calls close()
 
     def __init__(self, num_envs: int = 1, render_mode: str | None = None,
                  autoreset_mode: Any = NEXT_STEP, **kwargs: Any) -> None:
@@ -190,22 +189,13 @@ class _FormationVectorEnv(VectorEnv):
             gymnasium.logger.warn("render() called without a render_mode; pass "
                                   "render_mode='rgb_array' at construction")
             return None
-        if self._renderer is None:
-            from ccbf_env.render import FormationRenderer
-
-            self._renderer = FormationRenderer(self.scenario)
-        frames = []
-        for k in range(self.num_envs):
-            self._renderer.draw(self.core.positions[k].copy(), self.core.u_nominal[k].copy(),
-                                self.core.u_applied[k].copy())
-            frames.append(self._renderer.rgb_array())
-        return tuple(frames)
+        return tuple(self.core.frames())
 
     def close_extras(self, **kwargs: Any) -> None:
         """Close the renderer, if any."""
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        core = getattr(self, "core", None)  # None when __init__ raised; __del__ still closes
+        if core is not None:
+            core.close()
 
     # -- internals ------------------------------------------------------------------------------
     def _seeds(self, seed: int | list[int | None] | None) -> list[int | None]:
@@ -218,18 +208,6 @@ class _FormationVectorEnv(VectorEnv):
             raise ConfigError(f"seed must be an int, None or a list of {self.num_envs} seeds "
                               f"(one per sub-env), got {len(seeds)}")
         return seeds
-
-    def _checked(self, actions: Any, shape: tuple[int, ...]) -> NDArray[np.float64]:
-        """``actions`` as float64 of ``shape`` (the core then checks that every sub-env not
-        being reset has finite values, naming it, and clips to [-1, 1])."""
-        try:
-            array = np.asarray(actions, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise ActionError(f"actions must be numeric, got {actions!r}") from exc
-        if array.shape != shape:
-            raise ActionError(f"actions must have shape {shape} (num_envs, ...), got "
-                              f"{array.shape}")
-        return array
 
     def _infos(self, certificates: CertificateArrays | None, fresh: NDArray[np.bool_],
                present: NDArray[np.bool_]) -> dict[str, Any]:
@@ -277,7 +255,7 @@ class LeaderFormationVectorEnv(_FormationVectorEnv):
         return observations[:, 0].copy()
 
     def _commands(self, actions: Any) -> NDArray[np.float64]:
-        self._leader_commands[:, 0] = self._checked(actions, (self.num_envs, 2))
+        self._leader_commands[:, 0] = action_array(actions, (self.num_envs, 2), "num_envs, xy")
         return self._leader_commands.copy()
 
 
@@ -296,6 +274,7 @@ class CentralFormationVectorEnv(_FormationVectorEnv):
         return observations.reshape(observations.shape[0], -1)
 
     def _commands(self, actions: Any) -> NDArray[np.float64]:
-        checked = self._checked(actions, (self.num_envs, 2 * self.n_agents))
+        checked = action_array(actions, (self.num_envs, 2 * self.n_agents),
+                               "num_envs, 2 N")
         return checked.reshape(self.num_envs, self.n_agents, 2)
 

@@ -128,7 +128,6 @@ class FormationVecEnv(VecEnv):
         self._returns = np.zeros(self.n_copies)
         self._lengths = np.zeros(self.n_copies, dtype=np.int64)
         self._t_start = time.perf_counter()
-        self._renderer: Any = None
         self.last_step: BatchStep | None = None
         self.last_safety: dict[str, NDArray[Any]] = {}
         self.last_positions = self.core.positions.copy()
@@ -204,9 +203,7 @@ class FormationVecEnv(VecEnv):
 
     def close(self) -> None:
         """Close the renderer, if any."""
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        self.core.close()
 
     def seed(self, seed: int | None = None) -> Sequence[int | None]:
         """Seed copy c with ``seed + c`` at the next reset; returns the seed of each slot."""
@@ -268,16 +265,7 @@ class FormationVecEnv(VecEnv):
         """One rendered frame per env copy (``render_mode="rgb_array"``; else Nones)."""
         if self.render_mode is None:
             return [None] * self.n_copies
-        if self._renderer is None:
-            from ccbf_env.render import FormationRenderer
-
-            self._renderer = FormationRenderer(self.scenario)
-        frames = []
-        for c in range(self.n_copies):
-            self._renderer.draw(self.core.positions[c].copy(), self.core.u_nominal[c].copy(),
-                                self.core.u_applied[c].copy())
-            frames.append(self._renderer.rgb_array())
-        return frames
+        return self.core.frames()
 
     # -- internals ------------------------------------------------------------------------------
     def _get_indices(self, indices: VecEnvIndices) -> Iterable[int]:

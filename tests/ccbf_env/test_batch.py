@@ -337,3 +337,12 @@ def test_a_custom_shields_own_termination_and_fallback_words_reach_the_infos():
     cert = infos["agent_0"]["certificate"]
     assert (cert["mode"], cert["termination"], cert["fallback"]) == ("braking", "timeout",
                                                                       "my_brake")
+
+
+def test_vector_env_renders_one_frame_per_sub_env():
+    pytest.importorskip("pygame")
+    envs = CentralFormationVectorEnv(num_envs=2, render_mode="rgb_array", shield="none")
+    envs.reset(seed=0)
+    frames = envs.render()
+    assert len(frames) == 2 and frames[0].dtype == np.uint8 and frames[0].ndim == 3
+    envs.close()
