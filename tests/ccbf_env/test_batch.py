@@ -235,6 +235,8 @@ def test_stepping_env_sim_directly_moves_the_env_and_old_worlds_keep_their_state
 
 
 def test_same_step_final_info_has_sync_vector_env_layout():
+    if not hasattr(gymnasium.vector, "AutoresetMode"):
+        pytest.skip("Gymnasium 1.0's SyncVectorEnv has next-step autoreset only")
     kw = {**KW, "max_cycles": 3}
     sync = gymnasium.make_vec("ccbf_env/CentralFormation-v0", num_envs=2,
                               vectorization_mode="sync", info_format="flat",
