@@ -75,6 +75,9 @@ def test_vector_env_equals_single_envs_across_autoresets(mode):
             assert rewards[k] == pytest.approx(s_reward, abs=1e-9)
             assert (terms[k], truncs[k]) == (s_term, s_trunc)
             assert infos["contacts_total"][k] == s_contacts
+            # The same keys as the single env's flat infos (and each one's mask).
+            assert {key for key in infos if not key.startswith("_")} == {*s_info,
+                                                                          "contacts_total"}
             for key, value in s_info.items():
                 np.testing.assert_allclose(infos[key][k], value, rtol=0, atol=1e-9,
                                            err_msg=f"step {t}, sub-env {k}, {key}")
