@@ -168,42 +168,54 @@ def batch_observations(positions: FloatArray, velocities: FloatArray, scenario: 
     obs[:, layout.VELOCITY] = V
     if scenario.goal is not None:
         obs[:, layout.GOAL_VECTOR] = scenario.goal - P
-    row_start = (np.arange(robots) * n)[:, None]  # flat index of each row of an (R, n) array
     if n_formations == 1 and n * (n + scenario.n_obstacles) > DENSE_MAX_PAIRS:
         # One large formation: sensing.py's k-d trees (the same slots as the dense pass).
-        _fill_observation_slots(obs, layout, P, V, scenario)
-    elif n_neighbors:
-        # Per-axis (K, N, N) offsets p_j - p_i within each formation, as (K N, N) rows.
-        dx = (positions[:, None, :, 0] - positions[:, :, 0:1]).reshape(robots, n)
-        dy = (positions[:, None, :, 1] - positions[:, :, 1:2]).reshape(robots, n)
-        dist_sq = dx * dx + dy * dy
-        dist_sq.ravel()[np.arange(robots) * n + np.tile(np.arange(n), n_formations)] = np.inf
-        order, mask = _nearest_slots(dist_sq, scenario.sensing_radius, n_neighbors)
-        slots, on = order.shape[1], mask.astype(np.float64)
-        flat = row_start + order
-        block = obs[:, layout.neighbors].reshape(robots, n_neighbors, layout.NEIGHBOR_FEATURES)
-        block[:, :slots, 0] = dx.ravel()[flat] * on
-        block[:, :slots, 1] = dy.ravel()[flat] * on
-        first = row_start // n - row_start // n % n  # each robot's formation's robot 0
-        block[:, :slots, 2:4] = (V[first + order] - V[:, None, :]) * on[..., None]
-        block[:, :slots, 4] = on
-    m = scenario.n_obstacles
-    if n_obstacles and m and not (n_formations == 1 and n * (n + m) > DENSE_MAX_PAIRS):
-        dx = scenario.obstacles[None, :, 0] - P[:, 0:1]  # p_o - p_i, per axis
-        dy = scenario.obstacles[None, :, 1] - P[:, 1:2]
-        order, mask = _nearest_slots(dx * dx + dy * dy, scenario.sensing_radius, n_obstacles)
-        slots, on = order.shape[1], mask.astype(np.float64)
-        flat = (np.arange(robots) * m)[:, None] + order
-        block = obs[:, layout.obstacles].reshape(robots, n_obstacles, layout.OBSTACLE_FEATURES)
-        block[:, :slots, 0] = dx.ravel()[flat] * on
-        block[:, :slots, 1] = dy.ravel()[flat] * on
-        block[:, :slots, 2] = scenario.obstacles[order, 2] * on
-        block[:, :slots, 3] = on
+        _fill_tree_observation_slots(obs, layout, P, V, scenario)
+    else:
+        _fill_dense_observation_slots(obs, layout, positions, V, scenario)
     obs[:, layout.correction] = scaled_corrections.reshape(robots, 2)
     return obs.reshape(n_formations, n, layout.size)
 
 
-def _fill_observation_slots(obs: NDArray[np.float32], layout: ObservationLayout, P: FloatArray,
+def _fill_dense_observation_slots(obs: NDArray[np.float32], layout: ObservationLayout,
+                                  positions: FloatArray, V: FloatArray,
+                                  scenario: Scenario) -> None:
+    """The neighbour and obstacle slots of K formations' observations (rows of ``obs``,
+    formation-major), from dense distances within each formation."""
+    n_formations, n = positions.shape[:2]
+    robots, m = n_formations * n, scenario.n_obstacles
+    robot = np.arange(robots)[:, None]
+    P = positions.reshape(robots, 2)
+    if layout.n_neighbors:
+        # Per-axis (K, N, N) offsets p_j - p_i within each formation, as (K N, N) rows.
+        dx = (positions[:, None, :, 0] - positions[:, :, 0:1]).reshape(robots, n)
+        dy = (positions[:, None, :, 1] - positions[:, :, 1:2]).reshape(robots, n)
+        dist_sq = dx * dx + dy * dy
+        dist_sq.ravel()[robot[:, 0] * n + robot[:, 0] % n] = np.inf  # not oneself
+        order, mask = _nearest_slots(dist_sq, scenario.sensing_radius, layout.n_neighbors)
+        slots, flat = order.shape[1], robot * n + order
+        block = obs[:, layout.neighbors].reshape(robots, layout.n_neighbors,
+                                                 layout.NEIGHBOR_FEATURES)
+        block[:, :slots, 0] = np.where(mask, dx.ravel()[flat], 0.0)
+        block[:, :slots, 1] = np.where(mask, dy.ravel()[flat], 0.0)
+        first = robot - robot % n  # each robot's formation's robot 0
+        block[:, :slots, 2:4] = np.where(mask[..., None], V[first + order] - V[:, None, :], 0.0)
+        block[:, :slots, 4] = mask
+    if layout.n_obstacles and m:
+        dx = scenario.obstacles[None, :, 0] - P[:, 0:1]  # p_o - p_i, per axis
+        dy = scenario.obstacles[None, :, 1] - P[:, 1:2]
+        order, mask = _nearest_slots(dx * dx + dy * dy, scenario.sensing_radius,
+                                     layout.n_obstacles)
+        slots, flat = order.shape[1], robot * m + order
+        block = obs[:, layout.obstacles].reshape(robots, layout.n_obstacles,
+                                                 layout.OBSTACLE_FEATURES)
+        block[:, :slots, 0] = np.where(mask, dx.ravel()[flat], 0.0)
+        block[:, :slots, 1] = np.where(mask, dy.ravel()[flat], 0.0)
+        block[:, :slots, 2] = np.where(mask, scenario.obstacles[order, 2], 0.0)
+        block[:, :slots, 3] = mask
+
+
+def _fill_tree_observation_slots(obs: NDArray[np.float32], layout: ObservationLayout, P: FloatArray,
                             V: FloatArray, scenario: Scenario) -> None:
     """The neighbour and obstacle slots of one formation's observations, sensed through
     :func:`~ccbf_env.cbf.sensing.nearest_within` (the same slots as the dense pass)."""
@@ -211,20 +223,20 @@ def _fill_observation_slots(obs: NDArray[np.float32], layout: ObservationLayout,
     if layout.n_neighbors:
         order, mask = nearest_within(P, P, scenario.sensing_radius, layout.n_neighbors,
                                      exclude_self=True)
-        slots, on = order.shape[1], mask.astype(np.float64)[..., None]
+        slots, on = order.shape[1], mask[..., None]
         block = obs[:, layout.neighbors].reshape(n, layout.n_neighbors, layout.NEIGHBOR_FEATURES)
-        block[:, :slots, 0:2] = (P[order] - P[:, None, :]) * on
-        block[:, :slots, 2:4] = (V[order] - V[:, None, :]) * on
-        block[:, :slots, 4] = on[..., 0]
+        block[:, :slots, 0:2] = np.where(on, P[order] - P[:, None, :], 0.0)
+        block[:, :slots, 2:4] = np.where(on, V[order] - V[:, None, :], 0.0)
+        block[:, :slots, 4] = mask
     if layout.n_obstacles and scenario.n_obstacles:
         centres = scenario.obstacles[:, :2]
         order, mask = nearest_within(P, centres, scenario.sensing_radius, layout.n_obstacles)
-        slots, on = order.shape[1], mask.astype(np.float64)
+        slots = order.shape[1]
         block = obs[:, layout.obstacles].reshape(n, layout.n_obstacles,
                                                  layout.OBSTACLE_FEATURES)
-        block[:, :slots, 0:2] = (centres[order] - P[:, None, :]) * on[..., None]
-        block[:, :slots, 2] = scenario.obstacles[order, 2] * on
-        block[:, :slots, 3] = on
+        block[:, :slots, 0:2] = np.where(mask[..., None], centres[order] - P[:, None, :], 0.0)
+        block[:, :slots, 2] = np.where(mask, scenario.obstacles[order, 2], 0.0)
+        block[:, :slots, 3] = mask
 
 
 def agent_observations(positions: FloatArray, velocities: FloatArray, scenario: Scenario,
