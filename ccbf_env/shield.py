@@ -629,13 +629,11 @@ class CustomShieldBatch:
     def reset(self, k: int, seed: int | None = None) -> None:
         self.shield.reset(seed)
 
-    def filter(self, positions: NDArray, velocities: NDArray,
-               u_nominal: NDArray) -> BatchShieldOutput:
-        return self.certify(positions, velocities, u_nominal)
-
     def certify(self, positions: NDArray, velocities: NDArray, u_nominal: NDArray,
                 active: NDArray[np.bool_] | None = None, warn_skip: int = 1,
                 ) -> BatchShieldOutput:
+        """The custom shield's ``filter`` on the one formation, as :meth:`ShieldBatch.certify`
+        gives it (``active`` and ``warn_skip`` do not apply: the custom shield warns itself)."""
         out = self.shield.filter(positions[0], velocities[0], u_nominal[0])
         certs = CertificateArrays.from_certificates(list(out.certificates))
         return BatchShieldOutput(np.asarray(out.u_applied, dtype=np.float64)[None],
