@@ -146,10 +146,11 @@ class FormationEnv(ParallelEnv, EzPickle):
 
     ## Safety layer and info keys
 
-    Each step ``shield.filter(positions, velocities, u_nominal)`` returns the applied commands
-    ``u_applied = u_nominal - correction``. The default is the paper's collaborative shield, so
-    every action is certified unless asked otherwise; ``shield="none"`` is the unfiltered
-    baseline (it applies the nominal command).
+    Each step the shield (``env.shield``, a :class:`ccbf_env.SafetyShield`; the batched core
+    filters through its :class:`ccbf_env.shield.ShieldBatch`) turns the nominal commands into
+    the applied ones, ``u_applied = u_nominal - correction``. The default is the paper's
+    collaborative shield, so every action is certified unless asked otherwise;
+    ``shield="none"`` is the unfiltered baseline (it applies the nominal command).
     ``infos[agent]`` (at reset too) holds ``position`` (2,) [m], ``velocity`` (2,) [m/s],
     ``u_nominal`` (2,) [N], ``u_applied`` (2,) [N], ``contacts`` (int, contacts of this robot
     that began this step) and ``certificate`` (:meth:`ccbf_env.Certificate.to_dict`: certified,

@@ -15,8 +15,10 @@ unfiltered baseline) is passed. They are registered on ``import ccbf_env``:
                                  observations concatenated in agent order, (N * D,).
 ============================== =================================================================
 
-The reward is the shared reward of the parallel env; the episode ends when it ends (goal:
-terminated; ``max_cycles``: truncated). ``info`` holds, stacked over robots in agent order:
+``gymnasium.make_vec(id, num_envs=K)`` gives K of either, batched
+(:mod:`ccbf_env.vector_envs`). The reward is the shared reward of the parallel env; the
+episode ends when it ends (goal: terminated; ``max_cycles``: truncated). ``info`` holds,
+stacked over robots in agent order:
 ``position`` (N, 2) [m], ``velocity`` (N, 2) [m/s], ``u_nominal`` (N, 2) [N], ``u_applied``
 (N, 2) [N], ``contacts`` (N,) int and ``certificates`` (a list of N certificate dicts). With
 ``info_format="flat"`` it holds the flat keys of :func:`ccbf_env.env.flat_info` instead, each
