@@ -278,7 +278,8 @@ def run_episodes(core: FormationBatch, policies: Sequence[AnyPolicy],
     ------
     ActionError
         If a policy's actions do not stack to finite (N, 2) values for its agents (the
-        formation is named); actions are clipped to [-1, 1] as the env clips them.
+        formation is named; the core names the agent of a NaN or inf); actions are clipped
+        to [-1, 1] as the env clips them.
     """
     k_all, n = core.n_formations, core.scenario.n_agents
     if len(policies) != k_all or len(seeds) != k_all:
@@ -373,14 +374,14 @@ _BATCH_COLUMNS = ("positions", "u_nominal", "u_applied", "certified", "converged
 
 
 def _commands(actions: Mapping[str, Any], agents: list[str], k: int) -> FloatArray:
-    """Formation k's (N, 2) actions clipped to [-1, 1], as the env takes them."""
+    """Formation k's actions stacked to (N, 2) in agent order (``core.step`` then checks that
+    they are finite, naming the formation and agent, and clips them as the env does)."""
     try:
         commands = np.array([actions[agent] for agent in agents], dtype=np.float64)
     except (KeyError, TypeError, ValueError) as exc:
         raise ActionError(f"formation {k}: actions must give a numeric (2,) action for each "
                           f"of {agents}: {exc!r}") from exc
-    if len(actions) != len(agents) or commands.shape != (len(agents), 2) or not np.all(
-            np.isfinite(commands)):
-        raise ActionError(f"formation {k}: actions must stack to ({len(agents)}, 2) finite "
-                          f"values for {agents}, got {len(actions)} of shape {commands.shape}")
-    return np.clip(commands, -1.0, 1.0)
+    if len(actions) != len(agents) or commands.shape != (len(agents), 2):
+        raise ActionError(f"formation {k}: actions must stack to ({len(agents)}, 2) for "
+                          f"{agents}, got {len(actions)} of shape {commands.shape}")
+    return commands

@@ -55,7 +55,13 @@ from stable_baselines3.common.vec_env.base_vec_env import (
     VecEnvStepReturn,
 )
 
-from ccbf_env.batch import BatchStep, ObservationLayout, batch_observations, observation_bounds
+from ccbf_env.batch import (
+    BatchStep,
+    ObservationLayout,
+    action_array,
+    batch_observations,
+    observation_bounds,
+)
 from ccbf_env.env import make_core
 from ccbf_env.errors import ActionError, ConfigError
 from training.safety import SAFETY_KEY, batch_safety, safety_dicts
@@ -272,22 +278,16 @@ class FormationVecEnv(VecEnv):
         return list(super()._get_indices(indices))
 
     def _commands(self) -> NDArray[np.float64]:
-        """The stored actions as (K, N, 2) float64 clipped to [-1, 1], as ``FormationEnv``
-        takes them; an ActionError names the first slot with a bad action."""
-        try:
-            actions = np.asarray(self._actions, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise ActionError(f"actions must be numeric, got {self._actions!r}") from exc
-        if actions.shape != (self.num_envs, 2):
-            raise ActionError(f"actions must have shape ({self.num_envs}, 2) (one per slot), "
-                              f"got {actions.shape}")
+        """The stored actions as (K, N, 2) float64 (``core.step`` clips them to [-1, 1], as
+        ``FormationEnv`` does); an ActionError names the first slot with a NaN or inf."""
+        actions = action_array(self._actions, (self.num_envs, 2), "one per slot")
         finite = np.isfinite(actions).all(axis=1)
         if not finite.all():
             slot = int(np.argmin(finite))
             copy, agent = self.slot_pair(slot)
             raise ActionError(f"slot {slot} (copy {copy}, {agent}): action contains NaN or "
                               f"inf: {actions[slot]}")
-        return np.clip(actions, -1.0, 1.0).reshape(self.n_copies, self.n_agents, 2)
+        return actions.reshape(self.n_copies, self.n_agents, 2)
 
     def _write_observations(self, observations: NDArray[np.float32],
                             copies: list[int] | None = None) -> None:

@@ -377,3 +377,18 @@ def test_policy_episodes_match_the_training_vec_env(sb3: Any) -> None:
                                    2, seed=7, masked=True)
     assert loop_records == vec_records
     assert loop_records[0] != loop_records[1]  # the second episode starts elsewhere
+
+
+def test_adapter_names_the_slot_of_a_bad_action_and_clips_the_rest(sb3: Any) -> None:
+    from ccbf_env import ActionError
+
+    venv = _vec_env(n_copies=2, scenario="paper", shield="none")
+    venv.reset()
+    actions = np.zeros((6, 2))
+    actions[4, 1] = np.nan
+    with pytest.raises(ActionError, match=r"slot 4 \(copy 1, agent_1\)"):
+        venv.step(actions)
+    with pytest.raises(ActionError, match="one per slot"):
+        venv.step(np.zeros((5, 2)))
+    venv.step(np.full((6, 2), 7.0))
+    np.testing.assert_allclose(venv.core.u_nominal, venv.core.scenario.u_max)  # clipped to 1
