@@ -53,14 +53,14 @@ from ccbf_env.cbf.centralized import centralized_commands
 from ccbf_env.cbf.config import PRESETS, ShieldConfig
 from ccbf_env.cbf.constraints import BatchRows, ConstraintBuilder, StepProblems
 from ccbf_env.cbf.distributed import WarmStart, distributed_commands
-from ccbf_env.cbf.negotiation import FinalCommand, negotiate, own_rows_command
+from ccbf_env.cbf.negotiation import FinalCommand, negotiate
 from ccbf_env.cbf.params import FormationSetting
+from ccbf_env.cbf.screen import opening_capabilities, own_rows_commands
 from ccbf_env.errors import ConfigError, ShieldWarning
 
 FloatArray = NDArray[np.float64]
 
 # The command of an agent whose nominal already satisfies its box and every own row.
-_ZERO = FinalCommand(np.zeros(2), True, None)
 
 ShieldMode = Literal["none", "independent", "centralized", "collaborative", "distributed"]
 SHIELD_MODES: tuple[str, ...] = ("none", "independent", "centralized", "collaborative",
@@ -180,17 +180,6 @@ class ModeOutcome:
     needs_convergence: bool = True
 
 
-def independent_outcome(step: StepProblems, config: ShieldConfig) -> ModeOutcome:
-    """Per-robot CBF-QP over the box and the own rows: no communication."""
-    commands = []
-    for i in range(len(step)):
-        if step.zero_admissible[i]:
-            commands.append(_ZERO)
-            continue
-        commands.append(own_rows_command(step.problem(i), config))
-    return ModeOutcome(commands)
-
-
 def centralized_outcome(step: StepProblems, config: ShieldConfig) -> ModeOutcome:
     """One joint QP over every robot (:mod:`ccbf_env.cbf.centralized`)."""
     return ModeOutcome(centralized_commands(step.problems(), config))
@@ -301,19 +290,28 @@ class CertificateArrays:
         a["rounds"][k], a["rounds_checked"][k] = outcome.rounds, outcome.rounds_checked
         for i, cmd in enumerate(outcome.commands):
             reason = outcome.uncertified.get(i, "")
-            safe = cmd.feasible and cmd.fallback is None and not reason
-            a["certified"][k, i] = safe and (converged or not outcome.needs_convergence)
-            a["feasible"][k, i] = cmd.feasible
-            a["fallback"][k, i] = _code("fallback", cmd.fallback)
-            a["correction"][k, i] = mass[i] * cmd.u
-            text = cmd.solver_message or reason
-            if text:
-                self.messages_text[(k, i)] = text
+            self.write_command(k, i, cmd, mass[i], reason,
+                               converged or not outcome.needs_convergence)
             for key, value in (outcome.extras[i].items() if outcome.extras else ()):
                 if key in FLAT_OPTIONAL:
                     a[f"has_{key}"][k, i] = value is not None
                     value = 0.0 if value is None else value
                 a[key][k, i] = value
+
+    def write_command(self, k: int, i: int, cmd: FinalCommand, mass: float, reason: str = "",
+                      settled: bool = True) -> None:
+        """Robot i of formation k: its final command, ``mass`` times its u the correction;
+        ``reason`` why it cannot be certified (empty: none); ``settled``: the mode's
+        iteration ended in a way that lets a safe command certify."""
+        a = self.arrays
+        safe = cmd.feasible and cmd.fallback is None and not reason
+        a["certified"][k, i] = safe and settled
+        a["feasible"][k, i] = cmd.feasible
+        a["fallback"][k, i] = _code("fallback", cmd.fallback)
+        a["correction"][k, i] = mass * cmd.u
+        text = cmd.solver_message or reason
+        if text:
+            self.messages_text[(k, i)] = text
 
     @classmethod
     def from_certificates(cls, certificates: list[Certificate]) -> CertificateArrays:
@@ -462,10 +460,13 @@ class ShieldBatch:
 
     A formation whose nominal commands are admissible as they stand (every robot's u = 0 keeps
     its box and rows, and, for the joint modes, no capability row is negative) gets the
-    certificate its mode gives that case without any Python per robot; the others run their
-    mode's function (:func:`independent_outcome`, ...) on their own :class:`StepProblems`,
-    with their own message-fault generator and warm start. Formation k's output equals that
-    of a :class:`SafetyShield` given formation k alone.
+    certificate its mode gives that case without any Python per robot. In the others, the
+    independent and collaborative modes are decided robot by robot from the batch's rows
+    (:mod:`ccbf_env.cbf.screen`: each robot's own QP, the negotiation's first capability
+    check), and a formation where some robot has a deficit, or any formation of the joint
+    modes, runs its mode's function (:func:`collaborative_outcome`, ...) on its own
+    :class:`StepProblems`, with its own message-fault generator and warm start. Formation k's
+    output equals that of a :class:`SafetyShield` given formation k alone.
 
     Parameters
     ----------
@@ -570,18 +571,47 @@ class ShieldBatch:
         cfg = self.config
         if active is not None:
             needs &= active
-        for k in np.nonzero(needs)[0].tolist():
+        formations = np.nonzero(needs)[0]
+        if self.mode in ("independent", "collaborative"):
+            self._solve_per_robot(rows, certs, formations)
+            return
+        for k in formations.tolist():
             step = rows.formation(k)
             state = self.states[k]
-            if self.mode == "independent":
-                outcome = independent_outcome(step, cfg)
-            elif self.mode == "centralized":
+            if self.mode == "centralized":
                 outcome = centralized_outcome(step, cfg)
-            elif self.mode == "collaborative":
-                outcome = collaborative_outcome(step, cfg, state.rng)
             else:
                 outcome = distributed_outcome(step, cfg, state.warm, state.rng)
             certs.write(k, outcome, self.model.mass)
+
+    def _solve_per_robot(self, rows: BatchRows, certs: CertificateArrays,
+                         formations: NDArray[np.intp]) -> None:
+        """The independent and collaborative modes in ``formations``: robot by robot from the
+        batch's rows (:mod:`ccbf_env.cbf.screen`), the full negotiation only in formations
+        where a robot has a deficit. The same commands and certificates as
+        :func:`~ccbf_env.cbf.negotiation.own_rows_command` per robot and
+        :func:`collaborative_outcome` per formation."""
+        n, mass, cfg = self.model.n_agents, self.model.mass, self.config
+        robots = (formations[:, None] * n + np.arange(n)).ravel()
+        if self.mode == "collaborative":
+            gammas, deficit = opening_capabilities(rows, robots, cfg)
+            if deficit.any():
+                negotiating = np.unique(robots[deficit] // n)
+                for k in negotiating.tolist():
+                    outcome = collaborative_outcome(rows.formation(k), cfg, self.states[k].rng)
+                    certs.write(k, outcome, mass)
+                settled = ~np.isin(robots // n, negotiating)
+                robots, formations = robots[settled], np.unique(robots[settled] // n)
+                gammas = [gamma for gamma, keep in zip(gammas, settled, strict=True) if keep]
+            # The negotiation's check round found no deficit: it ends there (§3.3 step 7).
+            certs.arrays["rounds_checked"][formations] = 1
+            for g, gamma in zip(robots.tolist(), gammas, strict=True):
+                if gamma is not None:
+                    certs.arrays["has_gamma"][g // n, g % n] = True
+                    certs.arrays["gamma"][g // n, g % n] = gamma
+        robots = robots[~rows.zero_admissible.ravel()[robots]]
+        for g, cmd in zip(robots.tolist(), own_rows_commands(rows, robots, cfg), strict=True):
+            certs.write_command(g // n, g % n, cmd, mass[g % n])
 
     def _count(self, certs: CertificateArrays, active: NDArray[np.bool_] | None,
                stacklevel: int) -> None:

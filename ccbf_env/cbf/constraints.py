@@ -89,8 +89,7 @@ class LocalProblem:
 
     def _own_rows(self) -> tuple[FloatArray, FloatArray]:
         if self._own is None:
-            self._own = ((self.G1, self.h1) if self.hb.size == 0 else
-                         (np.vstack([self.G1, self.Gb]), np.concatenate([self.h1, self.hb])))
+            self._own = own_rows(self.G1, self.h1, self.Gb, self.hb)
         return self._own
 
     @property
@@ -118,6 +117,14 @@ class LocalProblem:
         if col >= self.neighbors.size or self.neighbors[col] != neighbor:
             raise KeyError(f"agent_{neighbor} is not a formation neighbour of agent_{self.agent}")
         return self.A[:, col, :]
+
+
+def own_rows(G1: FloatArray, h1: FloatArray, Gb: FloatArray,
+             hb: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The rows every mode keeps hard on one robot: first-order rows, then braking rows."""
+    if hb.size == 0:
+        return G1, h1
+    return np.vstack([G1, Gb]), np.concatenate([h1, hb])
 
 
 def correction_box(u_nominal: FloatArray, a_bar: FloatArray, model: FormationModel,
@@ -219,6 +226,8 @@ class BatchRows:
         robots = bounds.size - 1
         n_rows = np.diff(bounds)
         owner = np.repeat(np.arange(robots), n_rows)
+        self._owner = owner
+        self._zero_within: dict[tuple[float, bool], NDArray[np.bool_]] = {}
         box_ok = np.all(lb <= 0.0, axis=1) & np.all(ub >= 0.0, axis=1)
         violated = np.bincount(owner, arrays["h1"] < 0.0, robots)
         obstacle_owner = np.repeat(np.arange(robots), np.diff(obstacle_bounds))
@@ -235,6 +244,40 @@ class BatchRows:
         self.q_nonnegative = q_nonnegative.reshape(shape)
         self.min_h = min_h.reshape(shape)
         self.n_rows = n_rows.reshape(shape)
+
+    def own_rows(self, g: int) -> tuple[FloatArray, FloatArray]:
+        """Robot g's (global index ``k * N + i``) :attr:`LocalProblem.own_G` and ``own_h``."""
+        a, s = self._arrays, slice(self._bounds[g], self._bounds[g + 1])
+        if "hb" not in a:
+            return a["G1"][s], a["h1"][s]
+        o = slice(self._obstacle_bounds[g], self._obstacle_bounds[g + 1])
+        return own_rows(a["G1"][s], a["h1"][s], a["Gb"][o], a["hb"][o])
+
+    def capability_rows(self, g: int) -> tuple[FloatArray, FloatArray]:
+        """Robot g's second-order rows (B, q) of :class:`LocalProblem`."""
+        s = slice(self._bounds[g], self._bounds[g + 1])
+        return self._arrays["B"][s], self._arrays["q"][s]
+
+    def zero_within(self, tol: float, with_own_rows: bool = True) -> NDArray[np.bool_]:
+        """(K, N) u = 0 keeps every robot's box, and with ``with_own_rows`` its own rows, up
+        to ``tol``: ``0 >= lb - tol``, ``0 <= ub + tol``, ``0 <= h + tol (1 + |h|)`` for
+        each own row G u <= h, the same arithmetic as a per-robot test of u = 0."""
+        key = (tol, with_own_rows)
+        if key in self._zero_within:
+            return self._zero_within[key]
+        ok = ((0.0 >= self.lb - tol).all(axis=1) & (0.0 <= self.ub + tol).all(axis=1))
+        if with_own_rows:
+            robots = ok.size
+            for key, owner in (("h1", self._owner), ("hb", None)):
+                if key not in self._arrays:
+                    continue
+                h = self._arrays[key]
+                if owner is None:
+                    owner = np.repeat(np.arange(robots), np.diff(self._obstacle_bounds))
+                broken = ~(0.0 <= h + tol * (1.0 + np.abs(h)))
+                ok &= np.bincount(owner, broken, robots) == 0
+        self._zero_within[key] = ok = ok.reshape(self.zero_admissible.shape)
+        return ok
 
     def formation(self, k: int) -> StepProblems:
         """Formation k's :class:`StepProblems` (views into the batch's arrays)."""

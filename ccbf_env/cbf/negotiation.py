@@ -72,6 +72,12 @@ def satisfies(G: FloatArray, h: FloatArray, lb: FloatArray, ub: FloatArray, u: F
                 and (G @ u <= h + ROW_TOL * (1.0 + np.abs(h))).all())
 
 
+def has_deficit(deficit: FloatArray, c_bar: FloatArray) -> bool:
+    """Some entry of ``deficit`` is below ``-DEFICIT_TOL * (1 + max |c_bar|)``: the agent asks
+    for help."""
+    return not deficit.min() >= -DEFICIT_TOL * (1.0 + np.abs(c_bar).max())
+
+
 @dataclass
 class FinalCommand:
     """An agent's applied correction and how it was obtained."""
@@ -114,6 +120,19 @@ def solve_with_fallback(G: FloatArray, h: FloatArray, own_G: FloatArray, own_h: 
         if res.found and res.x is not None:
             return FinalCommand(res.x, False, "least_violation", message)
     return FinalCommand(np.clip(zero, lb, ub), False, "box_only", message)
+
+
+def capability_lp(B: FloatArray, q: FloatArray, G: FloatArray, h: FloatArray, lb: FloatArray,
+                  ub: FloatArray, config: ShieldConfig) -> tuple[FloatArray, float] | None:
+    """(c_bar, gamma*): the capability B u* + q at the max-min LP's optimum u* over the box and
+    the rows (G, h) (§5), q in the LP as ``config.capability_lp`` says; None if the LP found
+    no point."""
+    q_lp = q if config.capability_lp == "recommended" else np.zeros_like(q)
+    res, gamma = max_min_lp(B, q_lp, G, h, lb, ub, config.solver)
+    if not res.found:
+        return None
+    assert res.x is not None
+    return B @ res.x + q, gamma
 
 
 def own_rows_command(p: LocalProblem, config: ShieldConfig) -> FinalCommand:
@@ -177,14 +196,11 @@ class NegotiatingAgent:
                      or satisfies(G, h, p.lb, p.ub, zero))):
             self.c_bar = p.q  # at u = 0, which is admissible
             return None
-        q_lp = p.q if cfg.capability_lp == "recommended" else np.zeros_like(p.q)
-        res, gamma = max_min_lp(p.B, q_lp, G, h, p.lb, p.ub, cfg.solver)
-        if not res.found:
+        found = capability_lp(p.B, p.q, G, h, p.lb, p.ub, cfg)
+        if found is None:
             # The agent cannot meet its own set: it sends nothing and its final QP falls back.
             return None
-        assert res.x is not None
-        self.c_bar = p.B @ res.x + p.q
-        self.gamma = gamma
+        self.c_bar, self.gamma = found
         return self.c_bar
 
     def make_requests(self, c_bar: FloatArray | None) -> list[Request]:
@@ -194,7 +210,7 @@ class NegotiatingAgent:
             return []
         committed = sum(self.shares.values(), np.zeros_like(c_bar))
         deficit = c_bar - committed
-        if deficit.min() >= -DEFICIT_TOL * (1.0 + np.abs(c_bar).max()):
+        if not has_deficit(deficit, c_bar):
             return []
         if p.neighbors.size == 0:
             self.unhelped = True  # a deficit, and nobody to ask: the rows cannot be certified

@@ -1,0 +1,71 @@
+"""What the per-robot modes decide for many robots at once, straight from the batch's rows.
+
+In most steps the shield's work is per robot: a robot whose u = 0 breaks a row solves its own
+QP, and the collaborative shield first checks with the capability LP that nobody has a deficit
+(docs/math.md §3.3 step 1; the paper's passage: every negotiation of the default scenario ends
+there). These functions do exactly that for a list of robots of a :class:`BatchRows` (global
+indices ``k * N + i``), with the same solver calls on the same arrays as a robot's
+:class:`~ccbf_env.cbf.constraints.LocalProblem` would make, so the commands and numbers are
+bit for bit those of :func:`~ccbf_env.cbf.negotiation.negotiate` and
+:func:`~ccbf_env.cbf.negotiation.own_rows_command`, without building problems, agents or
+message buses. Formations where some robot has a deficit run the full negotiation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ccbf_env.cbf.config import ShieldConfig
+from ccbf_env.cbf.constraints import BatchRows
+from ccbf_env.cbf.negotiation import (
+    ROW_TOL,
+    FinalCommand,
+    capability_lp,
+    has_deficit,
+    solve_with_fallback,
+)
+
+IntArray = NDArray[np.intp]
+_NO_ROWS = (np.zeros((0, 2)), np.zeros(0))
+
+
+def own_rows_commands(rows: BatchRows, robots: IntArray, config: ShieldConfig,
+                      ) -> list[FinalCommand]:
+    """Each robot's command over its box and own rows (:func:`own_rows_command`)."""
+    zero_ok = (rows.zero_admissible | rows.zero_within(ROW_TOL)).ravel()
+    commands = []
+    for g in robots.tolist():
+        G, h = rows.own_rows(g)
+        commands.append(solve_with_fallback(G, h, G, h, rows.lb[g], rows.ub[g], config,
+                                            bool(zero_ok[g])))
+    return commands
+
+
+def opening_capabilities(rows: BatchRows, robots: IntArray, config: ShieldConfig,
+                         ) -> tuple[list[float | None], NDArray[np.bool_]]:
+    """The negotiation's first capability check (§3.3 steps 1-2) of each robot, with nothing
+    shared or committed yet: its gamma* (None where no LP ran or it found no point) and
+    whether it has a deficit (it would send requests, or has nobody to ask)."""
+    recommended = config.capability_lp == "recommended"
+    in_base = config.own_rows_in_base_set
+    # NegotiatingAgent.capability's shortcut: gamma* >= min q >= 0 when u = 0 is admissible.
+    shortcut = (rows.q_nonnegative & (rows.zero_admissible | rows.zero_within(ROW_TOL, in_base))
+                ).ravel() & recommended
+    n_rows = rows.n_rows.ravel()
+    gammas: list[float | None] = []
+    deficit = np.zeros(robots.size, bool)
+    for slot, g in enumerate(robots.tolist()):
+        if n_rows[g] == 0 or shortcut[g]:
+            gammas.append(None)
+            continue
+        B, q = rows.capability_rows(g)
+        G, h = rows.own_rows(g) if in_base else _NO_ROWS
+        found = capability_lp(B, q, G, h, rows.lb[g], rows.ub[g], config)
+        if found is None:
+            gammas.append(None)
+            continue
+        c_bar, gamma = found
+        gammas.append(gamma)
+        deficit[slot] = has_deficit(c_bar, c_bar)
+    return gammas, deficit
