@@ -60,8 +60,6 @@ from ccbf_env.errors import ConfigError, ShieldWarning
 
 FloatArray = NDArray[np.float64]
 
-# The command of an agent whose nominal already satisfies its box and every own row.
-
 ShieldMode = Literal["none", "independent", "centralized", "collaborative", "distributed"]
 SHIELD_MODES: tuple[str, ...] = ("none", "independent", "centralized", "collaborative",
                                  "distributed")
