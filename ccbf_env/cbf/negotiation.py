@@ -104,6 +104,12 @@ def solve_with_fallback(G: FloatArray, h: FloatArray, own_G: FloatArray, own_h: 
     zero = np.zeros(lb.shape[0])
     if zero_ok or satisfies(G, h, lb, ub, zero):
         return FinalCommand(zero, True, None)
+    return qp_with_fallback(G, h, own_G, own_h, lb, ub, config)
+
+
+def qp_with_fallback(G: FloatArray, h: FloatArray, own_G: FloatArray, own_h: FloatArray,
+                     lb: FloatArray, ub: FloatArray, config: ShieldConfig) -> FinalCommand:
+    """:func:`solve_with_fallback` for a point u = 0 known to break (G, h) or the box."""
     res = min_norm_point(G, h, lb, ub, config.solver)
     if res.found:
         assert res.x is not None
@@ -119,7 +125,7 @@ def solve_with_fallback(G: FloatArray, h: FloatArray, own_G: FloatArray, own_h: 
                                     ub, config.solver)
         if res.found and res.x is not None:
             return FinalCommand(res.x, False, "least_violation", message)
-    return FinalCommand(np.clip(zero, lb, ub), False, "box_only", message)
+    return FinalCommand(np.clip(np.zeros(lb.shape[0]), lb, ub), False, "box_only", message)
 
 
 def capability_lp(B: FloatArray, q: FloatArray, G: FloatArray, h: FloatArray, lb: FloatArray,

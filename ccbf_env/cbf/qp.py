@@ -56,10 +56,11 @@ def _daqp_direct(P: FloatArray | None, c: FloatArray, G: FloatArray, h: FloatArr
     """One daqp call: box bounds first, then the rows (daqp's convention); ``P=None``: an LP."""
     n, m = c.shape[0], G.shape[0]
     upper = np.empty(n + m)
-    lower = np.full(n + m, -_DAQP_INF)
-    upper[:n] = np.minimum(ub, _DAQP_INF)
-    lower[:n] = np.maximum(lb, -_DAQP_INF)
+    lower = np.empty(n + m)
+    np.minimum(ub, _DAQP_INF, out=upper[:n])
+    np.maximum(lb, -_DAQP_INF, out=lower[:n])
     upper[n:] = h
+    lower[n:] = -_DAQP_INF
     x, _, exitflag, _ = daqp.solve(P, c, G, upper, lower, np.zeros(n + m, dtype=np.intc))
     return x if exitflag > 0 else None
 
@@ -83,13 +84,13 @@ def _solve(P: FloatArray | None, c: FloatArray, G: FloatArray, h: FloatArray, lb
     x = np.asarray(x, dtype=np.float64)
     if x.shape != c.shape or not np.isfinite(x).all():
         return QpResult("error", message=f"{solver} returned a non-finite or mis-shaped point")
-    viol = max(float((lb - x).max()), float((x - ub).max()))
+    viol = max((lb - x).max(), (x - ub).max())
     if G.shape[0]:
-        viol = max(viol, float(((G @ x - h) / (1.0 + np.abs(h))).max()))
+        viol = max(viol, ((G @ x - h) / (1.0 + np.abs(h))).max())
     if viol > FEASIBILITY_TOL:
         return QpResult("error", message=f"{solver} returned a point violating a row by {viol:.2e}")
     # The box is the actuator limit: a solver's tolerance must not push a command past it.
-    return QpResult("optimal", x=np.clip(x, lb, ub))
+    return QpResult("optimal", x=x.clip(lb, ub))
 
 
 def _epigraph_lp(A: FloatArray, s: FloatArray, G: FloatArray, h: FloatArray, lb: FloatArray,

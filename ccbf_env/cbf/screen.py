@@ -23,7 +23,7 @@ from ccbf_env.cbf.negotiation import (
     FinalCommand,
     capability_lp,
     has_deficit,
-    solve_with_fallback,
+    qp_with_fallback,
 )
 
 IntArray = NDArray[np.intp]
@@ -36,9 +36,11 @@ def own_rows_commands(rows: BatchRows, robots: IntArray, config: ShieldConfig,
     zero_ok = (rows.zero_admissible | rows.zero_within(ROW_TOL)).ravel()
     commands = []
     for g in robots.tolist():
+        if zero_ok[g]:
+            commands.append(FinalCommand(np.zeros(2), True, None))
+            continue
         G, h = rows.own_rows(g)
-        commands.append(solve_with_fallback(G, h, G, h, rows.lb[g], rows.ub[g], config,
-                                            bool(zero_ok[g])))
+        commands.append(qp_with_fallback(G, h, G, h, rows.lb[g], rows.ub[g], config))
     return commands
 
 
