@@ -60,6 +60,16 @@ class EpisodePolicy(Protocol):
 AnyPolicy = EpisodePolicy | Callable[[Mapping[str, Any]], Mapping[str, Any]]
 
 
+class BatchPolicy(Protocol):
+    """A policy that also acts for several formations in one call (``policies.SB3Policy``:
+    one ``model.predict`` for all of them); :func:`run_episodes` uses it when it is given as
+    the policy of every formation."""
+
+    def batch_actions(self, observations: NDArray[np.float32]) -> Any:
+        """(M, N, 2) actions for the (M, N, D) observations of M formations (agent order)."""
+        ...
+
+
 @dataclass(frozen=True)
 class Step:
     """One control period as the runner saw it (``t = 0``: the reset).
@@ -269,6 +279,13 @@ def run_episodes(core: FormationBatch, policies: Sequence[AnyPolicy],
     batch step's shield time and its whole time (``core.step`` and the observations) divided
     by the number of formations it stepped.
 
+    One object given as the policy of every formation that has ``batch_actions``
+    (:class:`BatchPolicy`, a stateless policy such as a deterministic ``policies.SB3Policy``)
+    is called once per step with the (M, N, D) observations of the M formations still
+    running, instead of once per formation (its ``reset`` is still called once per formation).
+    Its actions may then differ from the per-formation calls' by the rounding of a larger
+    matrix product (float32 for a torch model), which the episodes can amplify.
+
     Parameters
     ----------
     core : K formations of one scenario (``ccbf_env.env.make_core(K, ...)``).
@@ -299,12 +316,20 @@ def run_episodes(core: FormationBatch, policies: Sequence[AnyPolicy],
     truncated = np.zeros(k_all, dtype=bool)
     active = np.ones(k_all, dtype=bool)
     commands = np.zeros((k_all, n, 2))
+    shared = policies[0]
+    batch_actions = getattr(shared, "batch_actions", None)
+    if any(policy is not shared for policy in policies):
+        batch_actions = None
     t = 0
     while active.any():
         running = np.flatnonzero(active).tolist()
-        for k in running:
-            commands[k] = _commands(policies[k](dict(zip(agents, observations[k], strict=True))),
-                                    agents, k)
+        if batch_actions is not None:
+            commands[running] = _batch_commands(batch_actions(observations[running]),
+                                                running, n)
+        else:
+            for k in running:
+                commands[k] = _commands(
+                    policies[k](dict(zip(agents, observations[k], strict=True))), agents, k)
         start = time.perf_counter()
         result = core.step(commands, active=None if len(running) == k_all else active)
         observations = core.observations()
@@ -384,4 +409,18 @@ def _commands(actions: Mapping[str, Any], agents: list[str], k: int) -> FloatArr
     if len(actions) != len(agents) or commands.shape != (len(agents), 2):
         raise ActionError(f"formation {k}: actions must stack to ({len(agents)}, 2) for "
                           f"{agents}, got {len(actions)} of shape {commands.shape}")
+    return commands
+
+
+def _batch_commands(actions: Any, running: list[int], n: int) -> FloatArray:
+    """A batch policy's actions for the formations ``running`` as (M, N, 2) float64 (the
+    core then checks that they are finite and clips them)."""
+    try:
+        commands = np.asarray(actions, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ActionError(f"formations {running}: batch_actions must give numeric "
+                          f"({len(running)}, {n}, 2) actions: {exc!r}") from exc
+    if commands.shape != (len(running), n, 2):
+        raise ActionError(f"formations {running}: batch_actions must give "
+                          f"({len(running)}, {n}, 2) actions, got shape {commands.shape}")
     return commands

@@ -44,6 +44,16 @@ class SB3Policy:
         actions = np.clip(np.asarray(actions, dtype=np.float32).reshape(len(agents), 2), -1, 1)
         return {agent: actions[k] for k, agent in enumerate(agents)}
 
+    def batch_actions(self, observations: Any) -> np.ndarray:
+        """(M, N, 2) actions of M formations from their (M, N, D) observations, in one
+        ``model.predict`` of M * N rows (clipped to [-1, 1]); see
+        :func:`ccbf_env.runner.run_episodes`."""
+        batch = np.asarray(observations, dtype=np.float32)
+        m, n = batch.shape[:2]
+        actions, _ = self.model.predict(batch.reshape(m * n, -1),
+                                        deterministic=self.deterministic)
+        return np.clip(np.asarray(actions, dtype=np.float32).reshape(m, n, 2), -1, 1)
+
     def reset(self, seed: int | None = None) -> None:
         """Seed SB3's (global: torch, numpy, random) generators when sampling actions."""
         if seed is not None and not self.deterministic:
@@ -75,6 +85,17 @@ class SB3ViewPolicy:
         action, _ = self.model.predict(self.view.view_observation(observations),
                                        deterministic=self.deterministic)
         return self.view.parallel_actions(action)
+
+    def batch_actions(self, observations: Any) -> np.ndarray:
+        """(M, N, 2) actions of M formations from their (M, N, D) observations: the M view
+        observations in one ``model.predict``, each view action turned into the agents'
+        actions; see :func:`ccbf_env.runner.run_episodes`."""
+        agents = self.view.parallel.possible_agents
+        views = np.stack([self.view.view_observation(dict(zip(agents, formation, strict=True)))
+                          for formation in observations])
+        actions, _ = self.model.predict(views, deterministic=self.deterministic)
+        return np.stack([np.asarray([parallel[agent] for agent in agents], dtype=np.float64)
+                         for parallel in map(self.view.parallel_actions, actions)])
 
     def reset(self, seed: int | None = None) -> None:
         """Seed SB3's generators when sampling actions."""

@@ -26,19 +26,23 @@ with the project's one episode runner (:func:`policy_episodes`, :mod:`ccbf_env.r
 
 from __future__ import annotations
 
+import copy
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import gymnasium
 import numpy as np
+from gymnasium.utils import seeding
 from numpy.typing import NDArray
 
+from ccbf_env.batch import FormationBatch
 from ccbf_env.env import FormationEnv, ObservationLayout
 from ccbf_env.metrics import distance_margins, is_safe
-from ccbf_env.runner import AnyPolicy, run_steps
+from ccbf_env.runner import AnyPolicy, run_episodes, run_steps
 from ccbf_env.scenarios import Scenario
+from ccbf_env.shield import ShieldBatch
 
 SAFETY_KEY = "safety"
 INTERVENTION_THRESHOLD = 1e-6  # |correction| / u_max above which the shield counts as acting
@@ -195,6 +199,21 @@ class MaskedPolicy:
         """The wrapped policy's actions for the masked observations."""
         return self.policy({a: mask_correction(o) for a, o in observations.items()})
 
+    @property
+    def batch_actions(self) -> Callable[[NDArray[np.float32]], Any] | None:
+        """The wrapped policy's ``batch_actions`` on masked (M, N, D) observations, or None
+        if it has none (:func:`ccbf_env.runner.run_episodes` then calls it per formation)."""
+        inner = getattr(self.policy, "batch_actions", None)
+        if inner is None:
+            return None
+
+        def masked_batch_actions(observations: NDArray[np.float32]) -> Any:
+            masked = np.array(observations, dtype=np.float32)
+            masked[..., -ObservationLayout.CORRECTION_FEATURES:] = 0.0
+            return inner(masked)
+
+        return masked_batch_actions
+
     def reset(self, seed: int | None = None) -> None:
         """Reset the wrapped policy, if it has a ``reset``."""
         reset = getattr(self.policy, "reset", None)
@@ -203,23 +222,43 @@ class MaskedPolicy:
 
 
 def policy_episodes(env: FormationEnv, policy: AnyPolicy, n_episodes: int,
-                    seed: int | None, masked: bool = False) -> list[dict[str, Any]]:
+                    seed: int | None, masked: bool = False,
+                    batch_predict: bool = False) -> list[dict[str, Any]]:
     """Records of ``n_episodes`` episodes of ``policy`` in the parallel ``env``.
 
-    Each episode is one :func:`ccbf_env.runner.run_steps`. The first reset is seeded with
-    ``seed`` and the later ones continue the env's generator, as a VecEnv's automatic resets
-    do, so an evaluation sees the starts that a one-copy training VecEnv seeded with ``seed``
-    would.
+    The episodes are those of ``n_episodes`` successive resets of ``env``: the first reset is
+    seeded with ``seed`` and the later ones continue the env's generator, as a VecEnv's
+    automatic resets do, so an evaluation sees the starts that a one-copy training VecEnv
+    seeded with ``seed`` would.
+
+    A deterministic policy with ``batch_actions`` (stateless; :class:`policies.SB3Policy`,
+    :class:`policies.sb3.SB3ViewPolicy`) in an env with a built-in shield, no message loss and
+    no render mode runs all episodes together: :func:`ccbf_env.runner.run_episodes` on one
+    batched core of ``n_episodes`` formations, each started from the generator state its
+    reset in ``env`` would have had (the env's generator is left where those resets would
+    have left it), so the records equal those of the episodes one after the other in ``env``
+    (the tests check 1e-9). Any other policy (a plain callable, a stateful or sampling
+    policy), a custom shield, message faults or a render mode: each episode is one
+    :func:`ccbf_env.runner.run_steps` in ``env``.
 
     Parameters
     ----------
-    env : the parallel env (its own instance; it is reset).
+    env : the parallel env (its own instance; it is reset, or its generator advanced).
     policy : maps the observation dict to the action dict (a :class:`policies.Policy`).
     n_episodes : episodes to run.
     seed : seed of the first reset.
     masked : zero the correction entries of the observations the policy sees.
+    batch_predict : on the batched path, one ``batch_actions`` call per step for all the
+        running episodes (one ``model.predict``) instead of one call per episode. The larger
+        float32 matrix product rounds differently, and the episodes amplify it: records
+        differ from the one-at-a-time ones by up to about 1e-8 (returns) after 500 steps.
     """
     acting = MaskedPolicy(policy) if masked else policy
+    core = _batch_core(env, policy, n_episodes)
+    if core is not None:
+        policies = ([acting] * n_episodes if batch_predict
+                    else [_OneFormation(acting) for _ in range(n_episodes)])
+        return _batched_episodes(env, core, policies, seed)
     records = []
     for episode in range(n_episodes):
         recorder = EpisodeRecorder()
@@ -229,6 +268,66 @@ def policy_episodes(env: FormationEnv, policy: AnyPolicy, n_episodes: int,
                 recorder.step(step_safety(env, step.certificates), step.reward)
                 finished = step.terminated
         records.append(recorder.record(finished=finished))
+    return records
+
+
+class _OneFormation:
+    """``policy`` called once per formation (hides its ``batch_actions`` from the runner)."""
+
+    def __init__(self, policy: AnyPolicy) -> None:
+        self.policy = policy
+
+    def __call__(self, observations: Mapping[str, Any]) -> Mapping[str, Any]:
+        return self.policy(observations)
+
+    def reset(self, seed: int | None = None) -> None:
+        reset = getattr(self.policy, "reset", None)
+        if reset is not None:
+            reset(seed)
+
+
+def _batch_core(env: FormationEnv, policy: AnyPolicy, n_episodes: int,
+                ) -> FormationBatch | None:
+    """A new core of ``n_episodes`` formations with ``env``'s settings, or None where the
+    batched episodes would not be those of ``env`` (see :func:`policy_episodes`)."""
+    base = getattr(env, "unwrapped", env)
+    shield = getattr(getattr(base, "core", None), "shield", None)
+    if (getattr(policy, "batch_actions", None) is None
+            or not getattr(policy, "deterministic", True)
+            or not isinstance(shield, ShieldBatch) or shield.config.message_loss > 0.0
+            or shield.model is not base.core.scenario.model  # a shield of another setting
+            or base.render_mode is not None):
+        return None
+    core = base.core
+    return FormationBatch(core.scenario, ShieldBatch(core.scenario, shield.mode, shield.config,
+                                                     n_episodes),
+                          core.n_obs_neighbors, core.n_obs_obstacles, core.init_noise,
+                          core.reward_weights)
+
+
+def _batched_episodes(env: FormationEnv, core: FormationBatch, policies: Sequence[AnyPolicy],
+                      seed: int | None) -> list[dict[str, Any]]:
+    """:func:`policy_episodes` through :func:`ccbf_env.runner.run_episodes` on ``core``."""
+    base = getattr(env, "unwrapped", env)
+    n_episodes = core.n_formations
+    # The one env's resets draw their starts one after the other from one generator: reset
+    # the formations in turn on that generator, keeping the state each reset began from.
+    rng = base.np_random if seed is None else seeding.np_random(seed)[0]
+    starts = []
+    for k in range(n_episodes):
+        starts.append(copy.deepcopy(rng))
+        core.np_random[k] = rng
+        core.reset(k)
+    core.np_random[:] = starts
+    base.np_random = rng  # where the env's n_episodes resets would have left it
+    records = []
+    for episode in run_episodes(core, policies, [seed] + [None] * (n_episodes - 1)):
+        recorder = EpisodeRecorder()
+        safety = batch_safety(core.scenario, episode.positions[1:], episode.contacts,
+                              episode.certified, episode.corrections)
+        for step, reward in zip(safety_dicts(safety), episode.rewards.tolist(), strict=True):
+            recorder.step(step, reward)
+        records.append(recorder.record(finished=episode.terminated))
     return records
 
 

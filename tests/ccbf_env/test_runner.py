@@ -126,3 +126,41 @@ def test_run_episodes_checks_its_arguments_and_the_actions() -> None:
     with pytest.raises(ActionError, match="formation 0"):
         run_episodes(core, [lambda observations: dict.fromkeys(observations, [np.nan, 0.0]),
                             idle], [0, 1])
+
+
+class _PushOwnObservation:
+    """A stateless policy from each agent's own observation, per formation or in batches."""
+
+    def __init__(self) -> None:
+        self.batch_calls: list[int] = []
+
+    def __call__(self, observations):
+        return {agent: 0.8 - 0.5 * obs[:2] for agent, obs in observations.items()}
+
+    def batch_actions(self, observations):
+        self.batch_calls.append(len(observations))
+        return 0.8 - 0.5 * observations[..., :2]
+
+
+def test_run_episodes_calls_one_shared_batch_policy_once_per_step() -> None:
+    kwargs = {"scenario": "crossing", "shield": "collaborative", "init_noise": 0.05,
+              "max_cycles": 60}
+    seeds = [0, 1, 2]
+    per_formation = run_episodes(make_core(3, **kwargs), [_PushOwnObservation() for _ in seeds],
+                                 seeds)
+    shared = _PushOwnObservation()
+    batched = run_episodes(make_core(3, **kwargs), [shared] * 3, seeds)
+    for a, b in zip(per_formation, batched, strict=True):
+        _assert_records_equal(a, b)
+    assert shared.batch_calls == [3] * 60
+    assert per_formation[0].rewards.tolist() != per_formation[1].rewards.tolist()
+
+
+def test_run_episodes_checks_batch_actions() -> None:
+    class Wrong(_PushOwnObservation):
+        def batch_actions(self, observations):
+            return np.zeros((len(observations), 2))
+
+    wrong = Wrong()
+    with pytest.raises(ActionError, match=r"formations \[0, 1\].*\(2, 3, 2\)"):
+        run_episodes(make_core(2, scenario="paper", max_cycles=3), [wrong, wrong], [0, 1])
