@@ -123,9 +123,11 @@ class SafetyEvalCallback(BaseCallback):
     ``eval/contacts``, ``eval/min_margin``, ``eval/all_certified_rate``,
     ``eval/intervention_rate`` and ``eval/mean_correction`` (see :func:`summarize`);
     ``history`` keeps each evaluation with its ``timesteps``. The episodes run through the
-    episode runner (:func:`training.safety.policy_episodes`). SB3 calls callbacks while it
-    collects a rollout, so a periodic evaluation sees the policy before that rollout's update;
-    one more evaluation, of the final policy, runs at the end of training and is marked
+    episode runner (:func:`training.safety.policy_episodes`): with the SB3 model's policies,
+    all ``n_episodes`` together on one batched core (:func:`ccbf_env.runner.run_episodes`),
+    with the records of the episodes one after the other in ``eval_env``. SB3 calls callbacks
+    while it collects a rollout, so a periodic evaluation sees the policy before that rollout's
+    update; one more evaluation, of the final policy, runs at the end of training and is marked
     ``"final": True``.
 
     Parameters
