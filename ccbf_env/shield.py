@@ -588,27 +588,37 @@ class ShieldBatch:
         batch's rows (:mod:`ccbf_env.cbf.screen`), the full negotiation only in formations
         where a robot has a deficit. The same commands and certificates as
         :func:`~ccbf_env.cbf.negotiation.own_rows_command` per robot and
-        :func:`collaborative_outcome` per formation."""
+        :func:`collaborative_outcome` per formation, but for ``gamma``: None where the robot's
+        own QP point shows that it has no deficit (:func:`opening_capabilities`)."""
         n, mass, cfg = self.model.n_agents, self.model.mass, self.config
         robots = (formations[:, None] * n + np.arange(n)).ravel()
+        solving = ~rows.zero_admissible.ravel()[robots]
+        commands = own_rows_commands(rows, robots[solving], cfg)
         if self.mode == "collaborative":
-            gammas, deficit = opening_capabilities(rows, robots, cfg)
+            # Each robot's own point (u = 0 where admissible) witnesses its capability.
+            points = np.zeros((robots.size, 2))
+            points[solving] = np.reshape(
+                [cmd.u if cmd.feasible and cmd.fallback is None else (np.nan, np.nan)
+                 for cmd in commands], (-1, 2))
+            gammas, deficit = opening_capabilities(rows, robots, cfg, points)
             if deficit.any():
                 negotiating = np.unique(robots[deficit] // n)
                 for k in negotiating.tolist():
                     outcome = collaborative_outcome(rows.formation(k), cfg, self.states[k].rng)
                     certs.write(k, outcome, mass)
                 settled = ~np.isin(robots // n, negotiating)
-                robots, formations = robots[settled], np.unique(robots[settled] // n)
+                commands = [cmd for cmd, keep in zip(commands, settled[solving], strict=True)
+                            if keep]
                 gammas = [gamma for gamma, keep in zip(gammas, settled, strict=True) if keep]
+                robots, solving = robots[settled], solving[settled]
+                formations = np.unique(robots // n)
             # The negotiation's check round found no deficit: it ends there (§3.3 step 7).
             certs.arrays["rounds_checked"][formations] = 1
             for g, gamma in zip(robots.tolist(), gammas, strict=True):
                 if gamma is not None:
                     certs.arrays["has_gamma"][g // n, g % n] = True
                     certs.arrays["gamma"][g // n, g % n] = gamma
-        robots = robots[~rows.zero_admissible.ravel()[robots]]
-        for g, cmd in zip(robots.tolist(), own_rows_commands(rows, robots, cfg), strict=True):
+        for g, cmd in zip(robots[solving].tolist(), commands, strict=True):
             certs.write_command(g // n, g % n, cmd, mass[g % n])
 
     def _count(self, certs: CertificateArrays, active: NDArray[np.bool_] | None,

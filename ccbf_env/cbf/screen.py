@@ -5,10 +5,12 @@ QP, and the collaborative shield first checks with the capability LP that nobody
 (docs/math.md §3.3 step 1; the paper's passage: every negotiation of the default scenario ends
 there). These functions do exactly that for a list of robots of a :class:`BatchRows` (global
 indices ``k * N + i``), with the same solver calls on the same arrays as a robot's
-:class:`~ccbf_env.cbf.constraints.LocalProblem` would make, so the commands and numbers are
-bit for bit those of :func:`~ccbf_env.cbf.negotiation.negotiate` and
+:class:`~ccbf_env.cbf.constraints.LocalProblem` would make, so the commands are bit for bit
+those of :func:`~ccbf_env.cbf.negotiation.negotiate` and
 :func:`~ccbf_env.cbf.negotiation.own_rows_command`, without building problems, agents or
-message buses. Formations where some robot has a deficit run the full negotiation.
+message buses. One LP is skipped where the negotiation would solve it: a robot whose own QP
+point already keeps every capability row has gamma* >= 0 (no deficit, ``gamma`` None).
+Formations where some robot has a deficit run the full negotiation.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from ccbf_env.cbf.negotiation import (
     qp_with_fallback,
 )
 
+FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 _NO_ROWS = (np.zeros((0, 2)), np.zeros(0))
 
@@ -45,10 +48,16 @@ def own_rows_commands(rows: BatchRows, robots: IntArray, config: ShieldConfig,
 
 
 def opening_capabilities(rows: BatchRows, robots: IntArray, config: ShieldConfig,
-                         ) -> tuple[list[float | None], NDArray[np.bool_]]:
+                         points: FloatArray) -> tuple[list[float | None], NDArray[np.bool_]]:
     """The negotiation's first capability check (§3.3 steps 1-2) of each robot, with nothing
-    shared or committed yet: its gamma* (None where no LP ran or it found no point) and
-    whether it has a deficit (it would send requests, or has nobody to ask)."""
+    shared or committed yet: its gamma* (None where no LP was needed, or it found no point)
+    and whether it has a deficit (it would send requests, or has nobody to ask).
+
+    ``points`` (R, 2): a point of each robot's set (box and own rows), its own-rows command,
+    NaN where it has none. With the recommended LP, a point that keeps every capability row
+    (B u + q >= 0) proves gamma* >= 0, so no LP is solved: the shortcut of
+    :meth:`NegotiatingAgent.capability` (u = 0, q >= 0) for any point of the set.
+    """
     recommended = config.capability_lp == "recommended"
     in_base = config.own_rows_in_base_set
     # NegotiatingAgent.capability's shortcut: gamma* >= min q >= 0 when u = 0 is admissible.
@@ -62,6 +71,9 @@ def opening_capabilities(rows: BatchRows, robots: IntArray, config: ShieldConfig
             gammas.append(None)
             continue
         B, q = rows.capability_rows(g)
+        if recommended and (B @ points[slot] + q).min() >= 0.0:  # False for a NaN point
+            gammas.append(None)
+            continue
         G, h = rows.own_rows(g) if in_base else _NO_ROWS
         found = capability_lp(B, q, G, h, rows.lb[g], rows.ub[g], config)
         if found is None:

@@ -57,10 +57,18 @@ def _per_formation(shield: ShieldBatch):
 
 
 def _assert_same(a: CertificateArrays, b: CertificateArrays):
+    """Equal certificates, except that the screen skips LPs a robot's own point answers: there
+    it reports no gamma where the negotiation's LP found gamma* >= 0 (no deficit)."""
     assert a.arrays.keys() == b.arrays.keys()
-    for name in a.arrays:
+    for name in a.arrays.keys() - {"gamma", "has_gamma"}:
         assert np.array_equal(a.arrays[name], b.arrays[name]), name
     assert a.messages_text == b.messages_text
+    has = a.has_gamma
+    assert not (has & ~b.has_gamma).any()
+    assert np.array_equal(a.gamma[has], b.gamma[has])
+    skipped = b.has_gamma & ~has
+    assert (b.gamma[skipped] >= -1e-9).all()
+    return int(skipped.sum())
 
 
 CONFIGS = {
@@ -79,14 +87,16 @@ def test_screened_shield_equals_per_formation_modes(mode, config, scenario):
     cfg = CONFIGS[config]
     screened = ShieldBatch(make_scenario(scenario), mode, cfg, K)
     reference = _per_formation(ShieldBatch(make_scenario(scenario), mode, cfg, K))
-    negotiated = corrected = 0
+    negotiated = corrected = skipped = 0
     for _, P, V, W in _states(scenario):
         a, b = screened.filter(P, V, W), reference.filter(P, V, W)
-        _assert_same(a.certificates, b.certificates)
+        skipped += _assert_same(a.certificates, b.certificates)
         assert np.array_equal(a.u_applied, b.u_applied)
         negotiated += int((a.certificates.rounds > 0).sum())
         corrected += int((np.abs(a.corrections) > 0).any(axis=2).sum())
     assert corrected > 0  # the rows bind: the screen solved QPs
+    if mode == "collaborative" and config != "paper_literal":
+        assert skipped > 0  # and answered LPs with the robots' own points
     if mode == "collaborative" and scenario == "tow_limit":
         assert negotiated > 0  # and some formations went through the full negotiation
 
@@ -94,13 +104,14 @@ def test_screened_shield_equals_per_formation_modes(mode, config, scenario):
 def test_screen_functions_equal_local_problem_calls():
     cfg = ShieldConfig()
     builder = ConstraintBuilder.from_setting(make_scenario("paper"), cfg)
-    lps = within = 0
+    lps = within = witnessed = 0
     for scen, P, V, W in _states("paper"):
         rows = builder.build_batch(P, V, W)
         n = scen.n_agents
         robots = np.arange(K * n)
-        gammas, deficit = opening_capabilities(rows, robots, cfg)
         commands = own_rows_commands(rows, robots, cfg)
+        points = np.array([cmd.u for cmd in commands])
+        gammas, deficit = opening_capabilities(rows, robots, cfg, points)
         zero_ok = rows.zero_within(ROW_TOL)
         for g in robots.tolist():
             p = rows.formation(g // n).problem(g % n)
@@ -112,10 +123,14 @@ def test_screen_functions_equal_local_problem_calls():
             assert (got.feasible, got.fallback) == (expected.feasible, expected.fallback)
             agent = NegotiatingAgent(p, cfg)
             c_bar = agent.capability()
+            assert deficit[g] == (c_bar is not None and has_deficit(c_bar, c_bar))
+            if (p.B @ got.u + p.q).min() >= 0.0:  # the robot's own point answers the LP
+                assert gammas[g] is None and not deficit[g]
+                witnessed += agent.gamma is not None
+                continue
             assert gammas[g] == agent.gamma
             lps += agent.gamma is not None
-            assert deficit[g] == (c_bar is not None and has_deficit(c_bar, c_bar))
-    assert lps > 0
+    assert lps > 0 and witnessed > 0
 
 
 def test_zero_within_is_the_tolerant_test_of_u_zero():
