@@ -596,8 +596,8 @@ class ShieldBatch:
         commands = own_rows_commands(rows, robots[solving], cfg)
         if self.mode == "collaborative":
             # Each robot's own point (u = 0 where admissible) witnesses its capability.
-            points = np.zeros((robots.size, 2))
-            points[solving] = np.reshape(
+            points = np.zeros(rows.zero_admissible.shape + (2,))
+            points.reshape(-1, 2)[robots[solving]] = np.reshape(
                 [cmd.u if cmd.feasible and cmd.fallback is None else (np.nan, np.nan)
                  for cmd in commands], (-1, 2))
             gammas, deficit = opening_capabilities(rows, robots, cfg, points)

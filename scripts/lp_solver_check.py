@@ -5,7 +5,8 @@ shield preset with the collaborative shield; random states (the paper field with
 and ``scattered_state``) are filtered once each. Every capability and compromise LP the shield
 poses on the way is recorded and solved again by
 
-- ``daqp LP``: daqp with no Hessian, the path the shield uses (``ccbf_env.cbf.qp``);
+- ``daqp LP``: daqp with no Hessian, the path the shield uses (``ccbf_env.cbf.qp``, one LP
+  at a time or a batch's together);
 - ``daqp P=0``: the same LP handed to daqp as a QP with a zero Hessian (the earlier path);
 - ``HiGHS``: ``scipy.optimize.linprog(method="highs")``, the reference.
 
@@ -62,24 +63,38 @@ def highs_lp(A, s, G, h, lb, ub, t_max):
     return ref.status == 0, (-ref.fun if ref.status == 0 else float("nan"))
 
 
+def zero_hessian_lps(problems, lb, ub, t_max, solver):
+    """:func:`zero_hessian_lp` of each problem of a batch (``qp._epigraph_lps``'s form)."""
+    return [zero_hessian_lp(*p, lb[i], ub[i], t_max, solver) for i, p in enumerate(problems)]
+
+
 class Recorder:
-    """Wraps ``qp._epigraph_lp`` (every capability and compromise LP goes through it)."""
+    """Wraps ``qp._epigraph_lp`` and ``qp._epigraph_lps`` (every capability and compromise LP
+    goes through one of them), recording each LP in the one-problem form."""
 
     def __init__(self) -> None:
         self.calls: list[tuple] = []
-        self.real = qp._epigraph_lp
+        self.real = qp._epigraph_lp, qp._epigraph_lps
 
     def __enter__(self) -> Recorder:
+        one, many = self.real
+
         def recording(*args):
-            out = self.real(*args)
+            out = one(*args)
             self.calls.append((args, out))
             return out
 
-        qp._epigraph_lp = recording
+        def recording_many(problems, lb, ub, t_max, solver):
+            out = many(problems, lb, ub, t_max, solver)
+            self.calls += [((*p, lb[i], ub[i], t_max, solver), out[i])
+                           for i, p in enumerate(problems)]
+            return out
+
+        qp._epigraph_lp, qp._epigraph_lps = recording, recording_many
         return self
 
     def __exit__(self, *_exc) -> None:
-        qp._epigraph_lp = self.real
+        qp._epigraph_lp, qp._epigraph_lps = self.real
 
 
 def agreement(calls: list[tuple]) -> dict[str, int]:
@@ -119,11 +134,12 @@ def command_change(preset: str, states: list[tuple]) -> tuple[int, float]:
     changed, largest = 0, 0.0
     for P, V, W in states:
         u_now = now.filter(P, V, W).u_applied
-        qp._epigraph_lp, real = zero_hessian_lp, qp._epigraph_lp
+        real = qp._epigraph_lp, qp._epigraph_lps
+        qp._epigraph_lp, qp._epigraph_lps = zero_hessian_lp, zero_hessian_lps
         try:
             u_before = before.filter(P, V, W).u_applied
         finally:
-            qp._epigraph_lp = real
+            qp._epigraph_lp, qp._epigraph_lps = real
         gap = float(np.abs((u_now - u_before) / scen.mass[:, None]).max())
         changed += gap > 1e-9
         largest = max(largest, gap)

@@ -258,6 +258,15 @@ class BatchRows:
         s = slice(self._bounds[g], self._bounds[g + 1])
         return self._arrays["B"][s], self._arrays["q"][s]
 
+    def capability_at(self, points: FloatArray) -> FloatArray:
+        """(K, N) each robot's smallest capability row B u + q at its point u, ``points``
+        (K, N, 2); ``inf`` for a robot without rows, NaN for a NaN point."""
+        B, u = self._arrays["B"], points.reshape(-1, 2)[self._owner]
+        values = B[:, 0] * u[:, 0] + B[:, 1] * u[:, 1] + self._arrays["q"]
+        # Segment minima as for min_h: the appended inf closes the last segment.
+        minima = np.minimum.reduceat(np.append(values, np.inf), self._bounds[:-1])
+        return np.where(self.n_rows > 0, minima.reshape(self.n_rows.shape), np.inf)
+
     def zero_within(self, tol: float, with_own_rows: bool = True) -> NDArray[np.bool_]:
         """(K, N) u = 0 keeps every robot's box, and with ``with_own_rows`` its own rows, up
         to ``tol``: ``0 >= lb - tol``, ``0 <= ub + tol``, ``0 <= h + tol (1 + |h|)`` for

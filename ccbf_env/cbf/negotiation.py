@@ -28,6 +28,7 @@ U_bar_j    constraint_rows  -          base set ∩ {A_ij u + c_bar_ij >= 0 for 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,7 +37,13 @@ from numpy.typing import NDArray
 from ccbf_env.cbf.config import ShieldConfig
 from ccbf_env.cbf.constraints import LocalProblem
 from ccbf_env.cbf.messages import MessageBus
-from ccbf_env.cbf.qp import least_violation_lp, max_min_lp, min_norm_point
+from ccbf_env.cbf.qp import (
+    QpResult,
+    least_violation_lp,
+    max_min_lp,
+    max_min_lps,
+    min_norm_point,
+)
 
 FloatArray = NDArray[np.float64]
 # A deficit entry below -DEFICIT_TOL * (1 + |c_bar|) triggers a request.
@@ -134,7 +141,22 @@ def capability_lp(B: FloatArray, q: FloatArray, G: FloatArray, h: FloatArray, lb
     the rows (G, h) (§5), q in the LP as ``config.capability_lp`` says; None if the LP found
     no point."""
     q_lp = q if config.capability_lp == "recommended" else np.zeros_like(q)
-    res, gamma = max_min_lp(B, q_lp, G, h, lb, ub, config.solver)
+    return _capability(B, q, *max_min_lp(B, q_lp, G, h, lb, ub, config.solver))
+
+
+def capability_lps(problems: Sequence[tuple[FloatArray, FloatArray, FloatArray, FloatArray]],
+                   lb: FloatArray, ub: FloatArray,
+                   config: ShieldConfig) -> list[tuple[FloatArray, float] | None]:
+    """:func:`capability_lp` of each problem (B, q, G, h) with the box ``lb[i], ub[i]``
+    ((M, 2)), the LPs solved together (:func:`~ccbf_env.cbf.qp.max_min_lps`)."""
+    recommended = config.capability_lp == "recommended"
+    lps = [(B, q if recommended else np.zeros_like(q), G, h) for B, q, G, h in problems]
+    return [_capability(B, q, res, gamma) for (B, q, _, _), (res, gamma)
+            in zip(problems, max_min_lps(lps, lb, ub, config.solver), strict=True)]
+
+
+def _capability(B: FloatArray, q: FloatArray, res: QpResult,
+                gamma: float) -> tuple[FloatArray, float] | None:
     if not res.found:
         return None
     assert res.x is not None

@@ -19,10 +19,16 @@ qpsolvers' own daqp backend does, without its per-call problem checks: measured 
 ``ccbf bench``), ``"qpsolvers-daqp"`` takes the same solver through qpsolvers for QPs,
 ``"quadprog"`` and ``"piqp"`` go through qpsolvers. ``tests/ccbf_env/test_cbf_qp.py`` checks that
 both daqp paths give the same QP solutions.
+
+:func:`min_norm_points` and :func:`max_min_lps` take many problems at once (the robots of a
+batch): each is still solved alone, by the same daqp call on the same arrays, but the bounds
+are laid out and the points checked in one array pass, which is most of the per-call cost of a
+two-variable problem; the results equal those of the one-problem functions (tested).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -93,6 +99,77 @@ def _solve(P: FloatArray | None, c: FloatArray, G: FloatArray, h: FloatArray, lb
     return QpResult("optimal", x=x.clip(lb, ub))
 
 
+def _solve_many(P: FloatArray | None, c: FloatArray, G: FloatArray, h: FloatArray,
+                bounds: NDArray[np.intp], lb: FloatArray, ub: FloatArray,
+                solver: str) -> list[QpResult]:
+    """:func:`_solve` of M problems sharing ``P`` and ``c``: problem i has the rows
+    ``G[bounds[i]:bounds[i + 1]]`` and the box ``lb[i], ub[i]`` ((M, n) arrays).
+
+    Each is solved alone. With daqp direct the bounds of all are laid out at once and the
+    points are checked in one array pass, the checks of :func:`_solve` (the tests hold the two
+    equal); other solvers go through :func:`_solve` one problem at a time.
+    """
+    M, n = lb.shape
+    if solver != "daqp":
+        return [_solve(P, c, G[bounds[i]:bounds[i + 1]], h[bounds[i]:bounds[i + 1]], lb[i],
+                       ub[i], solver) for i in range(M)]
+    X = np.full((M, n), np.nan)
+    failed: dict[int, QpResult] = {}
+    _daqp_many(P, c, G, h, bounds, lb, ub, X, failed)
+    for i in np.flatnonzero(~np.isfinite(X).all(axis=1)).tolist():
+        failed.setdefault(i, QpResult("error", message=f"{solver} returned a non-finite or "
+                                                        "mis-shaped point"))
+    viol = np.maximum(lb - X, X - ub).max(axis=1)
+    counts = bounds[1:] - bounds[:-1]
+    if G.shape[0]:
+        owner = np.repeat(np.arange(M), counts)
+        scaled = ((G * X[owner]).sum(axis=1) - h) / (1.0 + np.abs(h))
+        rowful = counts > 0
+        viol[rowful] = np.maximum(viol[rowful], np.maximum.reduceat(scaled, bounds[:-1][rowful]))
+    for i in np.flatnonzero(viol > FEASIBILITY_TOL).tolist():
+        failed.setdefault(i, QpResult("error", message=f"{solver} returned a point violating a "
+                                                        f"row by {viol[i]:.2e}"))
+    # The box is the actuator limit: a solver's tolerance must not push a command past it.
+    X = X.clip(lb, ub)
+    return [failed[i] if i in failed else QpResult("optimal", x=X[i]) for i in range(M)]
+
+
+def _daqp_many(P: FloatArray | None, c: FloatArray, G: FloatArray, h: FloatArray,
+               bounds: NDArray[np.intp], lb: FloatArray, ub: FloatArray, X: FloatArray,
+               failed: dict[int, QpResult]) -> None:
+    """One daqp call per problem (box bounds first, then its rows: daqp's convention), the
+    bounds of all of them laid out in one pass; points into ``X``, the others into ``failed``.
+    daqp leaves its inputs as they were (``tests/ccbf_env/test_cbf_qp.py``), so the problems
+    share ``P``, ``c`` and one array of each kind."""
+    M, n = lb.shape
+    counts = bounds[1:] - bounds[:-1]
+    starts = np.zeros(M + 1, dtype=np.intp)
+    np.cumsum(counts + n, out=starts[1:])
+    upper = np.empty(starts[-1])
+    lower = np.empty(starts[-1])
+    box = starts[:-1, None] + np.arange(n)
+    upper[box] = np.minimum(ub, _DAQP_INF)
+    lower[box] = np.maximum(lb, -_DAQP_INF)
+    if G.shape[0]:
+        rows = np.arange(G.shape[0]) + n * (np.repeat(np.arange(M), counts) + 1)
+        upper[rows] = h
+        lower[rows] = -_DAQP_INF
+    sense = np.zeros(starts[-1], dtype=np.intc)
+    for i, (first, last, start, stop) in enumerate(zip(bounds[:-1].tolist(), bounds[1:].tolist(),
+                                                       starts[:-1].tolist(), starts[1:].tolist(),
+                                                       strict=True)):
+        try:
+            x, _, exitflag, _ = daqp.solve(P, c, G[first:last], upper[start:stop],
+                                           lower[start:stop], sense[start:stop])
+        except Exception as exc:  # backend faults become a reported status, never a crash
+            failed[i] = QpResult("error", message=f"daqp raised {type(exc).__name__}: {exc}")
+            continue
+        if exitflag > 0:
+            X[i] = x
+        else:
+            failed[i] = QpResult("infeasible", message="daqp found no solution")
+
+
 def _epigraph_lp(A: FloatArray, s: FloatArray, G: FloatArray, h: FloatArray, lb: FloatArray,
                  ub: FloatArray, t_max: float, solver: str) -> tuple[QpResult, float]:
     """max t s.t. t <= A u + s (rowwise), G u <= h, lb <= u <= ub, t <= t_max; x = (t, u)."""
@@ -113,6 +190,51 @@ def _epigraph_lp(A: FloatArray, s: FloatArray, G: FloatArray, h: FloatArray, lb:
         return res, float("nan")
     assert res.x is not None
     return QpResult("optimal", x=res.x[1:]), float(res.x[0])
+
+
+def _epigraph_lps(problems: Sequence[tuple[FloatArray, FloatArray, FloatArray, FloatArray]],
+                  lb: FloatArray, ub: FloatArray, t_max: float,
+                  solver: str) -> list[tuple[QpResult, float]]:
+    """For each problem (A, s, G, h) with its box ``lb[i], ub[i]``: max t s.t. t <= A u + s
+    (rowwise), G u <= h, lb <= u <= ub, t <= t_max; x = (t, u). Results for u, and t (nan
+    unless found)."""
+    M, n = lb.shape
+    blocks: list[FloatArray] = []
+    rhs: list[FloatArray] = []
+    sizes = []
+    bounds = np.zeros(M + 1, dtype=np.intp)
+    for i, (A, s, G, h) in enumerate(problems):
+        blocks += (A, G)
+        rhs += (s, h)
+        sizes += (A.shape[0], G.shape[0])
+        bounds[i + 1] = bounds[i] + A.shape[0] + G.shape[0]
+    rows = np.concatenate(blocks) if blocks else np.zeros((0, n))
+    epigraph = np.repeat(np.tile([1.0, 0.0], M), sizes)  # 1 on the rows t <= A u + s
+    G_lp = np.empty((rows.shape[0], n + 1))
+    G_lp[:, 0] = epigraph
+    G_lp[:, 1:] = np.where(epigraph[:, None] > 0.0, -rows, rows)
+    lb_lp = np.empty((M, n + 1))
+    ub_lp = np.empty((M, n + 1))
+    lb_lp[:, 0], ub_lp[:, 0] = -np.inf, t_max
+    lb_lp[:, 1:], ub_lp[:, 1:] = lb, ub
+    c = np.zeros(n + 1)
+    c[0] = -1.0
+    results = _solve_many(None, c, G_lp, np.concatenate(rhs) if rhs else np.zeros(0), bounds,
+                          lb_lp, ub_lp, _lp_solver(solver))
+    return [(QpResult("optimal", x=res.x[1:]), float(res.x[0])) if res.x is not None
+            else (res, float("nan")) for res in results]
+
+
+def min_norm_points(problems: Sequence[tuple[FloatArray, FloatArray]], lb: FloatArray,
+                    ub: FloatArray, solver: str = "daqp") -> list[QpResult]:
+    """:func:`min_norm_point` of each problem (G, h) with the box ``lb[i], ub[i]`` ((M, n)):
+    each solved alone, the same results, with the per-call work shared."""
+    M, n = lb.shape
+    bounds = np.zeros(M + 1, dtype=np.intp)
+    np.cumsum([G.shape[0] for G, _ in problems], out=bounds[1:])
+    G_all = np.concatenate([G for G, _ in problems]) if M else np.zeros((0, n))
+    h_all = np.concatenate([h for _, h in problems]) if M else np.zeros(0)
+    return _solve_many(np.eye(n), np.zeros(n), G_all, h_all, bounds, lb, ub, solver)
 
 
 def min_norm_point(G: FloatArray, h: FloatArray, lb: FloatArray, ub: FloatArray,
@@ -143,6 +265,14 @@ def max_min_lp(B: FloatArray, q: FloatArray, G: FloatArray, h: FloatArray, lb: F
     (x = u*) and gamma* (nan unless found).
     """
     return _epigraph_lp(B, q, G, h, lb, ub, np.inf, solver)
+
+
+def max_min_lps(problems: Sequence[tuple[FloatArray, FloatArray, FloatArray, FloatArray]],
+                lb: FloatArray, ub: FloatArray,
+                solver: str = "daqp") -> list[tuple[QpResult, float]]:
+    """:func:`max_min_lp` of each problem (B, q, G, h) with the box ``lb[i], ub[i]``
+    ((M, n)): each solved alone, the same results, with the per-call work shared."""
+    return _epigraph_lps(problems, lb, ub, np.inf, solver)
 
 
 def least_violation_lp(A: FloatArray, s: FloatArray, G: FloatArray, h: FloatArray,

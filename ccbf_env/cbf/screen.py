@@ -23,10 +23,11 @@ from ccbf_env.cbf.constraints import BatchRows
 from ccbf_env.cbf.negotiation import (
     ROW_TOL,
     FinalCommand,
-    capability_lp,
+    capability_lps,
     has_deficit,
     qp_with_fallback,
 )
+from ccbf_env.cbf.qp import min_norm_points
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
@@ -35,15 +36,24 @@ _NO_ROWS = (np.zeros((0, 2)), np.zeros(0))
 
 def own_rows_commands(rows: BatchRows, robots: IntArray, config: ShieldConfig,
                       ) -> list[FinalCommand]:
-    """Each robot's command over its box and own rows (:func:`own_rows_command`)."""
+    """Each robot's command over its box and own rows (:func:`own_rows_command`), the QPs
+    solved together (:func:`~ccbf_env.cbf.qp.min_norm_points`)."""
     zero_ok = (rows.zero_admissible | rows.zero_within(ROW_TOL)).ravel()
+    solving = [g for g in robots.tolist() if not zero_ok[g]]
+    problems = [rows.own_rows(g) for g in solving]
+    results = iter(min_norm_points(problems, rows.lb[solving], rows.ub[solving], config.solver))
+    solved = iter(problems)
     commands = []
     for g in robots.tolist():
         if zero_ok[g]:
             commands.append(FinalCommand(np.zeros(2), True, None))
             continue
-        G, h = rows.own_rows(g)
-        commands.append(qp_with_fallback(G, h, G, h, rows.lb[g], rows.ub[g], config))
+        res, (G, h) = next(results), next(solved)
+        if res.found:
+            assert res.x is not None
+            commands.append(FinalCommand(res.x, True, None))
+        else:  # the fallback chain, from the failed QP on
+            commands.append(qp_with_fallback(G, h, G, h, rows.lb[g], rows.ub[g], config))
     return commands
 
 
@@ -53,33 +63,29 @@ def opening_capabilities(rows: BatchRows, robots: IntArray, config: ShieldConfig
     shared or committed yet: its gamma* (None where no LP was needed, or it found no point)
     and whether it has a deficit (it would send requests, or has nobody to ask).
 
-    ``points`` (R, 2): a point of each robot's set (box and own rows), its own-rows command,
-    NaN where it has none. With the recommended LP, a point that keeps every capability row
-    (B u + q >= 0) proves gamma* >= 0, so no LP is solved: the shortcut of
+    ``points`` (K, N, 2): a point of each robot's set (box and own rows), its own-rows
+    command, NaN where it has none. With the recommended LP, a point that keeps every
+    capability row (B u + q >= 0) proves gamma* >= 0, so no LP is solved: the shortcut of
     :meth:`NegotiatingAgent.capability` (u = 0, q >= 0) for any point of the set.
     """
-    recommended = config.capability_lp == "recommended"
     in_base = config.own_rows_in_base_set
-    # NegotiatingAgent.capability's shortcut: gamma* >= min q >= 0 when u = 0 is admissible.
-    shortcut = (rows.q_nonnegative & (rows.zero_admissible | rows.zero_within(ROW_TOL, in_base))
-                ).ravel() & recommended
-    n_rows = rows.n_rows.ravel()
-    gammas: list[float | None] = []
+    needs_lp = rows.n_rows > 0
+    if config.capability_lp == "recommended":
+        # NegotiatingAgent.capability's shortcut: gamma* >= min q >= 0 when u = 0 is
+        # admissible; and its generalisation to the robot's own point (NaN: not a witness).
+        needs_lp &= ~(rows.q_nonnegative
+                      & (rows.zero_admissible | rows.zero_within(ROW_TOL, in_base)))
+        needs_lp &= ~(rows.capability_at(points) >= 0.0)
+    slots = np.flatnonzero(needs_lp.ravel()[robots])
+    lp_robots = robots[slots]
+    lps = [(*rows.capability_rows(g), *(rows.own_rows(g) if in_base else _NO_ROWS))
+           for g in lp_robots.tolist()]
+    gammas: list[float | None] = [None] * robots.size
     deficit = np.zeros(robots.size, bool)
-    for slot, g in enumerate(robots.tolist()):
-        if n_rows[g] == 0 or shortcut[g]:
-            gammas.append(None)
-            continue
-        B, q = rows.capability_rows(g)
-        if recommended and (B @ points[slot] + q).min() >= 0.0:  # False for a NaN point
-            gammas.append(None)
-            continue
-        G, h = rows.own_rows(g) if in_base else _NO_ROWS
-        found = capability_lp(B, q, G, h, rows.lb[g], rows.ub[g], config)
-        if found is None:
-            gammas.append(None)
-            continue
-        c_bar, gamma = found
-        gammas.append(gamma)
-        deficit[slot] = has_deficit(c_bar, c_bar)
+    for slot, found in zip(slots.tolist(),
+                           capability_lps(lps, rows.lb[lp_robots], rows.ub[lp_robots], config),
+                           strict=True):
+        if found is not None:
+            c_bar, gammas[slot] = found
+            deficit[slot] = has_deficit(c_bar, c_bar)
     return gammas, deficit

@@ -11,7 +11,13 @@ from scipy.optimize import linprog
 from ccbf_env import SafetyShield
 from ccbf_env.cbf import negotiation
 from ccbf_env.cbf.constraints import ConstraintBuilder
-from ccbf_env.cbf.qp import least_violation_lp, max_min_lp, min_norm_point
+from ccbf_env.cbf.qp import (
+    least_violation_lp,
+    max_min_lp,
+    max_min_lps,
+    min_norm_point,
+    min_norm_points,
+)
 from ccbf_env.random_states import paper_field_state, scattered_state
 from ccbf_env.shield import resolve_config
 
@@ -232,3 +238,104 @@ def test_lps_reach_daqp_without_a_hessian(monkeypatch, solver):
     res_lv, _ = least_violation_lp(B, -np.ones(2), np.zeros((0, 2)), np.zeros(0), BOX_LB, BOX_UB,
                                    solver)
     assert res.found and res_lv.found and hessians == [None, None]
+
+
+def _random_problems(rng, count):
+    """Boxes and row blocks of every size from 0 rows up; some feasible, some not."""
+    problems, lbs, ubs = [], [], []
+    for i in range(count):
+        G, h = random_rows(rng, int(rng.integers(0, 9)))
+        if i % 3:
+            h = G @ rng.uniform(-10, 10, size=2) + np.abs(h) * 0.01
+        B, q = random_rows(rng, int(rng.integers(1, 6)))
+        centre = rng.uniform(-5, 5, size=2)
+        problems.append((B, q, G, h))
+        lbs.append(centre - 15.0)
+        ubs.append(centre + 15.0)
+    return problems, np.array(lbs), np.array(ubs)
+
+
+def _same(a, b):
+    assert (a.status, a.message) == (b.status, b.message)
+    assert (a.x is None and b.x is None) or np.array_equal(a.x, b.x)
+
+
+@pytest.mark.parametrize("solver", ["daqp", "quadprog"])
+def test_batched_solves_equal_one_problem_solves(solver):
+    rng = np.random.default_rng(11)
+    problems, lb, ub = _random_problems(rng, 60)
+    qps = min_norm_points([(G, h) for _, _, G, h in problems], lb, ub, solver)
+    lps = max_min_lps(problems, lb, ub, solver)
+    statuses = set()
+    for i, (B, q, G, h) in enumerate(problems):
+        _same(qps[i], min_norm_point(G, h, lb[i], ub[i], solver))
+        res, gamma = max_min_lp(B, q, G, h, lb[i], ub[i], solver)
+        _same(lps[i][0], res)
+        assert lps[i][1] == gamma or (np.isnan(gamma) and np.isnan(lps[i][1]))
+        statuses.add(res.status)
+    assert statuses == {"optimal", "infeasible"}
+    assert min_norm_points([], np.zeros((0, 2)), np.zeros((0, 2))) == []
+
+
+def test_batched_solves_report_backend_faults_as_one_problem_solves(monkeypatch):
+    rng = np.random.default_rng(12)
+    problems, lb, ub = _random_problems(rng, 12)
+    rows = [(G, h) for _, _, G, h in problems]
+    real = daqp.solve
+    calls = []
+
+    def faulty(*args):
+        calls.append(None)
+        kind = len(calls) % 4
+        if kind == 1:
+            raise RuntimeError("segfault-ish")
+        x, f, flag, info = real(*args)
+        if kind == 2 and flag > 0:
+            return np.full_like(x, np.nan), f, flag, info
+        if kind == 3 and flag > 0:
+            return x + 40.0, f, flag, info  # past the box
+        return x, f, flag, info
+
+    monkeypatch.setattr(daqp, "solve", faulty)
+    batched = min_norm_points(rows, lb, ub)
+    calls.clear()
+    single = [min_norm_point(G, h, lb[i], ub[i]) for i, (G, h) in enumerate(rows)]
+    for a, b in zip(batched, single, strict=True):
+        _same(a, b)
+    assert {r.status for r in batched} >= {"error", "optimal"}
+    assert any("segfault-ish" in r.message for r in batched)
+    assert any("violating" in r.message for r in batched)
+
+
+def test_daqp_leaves_its_inputs_as_they_were():
+    # The batched solves share P, c and one array of bounds between daqp calls.
+    rng = np.random.default_rng(13)
+    problems, lb, ub = _random_problems(rng, 40)
+    active = 0
+    for (B, q, G, h), lo, up in zip(problems, lb, ub, strict=True):
+        free = np.full(len(q) + len(h), -1e30)
+        qp_call = (np.eye(2), np.zeros(2), G, np.concatenate([up, h]),
+                   np.concatenate([lo, free[:len(h)]]))
+        epigraph = np.vstack([np.column_stack([np.ones(len(q)), -B]),
+                              np.column_stack([np.zeros(len(h)), G])])
+        lp_call = (None, np.array([-1.0, 0.0, 0.0]), epigraph, np.concatenate([[1e30], up, q, h]),
+                   np.concatenate([[-1e30], lo, free]))
+        for call in (qp_call, lp_call):
+            args = (*call, np.zeros(call[3].size, dtype=np.intc))
+            before = [None if a is None else a.copy() for a in args]
+            _, _, flag, info = daqp.solve(*args)
+            active += flag > 0 and bool((np.asarray(info["lam"]) != 0).any())
+            assert all(a is b or np.array_equal(a, b) for a, b in zip(args, before, strict=True))
+    assert active > 10
+
+
+def test_batched_points_are_clipped_into_the_box(monkeypatch):
+    # A point past the box by less than the feasibility tolerance is accepted, then clipped.
+    monkeypatch.setattr(daqp, "solve", lambda P, c, A, upper, lower, sense:
+                        (upper[:2] + 5e-8, 0.0, 1, {}))
+    lb, ub = np.array([[-1.0, -2.0], [0.0, 0.0]]), np.array([[1.0, 2.0], [3.0, 4.0]])
+    no_rows = (np.zeros((0, 2)), np.zeros(0))
+    batched = min_norm_points([no_rows, no_rows], lb, ub)
+    for i, res in enumerate(batched):
+        _same(res, min_norm_point(*no_rows, lb[i], ub[i]))
+        assert res.found and np.array_equal(res.x, ub[i])
