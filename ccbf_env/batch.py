@@ -129,22 +129,109 @@ def observation_bounds(scenario: Scenario, n_neighbors: int,
     return np.asarray(low, dtype=np.float32), np.asarray(high, dtype=np.float32)
 
 
-def _nearest_slots(dist_sq: FloatArray, sensing_radius: float | None,
-                   k: int) -> tuple[NDArray[np.intp], NDArray[np.bool_]]:
-    """Indices (N, k') of the k' = min(k, columns) nearest sensed columns per row and a mask.
-
-    ``dist_sq`` holds squared distances, ``inf`` for columns that can never be sensed.
-    """
-    if sensing_radius is None:
-        keys = dist_sq
-        sensed = np.isfinite(dist_sq)
-    else:
-        sensed = dist_sq <= sensing_radius * sensing_radius  # inf is never within it
-        keys = np.where(sensed, dist_sq, np.inf)
+def _slot_index(keys: FloatArray, slots: int, row_start: NDArray[np.intp],
+                padding: int) -> NDArray[np.intp]:
+    """Rows of a feature table for the ``slots`` nearest sensed columns of each row of
+    ``keys`` (squared distances, ``inf`` where not sensed): row ``row_start + column``, or
+    ``padding`` (the table's all-zero row) where the column is not sensed."""
     # Ties in index order, as :func:`ccbf_env.cbf.sensing.nearest_within` breaks them.
-    order = np.argsort(keys, axis=1, kind="stable")[:, :k]
-    rows, columns = keys.shape
-    return order, sensed.ravel()[order + (np.arange(rows) * columns)[:, None]]
+    rows = keys.argsort(axis=1, kind="stable")[:, :slots] + row_start
+    # NaN and inf keys (never sensed) fail the comparison.
+    return np.where(keys.take(rows) < np.inf, rows, padding)
+
+
+class ObservationBuilder:
+    """:func:`batch_observations` for K formations of one scenario and one layout, with what
+    does not change between steps (index arrays, the obstacle features) built once: the
+    batched core calls it every step.
+
+    Each slot is gathered from a table with one row per (robot, neighbour) or (robot,
+    obstacle) pair, its features in slot order, and one extra all-zero row that the padding
+    slots gather (exact +0.0, sign bits included).
+    """
+
+    def __init__(self, scenario: Scenario, n_formations: int, n_neighbors: int,
+                 n_obstacles: int) -> None:
+        self.scenario = scenario
+        self.layout = layout = ObservationLayout(n_neighbors, n_obstacles)
+        n, m = scenario.n_agents, scenario.n_obstacles
+        self.shape = (n_formations, n, layout.size)
+        robots = n_formations * n
+        # The layout's slices, read once (properties).
+        self._neighbors, self._obstacles = layout.neighbors, layout.obstacles
+        self._correction = layout.correction
+        self._tree = n_formations == 1 and n * (n + m) > DENSE_MAX_PAIRS  # sensing.py's k-d trees
+        radius = scenario.sensing_radius
+        self._radius_sq = None if radius is None else radius * radius
+        robot = np.arange(robots)
+        self._own_pair = robot * n + robot % n  # (i, i) in the flat (K N, N) distances
+        self._robot_rows, self._obstacle_rows = (robot * n)[:, None], (robot * m)[:, None]
+        self._neighbor_slots, self._obstacle_slots = min(n_neighbors, n), min(n_obstacles, m)
+        # Neighbour table: p_j - p_i, v_j - v_i (written per call), mask 1; the zero row last.
+        self._neighbor_table = np.zeros((robots * n + 1, layout.NEIGHBOR_FEATURES))
+        self._neighbor_table[:-1, 4] = 1.0
+        # Obstacle table: p_o - p_i (written per call), r_io, mask 1; the zero row last.
+        self._obstacle_table = np.zeros((robots * m + 1, layout.OBSTACLE_FEATURES))
+        self._obstacle_table[:-1, 2] = np.tile(scenario.obstacles[:, 2], robots)
+        self._obstacle_table[:-1, 3] = 1.0
+        self._obstacle_xy = np.ascontiguousarray(scenario.obstacles[None, :, :2])
+
+    def __call__(self, positions: FloatArray, velocities: FloatArray,
+                 scaled_corrections: FloatArray) -> NDArray[np.float32]:
+        """(K, N, D) float32 observations (a new array) of states (K, N, 2) [m], [m/s] and the
+        last corrections / u_max (K, N, 2)."""
+        scenario, layout = self.scenario, self.layout
+        robots = self.shape[0] * self.shape[1]
+        obs = np.zeros((robots, layout.size), dtype=np.float32)  # float64 values cast on write
+        P, V = positions.reshape(robots, 2), velocities.reshape(robots, 2)
+        obs[:, layout.VELOCITY] = V
+        if scenario.goal is not None:
+            obs[:, layout.GOAL_VECTOR] = scenario.goal - P
+        if self._tree:
+            _fill_tree_observation_slots(obs, layout, P, V, scenario)
+        else:
+            if self._neighbor_slots:
+                self._fill_neighbors(obs, positions, velocities)
+            if self._obstacle_slots:
+                self._fill_obstacles(obs, P)
+        obs[:, self._correction] = scaled_corrections.reshape(robots, 2)
+        return obs.reshape(self.shape)
+
+    def _keys(self, offsets: FloatArray) -> FloatArray:
+        """(..., 2) offsets to squared distances, ``inf`` beyond the sensing radius."""
+        square = offsets * offsets
+        dist_sq = square[..., 0] + square[..., 1]  # dx * dx + dy * dy, as sensing.py
+        if self._radius_sq is None:
+            return dist_sq
+        return np.where(dist_sq <= self._radius_sq, dist_sq, np.inf)
+
+    def _fill_neighbors(self, obs: NDArray[np.float32], positions: FloatArray,
+                        velocities: FloatArray) -> None:
+        layout = self.layout
+        robots, n = obs.shape[0], self.shape[1]
+        table = self._neighbor_table.copy()
+        pairs = table[:-1].reshape(self.shape[0], n, n, layout.NEIGHBOR_FEATURES)
+        # pairs[k, i, j] = robot j's state minus robot i's, within each formation.
+        np.subtract(positions[:, None], positions[:, :, None], out=pairs[..., 0:2])
+        np.subtract(velocities[:, None], velocities[:, :, None], out=pairs[..., 2:4])
+        keys = self._keys(pairs[..., 0:2]).reshape(robots, n)
+        keys.reshape(-1)[self._own_pair] = np.inf  # not oneself
+        rows = _slot_index(keys, self._neighbor_slots, self._robot_rows, table.shape[0] - 1)
+        block = obs[:, self._neighbors].reshape(robots, layout.n_neighbors,
+                                                layout.NEIGHBOR_FEATURES)
+        block[:, :self._neighbor_slots] = table.take(rows, axis=0)
+
+    def _fill_obstacles(self, obs: NDArray[np.float32], P: FloatArray) -> None:
+        layout = self.layout
+        robots, m = obs.shape[0], self._obstacle_xy.shape[1]
+        table = self._obstacle_table.copy()
+        pairs = table[:-1].reshape(robots, m, layout.OBSTACLE_FEATURES)
+        np.subtract(self._obstacle_xy, P[:, None], out=pairs[..., 0:2])
+        keys = self._keys(pairs[..., 0:2])
+        rows = _slot_index(keys, self._obstacle_slots, self._obstacle_rows, table.shape[0] - 1)
+        block = obs[:, self._obstacles].reshape(robots, layout.n_obstacles,
+                                                layout.OBSTACLE_FEATURES)
+        block[:, :self._obstacle_slots] = table.take(rows, axis=0)
 
 
 def batch_observations(positions: FloatArray, velocities: FloatArray, scenario: Scenario,
@@ -160,59 +247,8 @@ def batch_observations(positions: FloatArray, velocities: FloatArray, scenario: 
     scaled_corrections : (K, N, 2) last safety correction divided by ``u_max``.
     n_neighbors, n_obstacles : slots k for robots and for obstacles (zero-padded).
     """
-    n_formations, n = positions.shape[:2]
-    robots = n_formations * n
-    layout = ObservationLayout(n_neighbors, n_obstacles)
-    obs = np.zeros((robots, layout.size), dtype=np.float32)  # float64 values cast on write
-    P, V = positions.reshape(robots, 2), velocities.reshape(robots, 2)
-    obs[:, layout.VELOCITY] = V
-    if scenario.goal is not None:
-        obs[:, layout.GOAL_VECTOR] = scenario.goal - P
-    if n_formations == 1 and n * (n + scenario.n_obstacles) > DENSE_MAX_PAIRS:
-        # One large formation: sensing.py's k-d trees (the same slots as the dense pass).
-        _fill_tree_observation_slots(obs, layout, P, V, scenario)
-    else:
-        _fill_dense_observation_slots(obs, layout, positions, V, scenario)
-    obs[:, layout.correction] = scaled_corrections.reshape(robots, 2)
-    return obs.reshape(n_formations, n, layout.size)
-
-
-def _fill_dense_observation_slots(obs: NDArray[np.float32], layout: ObservationLayout,
-                                  positions: FloatArray, V: FloatArray,
-                                  scenario: Scenario) -> None:
-    """The neighbour and obstacle slots of K formations' observations (rows of ``obs``,
-    formation-major), from dense distances within each formation."""
-    n_formations, n = positions.shape[:2]
-    robots, m = n_formations * n, scenario.n_obstacles
-    robot = np.arange(robots)[:, None]
-    P = positions.reshape(robots, 2)
-    if layout.n_neighbors:
-        # Per-axis (K, N, N) offsets p_j - p_i within each formation, as (K N, N) rows.
-        dx = (positions[:, None, :, 0] - positions[:, :, 0:1]).reshape(robots, n)
-        dy = (positions[:, None, :, 1] - positions[:, :, 1:2]).reshape(robots, n)
-        dist_sq = dx * dx + dy * dy
-        dist_sq.ravel()[robot[:, 0] * n + robot[:, 0] % n] = np.inf  # not oneself
-        order, mask = _nearest_slots(dist_sq, scenario.sensing_radius, layout.n_neighbors)
-        slots, flat = order.shape[1], robot * n + order
-        block = obs[:, layout.neighbors].reshape(robots, layout.n_neighbors,
-                                                 layout.NEIGHBOR_FEATURES)
-        block[:, :slots, 0] = np.where(mask, dx.ravel()[flat], 0.0)
-        block[:, :slots, 1] = np.where(mask, dy.ravel()[flat], 0.0)
-        first = robot - robot % n  # each robot's formation's robot 0
-        block[:, :slots, 2:4] = np.where(mask[..., None], V[first + order] - V[:, None, :], 0.0)
-        block[:, :slots, 4] = mask
-    if layout.n_obstacles and m:
-        dx = scenario.obstacles[None, :, 0] - P[:, 0:1]  # p_o - p_i, per axis
-        dy = scenario.obstacles[None, :, 1] - P[:, 1:2]
-        order, mask = _nearest_slots(dx * dx + dy * dy, scenario.sensing_radius,
-                                     layout.n_obstacles)
-        slots, flat = order.shape[1], robot * m + order
-        block = obs[:, layout.obstacles].reshape(robots, layout.n_obstacles,
-                                                 layout.OBSTACLE_FEATURES)
-        block[:, :slots, 0] = np.where(mask, dx.ravel()[flat], 0.0)
-        block[:, :slots, 1] = np.where(mask, dy.ravel()[flat], 0.0)
-        block[:, :slots, 2] = np.where(mask, scenario.obstacles[order, 2], 0.0)
-        block[:, :slots, 3] = mask
+    builder = ObservationBuilder(scenario, positions.shape[0], n_neighbors, n_obstacles)
+    return builder(positions, velocities, scaled_corrections)
 
 
 def _fill_tree_observation_slots(obs: NDArray[np.float32], layout: ObservationLayout, P: FloatArray,
@@ -355,6 +391,8 @@ class FormationBatch:
         k, n = shield.n_formations, scenario.n_agents
         self.n_formations = k
         self._edges = np.nonzero(np.triu(scenario.graph))
+        self._observe = ObservationBuilder(scenario, k, self.n_obs_neighbors,
+                                           self.n_obs_obstacles)
         self.np_random: list[np.random.Generator | None] = [None] * k
         self.physics = WorldBatch(scenario, [FormationWorld(scenario) for _ in range(k)])
         self.u_nominal = np.zeros((k, n, 2))
@@ -476,9 +514,7 @@ class FormationBatch:
 
     def observations(self) -> NDArray[np.float32]:
         """(K, N, D) float32 observations of the current states."""
-        return batch_observations(self.positions, self.velocities, self.scenario,
-                                  self.scaled_corrections, self.n_obs_neighbors,
-                                  self.n_obs_obstacles)
+        return self._observe(self.positions, self.velocities, self.scaled_corrections)
 
     def frames(self) -> list[NDArray[np.uint8]]:
         """One (H, W, 3) frame per formation (the ``render`` extra; the renderer is made on
