@@ -44,6 +44,7 @@ from __future__ import annotations
 import time
 import warnings
 from dataclasses import dataclass, field, fields
+from operator import itemgetter
 from typing import Any, Literal
 
 import numpy as np
@@ -277,18 +278,38 @@ class CertificateArrays:
         ints = np.zeros((len(_INT_FIELDS), *shape), np.int64)
         floats = np.zeros((len(FLAT_OPTIONAL), *shape))
         self._blocks = (bools, ints, floats)
-        self.arrays: dict[str, NDArray[Any]] = {}
-        for names, block in zip((_BOOL_FIELDS, _INT_FIELDS, FLAT_OPTIONAL), self._blocks,
-                                strict=True):
-            self.arrays.update(zip(names, block, strict=True))
-        self.arrays["correction"] = np.zeros((*shape, 2))
+        self._correction = np.zeros((*shape, 2))
+        self._arrays: dict[str, NDArray[Any]] | None = None
         self.messages_text: dict[tuple[int, int], str] = {}
         #: (field, k, i) -> a ``termination`` or ``fallback`` string with no code (UNKNOWN_CODE).
         self.custom_text: dict[tuple[str, int, int], str] = {}
 
+    @classmethod
+    def unfiltered(cls, shape: tuple[int, int]) -> CertificateArrays:
+        """The ``"none"`` mode's certificates: nothing certified, termination ``"none"``."""
+        out = cls("none", shape)
+        bools, ints, _ = out._blocks
+        bools[: len(_FLAGS)] = False
+        ints[_INT_FIELDS.index("termination")] = _code("termination", "none")
+        return out
+
+    @property
+    def arrays(self) -> dict[str, NDArray[Any]]:
+        """Every field's array by name (views of the blocks; made on first use, as a step's
+        infos may never read them)."""
+        if self._arrays is None:
+            self._arrays = {}
+            for names, block in zip((_BOOL_FIELDS, _INT_FIELDS, FLAT_OPTIONAL), self._blocks,
+                                    strict=True):
+                self._arrays.update(zip(names, block, strict=True))
+            self._arrays["correction"] = self._correction
+        return self._arrays
+
     def __getattr__(self, name: str) -> NDArray[Any]:
+        if name.startswith("_"):  # not a field (and no recursion before __init__ ran)
+            raise AttributeError(name)
         try:
-            return self.__dict__["arrays"][name]
+            return self.arrays[name]
         except KeyError:
             raise AttributeError(name) from None
 
@@ -338,21 +359,22 @@ class CertificateArrays:
 
     def dicts(self, k: int) -> list[dict[str, Any]]:
         """Formation k's certificates as the dicts of :meth:`Certificate.to_dict`."""
-        bools, ints, floats = (block[:, k].tolist() for block in self._blocks)
-        columns = dict(zip(_BOOL_FIELDS, bools, strict=True))
-        columns.update(zip(_INT_FIELDS, ints, strict=True))
-        for name in ("termination", "fallback"):
-            codes = FLAT_CODES[name]
-            columns[name] = [codes[c] if c >= 0 else self.custom_text.get((name, k, i))
-                             for i, c in enumerate(columns[name])]
-        for name, values in zip(FLAT_OPTIONAL, floats, strict=True):
-            columns[name] = [v if has else None
-                             for v, has in zip(values, columns[f"has_{name}"], strict=True)]
-        n = len(columns["certified"])
-        columns["mode"] = [self.mode] * n
-        columns["correction"] = list(self.arrays["correction"][k].copy())
-        columns["message"] = [self.messages_text.get((k, i), "") for i in range(n)]
-        return [{name: columns[name][i] for name in CERTIFICATE_FIELDS} for i in range(n)]
+        bools, ints, floats = (block[:, k].T.tolist() for block in self._blocks)  # per robot
+        corrections = self._correction[k].copy()
+        out = []
+        for i, row in enumerate(zip(bools, ints, floats, strict=True)):
+            # One robot's values in _ROW_FIELDS order, decoded, then picked in field order.
+            values = [self.mode, *row[0], *row[1], *row[2], corrections[i],
+                      self.messages_text.get((k, i), "")]
+            for name, at in _ROW_CODES:
+                code = values[at]
+                values[at] = (FLAT_CODES[name][code] if code >= 0
+                              else self.custom_text.get((name, k, i)))
+            for at, has in _ROW_OPTIONAL:
+                if not values[has]:
+                    values[at] = None
+            out.append(dict(zip(CERTIFICATE_FIELDS, _pick_fields(values), strict=True)))
+        return out
 
     def certificates(self, k: int) -> list[Certificate]:
         """Formation k's certificates as :class:`Certificate` objects."""
@@ -368,6 +390,12 @@ class CertificateArrays:
 
 
 CERTIFICATE_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(Certificate))
+# CertificateArrays.dicts reads one robot's blocks as one row: these fields in this order.
+_ROW_FIELDS = ("mode", *_BOOL_FIELDS, *_INT_FIELDS, *FLAT_OPTIONAL, "correction", "message")
+_ROW_CODES = tuple((name, _ROW_FIELDS.index(name)) for name in ("termination", "fallback"))
+_ROW_OPTIONAL = tuple((_ROW_FIELDS.index(name), _ROW_FIELDS.index(f"has_{name}"))
+                      for name in FLAT_OPTIONAL)
+_pick_fields = itemgetter(*(_ROW_FIELDS.index(name) for name in CERTIFICATE_FIELDS))
 
 
 @dataclass
@@ -529,14 +557,12 @@ class ShieldBatch:
         frame ``warn_skip`` levels above this call (1: its caller)."""
         start = time.perf_counter()
         n, k_all = self.model.n_agents, self.n_formations
-        certs = CertificateArrays(self.mode, (k_all, n))
         if self.mode == "none":
-            for name in _FLAGS:
-                certs.arrays[name][:] = False
-            certs.arrays["termination"][:] = _code("termination", "none")
-            return BatchShieldOutput(W.copy(), np.zeros_like(W), certs,
+            return BatchShieldOutput(W.copy(), np.zeros(W.shape),
+                                     CertificateArrays.unfiltered((k_all, n)),
                                      {"rows": 0.0, "solve": 0.0,
                                       "total": time.perf_counter() - start})
+        certs = CertificateArrays(self.mode, (k_all, n))
         rows = self._builder.build_batch(P, V, W)
         built = time.perf_counter()
         certs.arrays["n_constraints"][:] = rows.n_rows
