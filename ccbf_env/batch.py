@@ -505,12 +505,11 @@ class FormationBatch:
                              "formations, robots, xy")
         if active is not None:
             array = np.where(active[:, None, None], array, 0.0)
-        finite = np.isfinite(array).all(axis=2)
-        if not finite.all():
-            k, i = (int(x) for x in np.argwhere(~finite)[0])
+        if not np.isfinite(array).all():
+            k, i = (int(x) for x in np.argwhere(~np.isfinite(array).all(axis=2))[0])
             raise ActionError(f"formation {k}, agent_{i}: action contains NaN or inf: "
                               f"{array[k, i]}")
-        return np.clip(array, -1.0, 1.0)
+        return array.clip(-1.0, 1.0)
 
     def observations(self) -> NDArray[np.float32]:
         """(K, N, D) float32 observations of the current states."""

@@ -371,9 +371,12 @@ class FormationEnv(ParallelEnv, EzPickle):
         if not self.agents:
             raise RuntimeError("step() called before reset() or after the episode ended; "
                                "call reset()")
-        commands = self._validated_commands(actions)
+        commands = self._stacked_commands(actions)
         try:
-            result = self.core.step(commands[None])
+            result = self.core.step(commands[None])  # checks finiteness and clips
+        except ActionError:
+            self._diagnose_actions(actions)  # the error naming the agent
+            raise
         except ConfigError:
             self.agents = []
             raise
@@ -419,12 +422,13 @@ class FormationEnv(ParallelEnv, EzPickle):
             self._renderer = None
 
     # -- internals ------------------------------------------------------------------------------
-    def _validated_commands(self, actions: dict[str, Any]) -> FloatArray:
-        """(N, 2) actions clipped to [-1, 1]; raises ActionError before any state changes."""
+    def _stacked_commands(self, actions: dict[str, Any]) -> FloatArray:
+        """(N, 2) float64 actions, one per live agent (the core checks that they are finite
+        and clips them); raises ActionError before any state changes."""
         if not isinstance(actions, dict):
             raise ActionError(f"actions must be a dict agent -> (2,) array, got "
                               f"{type(actions).__name__}")
-        if len(actions) != len(self.agents) or any(a not in actions for a in self.agents):
+        if actions.keys() != set(self.agents):
             unknown = sorted(set(actions) - set(self.agents), key=str)
             if unknown:
                 raise ActionError(f"unknown agent(s) {unknown}; live agents: {self.agents}")
@@ -435,12 +439,11 @@ class FormationEnv(ParallelEnv, EzPickle):
                                 dtype=np.float64)
         except (TypeError, ValueError):
             commands = None
-        if commands is None or commands.shape != (self.scenario.n_agents, 2) or not np.all(
-                np.isfinite(commands)):
+        if commands is None or commands.shape != (self.scenario.n_agents, 2):
             self._diagnose_actions(actions)
             raise ActionError(f"actions must stack to ({self.scenario.n_agents}, 2) finite "
                               "values")
-        return np.clip(commands, -1.0, 1.0)
+        return commands
 
     def _diagnose_actions(self, actions: dict[str, Any]) -> None:
         """Raise the ActionError naming the first agent whose action is invalid."""
