@@ -560,10 +560,10 @@ class FormationBatch:
     def _check_state(self) -> None:
         """Raise a ConfigError naming the first robot whose state the physics step left
         non-finite or beyond :data:`DIVERGED`."""
-        state = np.concatenate([self.positions, self.velocities], axis=2)
-        bad = ~np.all(np.abs(state) <= DIVERGED, axis=2)  # NaN fails the comparison too
-        if not bad.any():
+        if np.abs(self.physics.state).max() <= DIVERGED:  # NaN fails the comparison
             return
+        state = np.concatenate([self.positions, self.velocities], axis=2)
+        bad = ~np.all(np.abs(state) <= DIVERGED, axis=2)
         k, i = (int(x) for x in np.argwhere(bad)[0])
         where = f"formation {k}: " if self.n_formations > 1 else ""  # a vector env's sub-env k
         raise ConfigError(

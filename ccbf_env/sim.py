@@ -263,6 +263,7 @@ class WorldBatch:
     worlds : the K worlds; :meth:`replace` swaps one (a new episode).
     positions, velocities : (K, N, 2) states after the last step (the worlds' own arrays are
         views of them).
+    state : (2, K, N, 2) the two in one array (``positions`` and ``velocities`` are its halves).
     """
 
     def __init__(self, scenario: Scenario, worlds: list[FormationWorld]) -> None:
@@ -275,8 +276,8 @@ class WorldBatch:
         self._R_e = np.tile(scenario.rest_lengths[ei, ej], k)
         self._damping = np.tile(scenario.agent_damping, k)
         self._mass = np.tile(scenario.mass, k)
-        self.positions = np.zeros((k, n, 2))
-        self.velocities = np.zeros((k, n, 2))
+        self.state = np.zeros((2, k, n, 2))
+        self.positions, self.velocities = self.state
         self.worlds: list[FormationWorld] = list(worlds)
         for i, world in enumerate(worlds):
             self._adopt(i, world)

@@ -27,6 +27,7 @@ FloatArray = NDArray[np.float64]
 # Below this separation [m] two robots count as coincident: the spring direction is undefined,
 # so the spring contributes no force and no stiffness (never NaN).
 COINCIDENT_EPS = 1e-9
+_AXES = np.arange(2)
 
 
 def edges(K: FloatArray) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
@@ -46,13 +47,19 @@ def edge_formation_acceleration(P: FloatArray, V: FloatArray, ei: NDArray[np.int
     (§4.1); this is the attractive form the authors simulate. Coincident robots exert no
     spring force on each other. Cost O(N + E).
     """
-    offset = P[ej] - P[ei]  # p_j - p_i
-    L = np.sqrt(offset[:, 0] ** 2 + offset[:, 1] ** 2)
+    offset = P.take(ej, axis=0) - P.take(ei, axis=0)  # p_j - p_i
+    square = offset * offset
+    L = np.sqrt(square[:, 0] + square[:, 1])
     ok = L > COINCIDENT_EPS
-    coeff = np.where(ok, k * (1.0 - R / np.where(ok, L, 1.0)), 0.0)
+    if ok.all():  # no coincident pair (the common case): no masking needed
+        coeff = k * (1.0 - R / L)
+    else:
+        coeff = np.where(ok, k * (1.0 - R / np.where(ok, L, 1.0)), 0.0)
     n = P.shape[0]
-    spring = np.column_stack([np.bincount(ei, coeff * offset[:, 0], n),  # scatter-add by i:
-                              np.bincount(ei, coeff * offset[:, 1], n)])  # faster than add.at
+    # Scatter-add by i (faster than add.at), both axes in one pass: entry (i, axis) is bin
+    # 2 i + axis, each bin summed in edge order.
+    bins = (2 * ei[:, None] + _AXES).ravel()
+    spring = np.bincount(bins, (coeff[:, None] * offset).ravel(), 2 * n).reshape(n, 2)
     return (spring - b[:, None] * V) / m[:, None]
 
 
