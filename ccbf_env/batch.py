@@ -295,9 +295,9 @@ def rest_length_errors(positions: FloatArray, scenario: Scenario,
     i, j = np.nonzero(np.triu(scenario.graph)) if edges is None else edges
     if i.size == 0:
         return np.zeros(positions.shape[0])
-    offset = positions[:, i] - positions[:, j]
-    lengths = np.sqrt(offset[..., 0] ** 2 + offset[..., 1] ** 2)
-    error = lengths - scenario.rest_lengths[i, j]
+    offset = positions[:, i] - positions[:, j]  # (not take: its memory order sets the sum's)
+    square = offset * offset
+    error = np.sqrt(square[..., 0] + square[..., 1]) - scenario.rest_lengths[i, j]
     return np.sqrt((error * error).sum(axis=1) / i.size)
 
 
@@ -389,7 +389,7 @@ class FormationBatch:
         self.init_noise = float(init_noise)
         self.reward_weights = reward_weights or RewardWeights()
         k, n = shield.n_formations, scenario.n_agents
-        self.n_formations = k
+        self.n_formations, self.n_agents = k, n
         self._edges = np.nonzero(np.triu(scenario.graph))
         self._observe = ObservationBuilder(scenario, k, self.n_obs_neighbors,
                                            self.n_obs_obstacles)
@@ -486,7 +486,7 @@ class FormationBatch:
         scaled_u = out.u_applied / scen.u_max
         corr = scaled_corrections
         contacts = np.array([world.contact_events_this_step for world in self.worlds])
-        n = scen.n_agents
+        n = self.n_agents
         rewards = -scen.dt * (
             w.formation_weight * rest_length_errors(positions, scen, self._edges)
             + w.effort_weight * (scaled_u * scaled_u).sum(axis=2).sum(axis=1) / n
@@ -501,7 +501,7 @@ class FormationBatch:
                         ) -> FloatArray:
         """``actions`` as (K, N, 2) float64 clipped to [-1, 1], an inactive formation's
         ignored (0); an ActionError names the formation and agent of a NaN or inf."""
-        array = action_array(actions, (self.n_formations, self.scenario.n_agents, 2),
+        array = action_array(actions, (self.n_formations, self.n_agents, 2),
                              "formations, robots, xy")
         if active is not None:
             array = np.where(active[:, None, None], array, 0.0)

@@ -293,6 +293,15 @@ class CertificateArrays:
         ints[_INT_FIELDS.index("termination")] = _code("termination", "none")
         return out
 
+    def copy(self) -> CertificateArrays:
+        """An independent copy (new arrays and texts)."""
+        out = CertificateArrays.__new__(CertificateArrays)
+        out.mode, out._arrays = self.mode, None
+        out._blocks = tuple(block.copy() for block in self._blocks)
+        out._correction = self._correction.copy()
+        out.messages_text, out.custom_text = dict(self.messages_text), dict(self.custom_text)
+        return out
+
     @property
     def arrays(self) -> dict[str, NDArray[Any]]:
         """Every field's array by name (views of the blocks; made on first use, as a step's
@@ -523,6 +532,8 @@ class ShieldBatch:
         n_neighbors = [len(nb) for nb in self._builder.neighbors]
         self.states = [_FormationState(n_neighbors, self.config.comm_seed)
                        for _ in range(int(n_formations))]
+        # The "none" mode's certificates never change: copied each step.
+        self._unfiltered = CertificateArrays.unfiltered((len(self.states), self.model.n_agents))
 
     @property
     def n_formations(self) -> int:
@@ -558,8 +569,7 @@ class ShieldBatch:
         start = time.perf_counter()
         n, k_all = self.model.n_agents, self.n_formations
         if self.mode == "none":
-            return BatchShieldOutput(W.copy(), np.zeros(W.shape),
-                                     CertificateArrays.unfiltered((k_all, n)),
+            return BatchShieldOutput(W.copy(), np.zeros(W.shape), self._unfiltered.copy(),
                                      {"rows": 0.0, "solve": 0.0,
                                       "total": time.perf_counter() - start})
         certs = CertificateArrays(self.mode, (k_all, n))
