@@ -276,8 +276,11 @@ class WorldBatch:
         self._R_e = np.tile(scenario.rest_lengths[ei, ej], k)
         self._damping = np.tile(scenario.agent_damping, k)
         self._mass = np.tile(scenario.mass, k)
+        self._bins = model.scatter_bins(self._ei)
+        self._substep = scenario.dt / scenario.physics_substeps
         self.state = np.zeros((2, k, n, 2))
         self.positions, self.velocities = self.state
+        self._P, self._V = self.positions.reshape(-1, 2), self.velocities.reshape(-1, 2)  # views
         self.worlds: list[FormationWorld] = list(worlds)
         for i, world in enumerate(worlds):
             self._adopt(i, world)
@@ -300,19 +303,17 @@ class WorldBatch:
     def step(self, command_forces: FloatArray, active: NDArray[np.bool_] | None = None) -> None:
         """Advance every world one control period with ``command_forces`` (K, N, 2) [N] held;
         the worlds where ``active`` (K,) is False stand still."""
-        scenario = self.scenario
-        substep = scenario.dt / scenario.physics_substeps
-        P, V = self.positions.reshape(-1, 2), self.velocities.reshape(-1, 2)
+        substep, P, V = self._substep, self._P, self._V
         mass = self._mass[:, None]
         commands = command_forces.reshape(-1, 2)
         worlds = list(enumerate(self.worlds)) if active is None else [
             (k, world) for k, world in enumerate(self.worlds) if active[k]]
         for _, world in worlds:
             world._begin_step()
-        for _ in range(scenario.physics_substeps):
+        for _ in range(self.scenario.physics_substeps):
             upcoming = P + substep * V  # where Pymunk moves them
             forces = (mass * model.edge_formation_acceleration(
                 upcoming, V, self._ei, self._ej, self._k_e, self._R_e, self._damping,
-                self._mass) + commands).reshape(command_forces.shape)
+                self._mass, self._bins) + commands).reshape(command_forces.shape)
             for k, world in worlds:
                 world._advance(forces[k], substep)

@@ -20,7 +20,12 @@ from numpy.typing import NDArray
 
 from ccbf_env.cbf.barriers import Gains, agent_rows, braking_rows, neighbor_effect
 from ccbf_env.cbf.config import ShieldConfig
-from ccbf_env.cbf.model import edge_formation_acceleration, edge_stiffness_blocks
+from ccbf_env.cbf.model import (
+    edge_formation_acceleration,
+    edge_stiffness_blocks,
+    scatter_add,
+    scatter_bins,
+)
 from ccbf_env.cbf.params import BarrierParams, FormationModel, FormationSetting
 from ccbf_env.cbf.sensing import ObjectSensing
 
@@ -264,6 +269,7 @@ class _Stacked:
         offset = np.repeat(np.arange(k) * n, n_edges)
         self.ei = np.tile(builder.ei, k) + offset
         self.ej = np.tile(builder.ej, k) + offset
+        self.bins = scatter_bins(self.ei)
         self.k_e, self.R_e = np.tile(builder.k_e, k), np.tile(builder.R_e, k)
         self.mass, self.damping = np.tile(model.mass, k), np.tile(model.damping, k)
         self.inv_m, self.b_over_m = np.tile(builder.inv_m, k), np.tile(builder.b_over_m, k)
@@ -363,13 +369,12 @@ class ConstraintBuilder:
         Pf, Vf = P.reshape(-1, 2), V.reshape(-1, 2)
         Wf = u_nominal.reshape(-1, 2)
         a_bar = (edge_formation_acceleration(Pf, Vf, st.ei, st.ej, st.k_e, st.R_e, st.damping,
-                                             st.mass)
+                                             st.mass, st.bins)
                  + Wf * st.inv_m[:, None])
         S_e = edge_stiffness_blocks(Pf, st.ei, st.ej, st.k_e, st.R_e)
         SV_e = np.einsum("eab,eb->ea", S_e, Vf[st.ej] - Vf[st.ei])
         robots = n_formations * n
-        SV = np.column_stack([np.bincount(st.ei, SV_e[:, 0], robots),
-                              np.bincount(st.ei, SV_e[:, 1], robots)])
+        SV = scatter_add(st.bins, SV_e, robots)
         lb, ub = correction_box(Wf, a_bar, model, self.config.box, st.mass)
 
         if st.pairs is None and n_formations == 1:

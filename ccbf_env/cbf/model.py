@@ -36,30 +36,40 @@ def edges(K: FloatArray) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     return ei, ej
 
 
+def scatter_bins(ei: NDArray[np.intp]) -> NDArray[np.intp]:
+    """(2E,) bins 2 i + axis of the (E, 2) edge values, row-major: :func:`scatter_add` by i."""
+    return (2 * ei[:, None] + _AXES).ravel()
+
+
+def scatter_add(bins: NDArray[np.intp], values: FloatArray, n: int) -> FloatArray:
+    """(n, 2) sums by robot i of (E, 2) edge values, each robot's in edge order (the sums of
+    a per-axis ``np.bincount``, both axes in one pass; faster than ``np.add.at``)."""
+    return np.bincount(bins, values.ravel(), 2 * n).reshape(n, 2)
+
+
 def edge_formation_acceleration(P: FloatArray, V: FloatArray, ei: NDArray[np.intp],
                                 ej: NDArray[np.intp], k: FloatArray, R: FloatArray,
-                                b: FloatArray, m: FloatArray) -> FloatArray:
+                                b: FloatArray, m: FloatArray,
+                                bins: NDArray[np.intp] | None = None) -> FloatArray:
     """Formation drift a_i^f over an edge list (docs/math.md §4.2).
 
     a_i^f = (1/m_i) [ sum_j k_ij (1 - R_ij / L_ij) (p_j - p_i) - b_i v_i ]
 
-    ``ei, ej, k, R`` are (E,) edge arrays. The printed seed has the spring direction reversed
-    (§4.1); this is the attractive form the authors simulate. Coincident robots exert no
-    spring force on each other. Cost O(N + E).
+    ``ei, ej, k, R`` are (E,) edge arrays; ``bins`` is ``scatter_bins(ei)``, passed by
+    callers that step the same edges often. The printed seed has the spring direction
+    reversed (§4.1); this is the attractive form the authors simulate. Coincident robots
+    exert no spring force on each other. Cost O(N + E).
     """
     offset = P.take(ej, axis=0) - P.take(ei, axis=0)  # p_j - p_i
     square = offset * offset
     L = np.sqrt(square[:, 0] + square[:, 1])
-    ok = L > COINCIDENT_EPS
-    if ok.all():  # no coincident pair (the common case): no masking needed
+    if L.min(initial=np.inf) > COINCIDENT_EPS:  # no coincident pair (nor NaN): no masks
         coeff = k * (1.0 - R / L)
     else:
+        ok = L > COINCIDENT_EPS
         coeff = np.where(ok, k * (1.0 - R / np.where(ok, L, 1.0)), 0.0)
-    n = P.shape[0]
-    # Scatter-add by i (faster than add.at), both axes in one pass: entry (i, axis) is bin
-    # 2 i + axis, each bin summed in edge order.
-    bins = (2 * ei[:, None] + _AXES).ravel()
-    spring = np.bincount(bins, (coeff[:, None] * offset).ravel(), 2 * n).reshape(n, 2)
+    spring = scatter_add(scatter_bins(ei) if bins is None else bins, coeff[:, None] * offset,
+                         P.shape[0])
     return (spring - b[:, None] * V) / m[:, None]
 
 
