@@ -129,13 +129,14 @@ def observation_bounds(scenario: Scenario, n_neighbors: int,
     return np.asarray(low, dtype=np.float32), np.asarray(high, dtype=np.float32)
 
 
-def _slot_index(keys: FloatArray, slots: int, row_start: NDArray[np.intp],
+def _slot_index(keys: FloatArray, columns: slice, slots: int, row_start: NDArray[np.intp],
                 padding: int) -> NDArray[np.intp]:
-    """Rows of a feature table for the ``slots`` nearest sensed columns of each row of
-    ``keys`` (squared distances, ``inf`` where not sensed): row ``row_start + column``, or
-    ``padding`` (the table's all-zero row) where the column is not sensed."""
+    """Rows of a feature table for the ``slots`` nearest sensed ``columns`` of each row of
+    ``keys`` (squared distances, ``inf`` where not sensed; table row = flat index into
+    ``keys``): ``row_start`` + the column's place in ``columns``, or ``padding`` (the table's
+    all-zero row) where the column is not sensed."""
     # Ties in index order, as :func:`ccbf_env.cbf.sensing.nearest_within` breaks them.
-    rows = keys.argsort(axis=1, kind="stable")[:, :slots] + row_start
+    rows = keys[:, columns].argsort(axis=1, kind="stable")[:, :slots] + row_start
     # NaN and inf keys (never sensed) fail the comparison.
     return np.where(keys.take(rows) < np.inf, rows, padding)
 
@@ -145,9 +146,10 @@ class ObservationBuilder:
     does not change between steps (index arrays, the obstacle features) built once: the
     batched core calls it every step.
 
-    Each slot is gathered from a table with one row per (robot, neighbour) or (robot,
-    obstacle) pair, its features in slot order, and one extra all-zero row that the padding
-    slots gather (exact +0.0, sign bits included).
+    Each slot is gathered from one table with a row per (robot, target) pair, the targets
+    being the formation's N robots then the M obstacles: p_t - p_i, then v_t - v_i and mask 1
+    for a robot, r_io, mask 1 and 0 for an obstacle (whose slots read the first four). One
+    extra all-zero row is what padding slots gather (exact +0.0, sign bits included).
     """
 
     def __init__(self, scenario: Scenario, n_formations: int, n_neighbors: int,
@@ -156,7 +158,7 @@ class ObservationBuilder:
         self.layout = layout = ObservationLayout(n_neighbors, n_obstacles)
         n, m = scenario.n_agents, scenario.n_obstacles
         self.shape = (n_formations, n, layout.size)
-        robots = n_formations * n
+        robots, targets = n_formations * n, n + m
         # The layout's slices, read once (properties).
         self._neighbors, self._obstacles = layout.neighbors, layout.obstacles
         self._correction = layout.correction
@@ -164,17 +166,16 @@ class ObservationBuilder:
         radius = scenario.sensing_radius
         self._radius_sq = None if radius is None else radius * radius
         robot = np.arange(robots)
-        self._own_pair = robot * n + robot % n  # (i, i) in the flat (K N, N) distances
-        self._robot_rows, self._obstacle_rows = (robot * n)[:, None], (robot * m)[:, None]
+        self._own_pair = robot * targets + robot % n  # (i, i) in the flat (K N, N + M) keys
+        self._robot_rows = (robot * targets)[:, None]
         self._neighbor_slots, self._obstacle_slots = min(n_neighbors, n), min(n_obstacles, m)
-        # Neighbour table: p_j - p_i, v_j - v_i (written per call), mask 1; the zero row last.
-        self._neighbor_table = np.zeros((robots * n + 1, layout.NEIGHBOR_FEATURES))
-        self._neighbor_table[:-1, 4] = 1.0
-        # Obstacle table: p_o - p_i (written per call), r_io, mask 1; the zero row last.
-        self._obstacle_table = np.zeros((robots * m + 1, layout.OBSTACLE_FEATURES))
-        self._obstacle_table[:-1, 2] = np.tile(scenario.obstacles[:, 2], robots)
-        self._obstacle_table[:-1, 3] = 1.0
-        self._obstacle_xy = np.ascontiguousarray(scenario.obstacles[None, :, :2])
+        self._robot_columns, self._obstacle_columns = slice(0, n), slice(n, targets)
+        self._targets = np.zeros((n_formations, targets, 2))
+        self._targets[:, n:] = scenario.obstacles[:, :2]
+        self._table = np.zeros((robots * targets + 1, layout.NEIGHBOR_FEATURES))
+        pairs = self._table[:-1].reshape(robots, targets, layout.NEIGHBOR_FEATURES)
+        pairs[:, :n, 4] = 1.0
+        pairs[:, n:, 2], pairs[:, n:, 3] = scenario.obstacles[:, 2], 1.0
 
     def __call__(self, positions: FloatArray, velocities: FloatArray,
                  scaled_corrections: FloatArray) -> NDArray[np.float32]:
@@ -189,49 +190,44 @@ class ObservationBuilder:
             obs[:, layout.GOAL_VECTOR] = scenario.goal - P
         if self._tree:
             _fill_tree_observation_slots(obs, layout, P, V, scenario)
-        else:
-            if self._neighbor_slots:
-                self._fill_neighbors(obs, positions, velocities)
-            if self._obstacle_slots:
-                self._fill_obstacles(obs, P)
+        elif self._neighbor_slots or self._obstacle_slots:
+            self._fill_slots(obs, positions, velocities)
         obs[:, self._correction] = scaled_corrections.reshape(robots, 2)
         return obs.reshape(self.shape)
 
-    def _keys(self, offsets: FloatArray) -> FloatArray:
-        """(..., 2) offsets to squared distances, ``inf`` beyond the sensing radius."""
+    def _fill_slots(self, obs: NDArray[np.float32], positions: FloatArray,
+                    velocities: FloatArray) -> None:
+        """The neighbour and obstacle slots of ``obs``, from dense distances within each
+        formation."""
+        layout = self.layout
+        n_formations, n = positions.shape[:2]
+        robots, padding = obs.shape[0], self._table.shape[0] - 1
+        table = self._table.copy()
+        pairs = table[:-1].reshape(n_formations, n, -1, layout.NEIGHBOR_FEATURES)
+        targets = self._targets.copy()
+        targets[:, :n] = positions
+        # pairs[k, i, t] = target t's position (velocity) minus robot i's, in formation k.
+        np.subtract(targets[:, None], positions[:, :, None], out=pairs[..., 0:2])
+        np.subtract(velocities[:, None], velocities[:, :, None], out=pairs[:, :, :n, 2:4])
+        offsets = pairs[..., 0:2]
         square = offsets * offsets
-        dist_sq = square[..., 0] + square[..., 1]  # dx * dx + dy * dy, as sensing.py
-        if self._radius_sq is None:
-            return dist_sq
-        return np.where(dist_sq <= self._radius_sq, dist_sq, np.inf)
-
-    def _fill_neighbors(self, obs: NDArray[np.float32], positions: FloatArray,
-                        velocities: FloatArray) -> None:
-        layout = self.layout
-        robots, n = obs.shape[0], self.shape[1]
-        table = self._neighbor_table.copy()
-        pairs = table[:-1].reshape(self.shape[0], n, n, layout.NEIGHBOR_FEATURES)
-        # pairs[k, i, j] = robot j's state minus robot i's, within each formation.
-        np.subtract(positions[:, None], positions[:, :, None], out=pairs[..., 0:2])
-        np.subtract(velocities[:, None], velocities[:, :, None], out=pairs[..., 2:4])
-        keys = self._keys(pairs[..., 0:2]).reshape(robots, n)
+        keys = (square[..., 0] + square[..., 1]).reshape(robots, -1)  # dx * dx + dy * dy
+        if self._radius_sq is not None:
+            keys = np.where(keys <= self._radius_sq, keys, np.inf)
         keys.reshape(-1)[self._own_pair] = np.inf  # not oneself
-        rows = _slot_index(keys, self._neighbor_slots, self._robot_rows, table.shape[0] - 1)
-        block = obs[:, self._neighbors].reshape(robots, layout.n_neighbors,
-                                                layout.NEIGHBOR_FEATURES)
-        block[:, :self._neighbor_slots] = table.take(rows, axis=0)
-
-    def _fill_obstacles(self, obs: NDArray[np.float32], P: FloatArray) -> None:
-        layout = self.layout
-        robots, m = obs.shape[0], self._obstacle_xy.shape[1]
-        table = self._obstacle_table.copy()
-        pairs = table[:-1].reshape(robots, m, layout.OBSTACLE_FEATURES)
-        np.subtract(self._obstacle_xy, P[:, None], out=pairs[..., 0:2])
-        keys = self._keys(pairs[..., 0:2])
-        rows = _slot_index(keys, self._obstacle_slots, self._obstacle_rows, table.shape[0] - 1)
-        block = obs[:, self._obstacles].reshape(robots, layout.n_obstacles,
-                                                layout.OBSTACLE_FEATURES)
-        block[:, :self._obstacle_slots] = table.take(rows, axis=0)
+        if self._neighbor_slots:
+            rows = _slot_index(keys, self._robot_columns, self._neighbor_slots,
+                               self._robot_rows, padding)
+            block = obs[:, self._neighbors].reshape(robots, layout.n_neighbors,
+                                                    layout.NEIGHBOR_FEATURES)
+            block[:, :self._neighbor_slots] = table.take(rows, axis=0)
+        if self._obstacle_slots:
+            rows = _slot_index(keys, self._obstacle_columns, self._obstacle_slots,
+                               self._robot_rows + n, padding)
+            block = obs[:, self._obstacles].reshape(robots, layout.n_obstacles,
+                                                    layout.OBSTACLE_FEATURES)
+            features = table.take(rows, axis=0)[..., :layout.OBSTACLE_FEATURES]
+            block[:, :self._obstacle_slots] = features
 
 
 def batch_observations(positions: FloatArray, velocities: FloatArray, scenario: Scenario,
