@@ -464,19 +464,20 @@ class FormationEnv(ParallelEnv, EzPickle):
 
     def _infos(self, certificates: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
         core = self.core
-        positions, velocities = core.positions[0].copy(), core.velocities[0].copy()
-        u_nominal, u_applied = core.u_nominal[0].copy(), core.u_applied[0].copy()
-        contacts = self.sim.contacts_this_step.tolist()
+        positions, velocities = core.physics.state[:, 0].copy()  # new arrays each step
+        rows = zip(self.possible_agents, positions, velocities, core.u_nominal[0].copy(),
+                   core.u_applied[0].copy(), self.sim.contacts_this_step.tolist(),
+                   certificates, strict=True)
         infos = {
             agent: {
-                "position": positions[i],
-                "velocity": velocities[i],
-                "u_nominal": u_nominal[i],
-                "u_applied": u_applied[i],
-                "contacts": contacts[i],
-                "certificate": certificates[i],
+                "position": position,
+                "velocity": velocity,
+                "u_nominal": u_nominal,
+                "u_applied": u_applied,
+                "contacts": contacts,
+                "certificate": certificate,
             }
-            for i, agent in enumerate(self.possible_agents)
+            for agent, position, velocity, u_nominal, u_applied, contacts, certificate in rows
         }
         if self.info_format == "flat":
             return {agent: flat_info(info) for agent, info in infos.items()}
