@@ -369,16 +369,16 @@ class CertificateArrays:
     def dicts(self, k: int) -> list[dict[str, Any]]:
         """Formation k's certificates as the dicts of :meth:`Certificate.to_dict`."""
         bools, ints, floats = (block[:, k].T.tolist() for block in self._blocks)  # per robot
-        corrections = self._correction[k].copy()
+        rows = zip(bools, ints, floats, self._correction[k].copy(), strict=True)
+        mode, texts, custom = self.mode, self.messages_text, self.custom_text
         out = []
-        for i, row in enumerate(zip(bools, ints, floats, strict=True)):
+        for i, (flags, counts, numbers, correction) in enumerate(rows):
             # One robot's values in _ROW_FIELDS order, decoded, then picked in field order.
-            values = [self.mode, *row[0], *row[1], *row[2], corrections[i],
-                      self.messages_text.get((k, i), "")]
+            values = [mode, *flags, *counts, *numbers, correction, texts.get((k, i), "")]
             for name, at in _ROW_CODES:
                 code = values[at]
                 values[at] = (FLAT_CODES[name][code] if code >= 0
-                              else self.custom_text.get((name, k, i)))
+                              else custom.get((name, k, i)))
             for at, has in _ROW_OPTIONAL:
                 if not values[has]:
                     values[at] = None
