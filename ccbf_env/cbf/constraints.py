@@ -213,27 +213,28 @@ class BatchRows:
         every formation.
     """
 
-    def __init__(self, builder: ConstraintBuilder, n_formations: int, bounds: NDArray[np.intp],
+    def __init__(self, builder: ConstraintBuilder, n_formations: int, pairs: _PairIndex,
                  arrays: dict[str, FloatArray], lb: FloatArray, ub: FloatArray,
-                 S_edges: FloatArray, obstacle_bounds: NDArray[np.intp]) -> None:
+                 S_edges: FloatArray) -> None:
         self._builder = builder
         self.n_formations = n_formations
-        self._bounds, self._obstacle_bounds = bounds, obstacle_bounds
+        bounds = pairs.bounds
+        self._bounds, self._obstacle_bounds = bounds, pairs.obstacle_bounds
         self._arrays, self._S_edges = arrays, S_edges
         self.lb, self.ub = lb, ub
         robots = bounds.size - 1
-        n_rows = np.diff(bounds)
-        owner = np.repeat(np.arange(robots), n_rows)
-        box_ok = np.all(lb <= 0.0, axis=1) & np.all(ub >= 0.0, axis=1)
+        n_rows = bounds[1:] - bounds[:-1]
+        owner = pairs.rows  # each row's robot (the rows are sorted by robot)
+        box_ok = (lb <= 0.0).all(axis=1) & (ub >= 0.0).all(axis=1)
         violated = np.bincount(owner, arrays["h1"] < 0.0, robots)
-        obstacle_owner = np.repeat(np.arange(robots), np.diff(obstacle_bounds))
         for key in ("hb", "stop_h"):
             if key in arrays:
-                violated = violated + np.bincount(obstacle_owner, arrays[key] < 0.0, robots)
+                violated = violated + np.bincount(pairs.obstacle_owner, arrays[key] < 0.0,
+                                                  robots)
         zero_admissible = box_ok & (violated == 0)
         q_nonnegative = np.bincount(owner, arrays["q"] < 0.0, robots) == 0
         # Segment minima; the appended inf closes the last segment and fills empty ones.
-        minima = np.minimum.reduceat(np.append(arrays["h"], np.inf), bounds[:-1])
+        minima = np.minimum.reduceat(np.concatenate([arrays["h"], _INF]), bounds[:-1])
         min_h = np.where(n_rows > 0, minima, np.inf)
         shape = (n_formations, robots // n_formations)
         self.zero_admissible = zero_admissible.reshape(shape)
@@ -259,6 +260,28 @@ class BatchRows:
 
 #: Row arrays with one entry per sensed static obstacle (the others have one per sensed object).
 OBSTACLE_ROW_KEYS = frozenset({"Gb", "hb", "stop_G", "stop_h"})
+_INF = np.array([np.inf])
+
+
+class _PairIndex:
+    """Index arrays of one step's sensed (robot, object) pairs of K stacked formations:
+    ``rows`` the robot (global index, sorted), ``cols`` the object (obstacles 0..M-1, then
+    robots), ``bounds`` each robot's first pair, ``talks`` whether the object is a
+    communicating neighbour. Made once for fixed pairs (no sensing radius), else per step."""
+
+    def __init__(self, builder: ConstraintBuilder, st: _Stacked, rows: NDArray[np.intp],
+                 cols: NDArray[np.intp], bounds: NDArray[np.intp],
+                 talks: NDArray[np.bool_]) -> None:
+        n, m = builder.model.n_agents, builder.n_obstacles
+        self.rows, self.cols, self.bounds, self.talks = rows, cols, bounds, talks
+        self.robot = cols >= m
+        # The sensed robot's global index (0 for an obstacle, whose values are masked).
+        self.other = np.where(self.robot, rows - rows % n + cols - m, 0)
+        self.obstacle = np.nonzero(~self.robot)[0]
+        self.obstacle_owner = rows[self.obstacle]
+        self.obstacle_bounds = np.searchsorted(self.obstacle_owner, np.arange(bounds.size))
+        self.b_over_m, self.inv_m = st.b_over_m[rows], st.inv_m[rows]
+        self.object_r, self.labels = builder.object_r[cols], builder.labels[cols]
 
 
 class _Stacked:
@@ -278,10 +301,14 @@ class _Stacked:
         if builder.fixed_pairs is not None:
             rows, cols, bounds, talks = builder.fixed_pairs
             per = rows.size
-            self.pairs = (np.tile(rows, k) + np.repeat(np.arange(k) * n, per), np.tile(cols, k),
-                          np.searchsorted(np.tile(rows, k) + np.repeat(np.arange(k) * n, per),
-                                          np.arange(k * n + 1)),
-                          np.tile(talks, k))
+            rows = np.tile(rows, k) + np.repeat(np.arange(k) * n, per)
+            self.pairs = _PairIndex(builder, self, rows, np.tile(cols, k),
+                                    np.searchsorted(rows, np.arange(k * n + 1)),
+                                    np.tile(talks, k))
+            # Each pair's obstacle centre (0 for a robot, taken from the state per step).
+            self.static_targets = np.zeros((rows.size, 2))
+            obstacle = self.pairs.obstacle
+            self.static_targets[obstacle] = builder.obstacle_xy[self.pairs.cols[obstacle]]
 
 
 class ConstraintBuilder:
@@ -381,9 +408,8 @@ class ConstraintBuilder:
             # One formation, perhaps a large one: k-d trees beyond a few thousand pairs
             # (sensing.py), the same pairs as the dense test below.
             rows, cols = self.sensing.pairs(Pf)
-            bounds = np.searchsorted(rows, np.arange(robots + 1))
-            talks = self.communicates.ravel()[rows * (m + n) + cols]
-            robot = cols >= m
+            pairs = _PairIndex(self, st, rows, cols, np.searchsorted(rows, np.arange(robots + 1)),
+                               self.communicates.ravel()[rows * (m + n) + cols])
             d = Pf[rows] - np.concatenate([self.obstacle_xy, Pf])[cols]
         elif st.pairs is None:
             # K small formations: per-axis (K, N, M + N) differences, dense.
@@ -394,31 +420,29 @@ class ConstraintBuilder:
             sensed = self.candidate & (dx * dx + dy * dy <= self.radius_sq)
             kk, ii, cols = np.nonzero(sensed)  # row-major: by formation, robot, obstacles first
             rows = kk * n + ii
-            bounds = np.searchsorted(rows, np.arange(robots + 1))
-            talks = self.communicates[ii, cols]
+            pairs = _PairIndex(self, st, rows, cols, np.searchsorted(rows, np.arange(robots + 1)),
+                               self.communicates[ii, cols])
             d = np.column_stack([dx[kk, ii, cols], dy[kk, ii, cols]])
-            robot = cols >= m
         else:
-            rows, cols, bounds, talks = st.pairs
-            robot = cols >= m
-            target = np.empty((rows.size, 2))
-            target[robot] = Pf[(rows - rows % n + cols - m)[robot]]
-            target[~robot] = self.obstacle_xy[cols[~robot]]
-            d = Pf[rows] - target
-        other = np.where(robot, rows - rows % n + cols - m, 0)
-        v_k = np.where(robot[:, None], Vf[other], 0.0)
-        a_bar_k = np.where(talks[:, None], a_bar[other], 0.0)
-        terms, exact = agent_rows(d, Vf[rows], v_k, a_bar[rows], a_bar_k, SV[rows],
-                                  st.b_over_m[rows], st.inv_m[rows], self.object_r[cols],
-                                  self.gains)
+            pairs = st.pairs
+            rows = pairs.rows
+            target = np.where(pairs.robot[:, None], Pf.take(pairs.other, axis=0),
+                              st.static_targets)
+            d = Pf.take(rows, axis=0) - target
+        robot, other = pairs.robot, pairs.other
+        v_k = np.where(robot[:, None], Vf.take(other, axis=0), 0.0)
+        a_bar_k = np.where(pairs.talks[:, None], a_bar.take(other, axis=0), 0.0)
+        terms, exact = agent_rows(d, Vf.take(rows, axis=0), v_k, a_bar.take(rows, axis=0),
+                                  a_bar_k, SV.take(rows, axis=0), pairs.b_over_m, pairs.inv_m,
+                                  pairs.object_r, self.gains)
         arrays = {"h": terms.h, "G1": terms.G1, "h1": terms.h1, "B": terms.B, "q": terms.q,
-                  "d": d, "labels": self.labels[cols], "exact": exact}
+                  "d": d, "labels": pairs.labels, "exact": exact}
         # Braking and stop rows: static obstacles only (robots keep their reciprocal rows).
         # Pairs are sorted by robot, so the obstacle pairs stay grouped by robot too.
-        obstacle = np.nonzero(~robot)[0]
-        obstacle_bounds = np.searchsorted(rows[obstacle], np.arange(robots + 1))
+        obstacle = pairs.obstacle
         if self.config.braking_rows or self.config.formation_stop_row:
-            owners, d_o, r_o = rows[obstacle], d[obstacle], self.object_r[cols[obstacle]]
+            owners, d_o = pairs.obstacle_owner, d[obstacle]
+            r_o = pairs.object_r[obstacle]
             alpha_b = self.config.braking_alpha
             if self.config.braking_rows:
                 own = braking_rows(d_o, Vf[owners], a_bar[owners], r_o,
@@ -432,7 +456,7 @@ class ConstraintBuilder:
                 stop = braking_rows(d_o, v_c[formation], a_c[formation], r_o,
                                     np.full(obstacle.size, self.stop_budget), alpha_b)
                 arrays.update(stop_G=stop.G, stop_h=stop.rhs)
-        return BatchRows(self, n_formations, bounds, arrays, lb, ub, S_e, obstacle_bounds)
+        return BatchRows(self, n_formations, pairs, arrays, lb, ub, S_e)
 
 
 def build_local_problems(positions: FloatArray, velocities: FloatArray, u_nominal: FloatArray,
