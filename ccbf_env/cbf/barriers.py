@@ -66,6 +66,16 @@ def _dot(x: FloatArray, y: FloatArray) -> FloatArray:
     return x[:, 0] * y[:, 0] + x[:, 1] * y[:, 1]
 
 
+def _columns(x: FloatArray) -> tuple[FloatArray, FloatArray]:
+    return x[:, 0], x[:, 1]
+
+
+def _dot_columns(x: tuple[FloatArray, FloatArray],
+                 y: tuple[FloatArray, FloatArray]) -> FloatArray:
+    # _dot of arrays split once by _columns (several dot products of the same arrays).
+    return x[0] * y[0] + x[1] * y[1]
+
+
 def obstacle_rows(d: FloatArray, v: FloatArray, a_bar: FloatArray, SV: FloatArray,
                   b_over_m: FloatArray, inv_m: FloatArray, r: FloatArray, g: Gains) -> RowTerms:
     """Rows of agent i against a static obstacle (docs/math.md §4.3).
@@ -111,15 +121,16 @@ def agent_rows(d: FloatArray, v_i: FloatArray, v_k: FloatArray, a_bar_i: FloatAr
     """
     a0, beta = g.alpha0, g.beta
     w = v_i - v_k
-    dw = _dot(d, w)
-    h = _dot(d, d) - r * r
-    phi1 = 2.0 * _dot(d, v_i) + a0 * h
-    psi = 2.0 * _dot(w, v_i) + 2.0 * _dot(d, a_bar_i) + 2.0 * a0 * dw
-    B = -(2.0 * v_i + 4.0 * w + (2.0 * (a0 + beta - b_over_m))[:, None] * d)
     a_rel = a_bar_i - a_bar_k
-    q = (2.0 * _dot(a_rel, v_i) + 4.0 * _dot(w, a_bar_i)
+    d_, v_, w_, a_, r_ = (_columns(x) for x in (d, v_i, w, a_bar_i, a_rel))
+    dw = _dot_columns(d_, w_)
+    h = _dot_columns(d_, d_) - r * r
+    phi1 = 2.0 * _dot_columns(d_, v_) + a0 * h
+    psi = 2.0 * _dot_columns(w_, v_) + 2.0 * _dot_columns(d_, a_) + 2.0 * a0 * dw
+    B = -(2.0 * v_i + 4.0 * w + (2.0 * (a0 + beta - b_over_m))[:, None] * d)
+    q = (2.0 * _dot_columns(r_, v_) + 4.0 * _dot_columns(w_, a_)
          + 2.0 * _dot(d, inv_m[:, None] * SV - b_over_m[:, None] * a_bar_i)
-         + 2.0 * a0 * _dot(w, w) + 2.0 * a0 * _dot(d, a_rel) + beta * psi
+         + 2.0 * a0 * _dot_columns(w_, w_) + 2.0 * a0 * _dot_columns(d_, r_) + beta * psi
          + g.alpha1 * g.alpha2 * phi1)
     exact_k = 2.0 * v_i + 2.0 * a0 * d
     return RowTerms(h, phi1, psi, 2.0 * d, psi + g.alpha1 * phi1, B, q), exact_k

@@ -80,17 +80,25 @@ def edge_stiffness_blocks(P: FloatArray, ei: NDArray[np.intp], ej: NDArray[np.in
     S_ij is symmetric, d a_i^f / d p_j = S_ij / m_i and d a_i^f / d p_i = -(1/m_i) sum_j S_ij
     (§4.2). Zero for coincident pairs.
     """
-    delta = P[ei] - P[ej]
-    L = np.sqrt(delta[:, 0] ** 2 + delta[:, 1] ** 2)
+    delta = P.take(ei, axis=0) - P.take(ej, axis=0)
+    square = delta * delta
+    L = np.sqrt(square[:, 0] + square[:, 1])
+    if L.min(initial=np.inf) > COINCIDENT_EPS:  # no coincident pair (nor NaN): no masks
+        return k[:, None, None] * _unit_blocks(delta, L, R / L)
     ok = L > COINCIDENT_EPS
     safe_L = np.where(ok, L, 1.0)
-    ux, uy = delta[:, 0] / safe_L, delta[:, 1] / safe_L
-    ratio = np.where(ok, R / safe_L, 0.0)
-    S = np.empty((ei.size, 2, 2))
+    S = _unit_blocks(delta, safe_L, np.where(ok, R / safe_L, 0.0))
+    return np.where(ok[:, None, None], k[:, None, None] * S, 0.0)
+
+
+def _unit_blocks(delta: FloatArray, L: FloatArray, ratio: FloatArray) -> FloatArray:
+    """(E, 2, 2) I - ratio (I - u u^T), u = delta / L."""
+    ux, uy = delta[:, 0] / L, delta[:, 1] / L
+    S = np.empty((delta.shape[0], 2, 2))
     S[:, 0, 0] = 1.0 - ratio * (1.0 - ux * ux)
     S[:, 1, 1] = 1.0 - ratio * (1.0 - uy * uy)
     S[:, 0, 1] = S[:, 1, 0] = ratio * ux * uy
-    return np.where(ok[:, None, None], k[:, None, None] * S, 0.0)
+    return S
 
 
 def formation_acceleration(P: FloatArray, V: FloatArray, K: FloatArray, R: FloatArray,
