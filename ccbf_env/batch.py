@@ -129,14 +129,14 @@ def observation_bounds(scenario: Scenario, n_neighbors: int,
     return np.asarray(low, dtype=np.float32), np.asarray(high, dtype=np.float32)
 
 
-def _slot_index(keys: FloatArray, columns: slice, slots: int, row_start: NDArray[np.intp],
-                padding: int) -> NDArray[np.intp]:
-    """Rows of a feature table for the ``slots`` nearest sensed ``columns`` of each row of
-    ``keys`` (squared distances, ``inf`` where not sensed; table row = flat index into
-    ``keys``): ``row_start`` + the column's place in ``columns``, or ``padding`` (the table's
-    all-zero row) where the column is not sensed."""
+def _slot_index(keys: FloatArray, columns: FloatArray, slots: int,
+                row_start: NDArray[np.intp], padding: int) -> NDArray[np.intp]:
+    """Rows of a feature table for the ``slots`` nearest sensed of ``columns`` (a column
+    block of ``keys``) in each row of ``keys`` (squared distances, ``inf`` where not sensed;
+    table row = flat index into ``keys``): ``row_start`` + the column's place in the block,
+    or ``padding`` (the table's all-zero row) where the column is not sensed."""
     # Ties in index order, as :func:`ccbf_env.cbf.sensing.nearest_within` breaks them.
-    rows = keys[:, columns].argsort(axis=1, kind="stable")[:, :slots] + row_start
+    rows = columns.argsort(axis=1, kind="stable")[:, :slots] + row_start
     # NaN and inf keys (never sensed) fail the comparison.
     return np.where(keys.take(rows) < np.inf, rows, padding)
 
@@ -146,10 +146,13 @@ class ObservationBuilder:
     does not change between steps (index arrays, the obstacle features) built once: the
     batched core calls it every step.
 
-    Each slot is gathered from one table with a row per (robot, target) pair, the targets
-    being the formation's N robots then the M obstacles: p_t - p_i, then v_t - v_i and mask 1
-    for a robot, r_io, mask 1 and 0 for an obstacle (whose slots read the first four). One
-    extra all-zero row is what padding slots gather (exact +0.0, sign bits included).
+    Each slot is gathered from one table with a column per (robot, target) pair, the targets
+    being the formation's N robots then the M obstacles, and a row per feature: p_t - p_i,
+    then v_t - v_i and mask 1 for a robot, r_io, mask 1 and 0 for an obstacle (whose slots
+    read the first four). One extra all-zero column is what padding slots gather (exact +0.0,
+    sign bits included). Feature-major, each pass runs along whole rows of targets. The table
+    and the distances are scratch arrays that every call rewrites (only gathered copies
+    leave them), so a builder is not shared between threads.
     """
 
     def __init__(self, scenario: Scenario, n_formations: int, n_neighbors: int,
@@ -169,13 +172,19 @@ class ObservationBuilder:
         self._own_pair = robot * targets + robot % n  # (i, i) in the flat (K N, N + M) keys
         self._robot_rows = (robot * targets)[:, None]
         self._neighbor_slots, self._obstacle_slots = min(n_neighbors, n), min(n_obstacles, m)
-        self._robot_columns, self._obstacle_columns = slice(0, n), slice(n, targets)
-        self._targets = np.zeros((n_formations, targets, 2))
-        self._targets[:, n:] = scenario.obstacles[:, :2]
-        self._table = np.zeros((robots * targets + 1, layout.NEIGHBOR_FEATURES))
-        pairs = self._table[:-1].reshape(robots, targets, layout.NEIGHBOR_FEATURES)
-        pairs[:, :n, 4] = 1.0
-        pairs[:, n:, 2], pairs[:, n:, 3] = scenario.obstacles[:, 2], 1.0
+        # The scratch arrays (constant parts written here) and their views.
+        self._targets = np.zeros((2, n_formations, 1, targets))  # (axis, K, 1, target)
+        self._targets[:, :, 0, n:] = scenario.obstacles[:, :2].T[:, None]
+        self._target_robots = self._targets[:, :, 0, :n]  # the state's, per call
+        self._table = np.zeros((layout.NEIGHBOR_FEATURES, robots * targets + 1))
+        pairs = self._table[:, :-1].reshape(-1, n_formations, n, targets)  # (feature, K, i, t)
+        pairs[4, :, :, :n] = 1.0
+        pairs[2, :, :, n:], pairs[3, :, :, n:] = scenario.obstacles[:, 2], 1.0
+        self._offsets, self._velocity_offsets = pairs[0:2], pairs[2:4, :, :, :n]
+        self._square = np.empty(self._offsets.shape)
+        self._keys = np.empty((n_formations, n, targets))
+        keys = self._keys.reshape(robots, targets)
+        self._robot_keys, self._obstacle_keys = keys[:, :n], keys[:, n:]
 
     def __call__(self, positions: FloatArray, velocities: FloatArray,
                  scaled_corrections: FloatArray) -> NDArray[np.float32]:
@@ -199,35 +208,34 @@ class ObservationBuilder:
                     velocities: FloatArray) -> None:
         """The neighbour and obstacle slots of ``obs``, from dense distances within each
         formation."""
-        layout = self.layout
-        n_formations, n = positions.shape[:2]
-        robots, padding = obs.shape[0], self._table.shape[0] - 1
-        table = self._table.copy()
-        pairs = table[:-1].reshape(n_formations, n, -1, layout.NEIGHBOR_FEATURES)
-        targets = self._targets.copy()
-        targets[:, :n] = positions
-        # pairs[k, i, t] = target t's position (velocity) minus robot i's, in formation k.
-        np.subtract(targets[:, None], positions[:, :, None], out=pairs[..., 0:2])
-        np.subtract(velocities[:, None], velocities[:, :, None], out=pairs[:, :, :n, 2:4])
-        offsets = pairs[..., 0:2]
-        square = offsets * offsets
-        keys = (square[..., 0] + square[..., 1]).reshape(robots, -1)  # dx * dx + dy * dy
+        layout, table, n = self.layout, self._table, positions.shape[1]
+        robots, padding = obs.shape[0], table.shape[1] - 1
+        P, V = positions.transpose(2, 0, 1), velocities.transpose(2, 0, 1)  # (axis, K, i)
+        self._target_robots[...] = P
+        # [axis, k, i, t]: target t's position (velocity) minus robot i's, in formation k.
+        np.subtract(self._targets, P[..., None], out=self._offsets)
+        np.subtract(V[:, :, None], V[..., None], out=self._velocity_offsets)
+        square = np.multiply(self._offsets, self._offsets, out=self._square)
+        np.add(square[0], square[1], out=self._keys)  # dx * dx + dy * dy, as sensing.py
+        keys = self._keys.reshape(robots, -1)
+        keys.reshape(-1)[self._own_pair] = np.inf  # not oneself
+        robot_keys, obstacle_keys = self._robot_keys, self._obstacle_keys
         if self._radius_sq is not None:
             keys = np.where(keys <= self._radius_sq, keys, np.inf)
-        keys.reshape(-1)[self._own_pair] = np.inf  # not oneself
+            robot_keys, obstacle_keys = keys[:, :n], keys[:, n:]
         if self._neighbor_slots:
-            rows = _slot_index(keys, self._robot_columns, self._neighbor_slots,
-                               self._robot_rows, padding)
+            rows = _slot_index(keys, robot_keys, self._neighbor_slots, self._robot_rows,
+                               padding)
             block = obs[:, self._neighbors].reshape(robots, layout.n_neighbors,
                                                     layout.NEIGHBOR_FEATURES)
-            block[:, :self._neighbor_slots] = table.take(rows, axis=0)
+            block[:, :self._neighbor_slots] = table.take(rows, axis=1).transpose(1, 2, 0)
         if self._obstacle_slots:
-            rows = _slot_index(keys, self._obstacle_columns, self._obstacle_slots,
+            rows = _slot_index(keys, obstacle_keys, self._obstacle_slots,
                                self._robot_rows + n, padding)
             block = obs[:, self._obstacles].reshape(robots, layout.n_obstacles,
                                                     layout.OBSTACLE_FEATURES)
-            features = table.take(rows, axis=0)[..., :layout.OBSTACLE_FEATURES]
-            block[:, :self._obstacle_slots] = features
+            features = table[:layout.OBSTACLE_FEATURES].take(rows, axis=1)
+            block[:, :self._obstacle_slots] = features.transpose(1, 2, 0)
 
 
 def batch_observations(positions: FloatArray, velocities: FloatArray, scenario: Scenario,
