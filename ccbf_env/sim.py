@@ -140,10 +140,11 @@ class FormationWorld:
         if self.use_batch:
             layout = pymunk.batch.get_body_layout(_STATE_FIELDS)
             self._stride = layout.float_stride
-            offset = layout[pymunk.batch.BodyFields.POSITION][0]
-            self._pos = slice(offset, offset + 2)
-            offset = layout[pymunk.batch.BodyFields.VELOCITY][0]
-            self._vel = slice(offset, offset + 2)
+            pos = layout[pymunk.batch.BodyFields.POSITION][0]
+            vel = layout[pymunk.batch.BodyFields.VELOCITY][0]
+            # A record's position then velocity entries: one slice where they are adjacent.
+            self._fields = (slice(pos, pos + 4) if vel == pos + 2
+                            else np.array([pos, pos + 1, vel, vel + 1]))
             self._state_buffer = pymunk.batch.Buffer()
             self._force_buffer = pymunk.batch.Buffer()
             self._force_buffer.set_float_buf(self._force_records.reshape(-1))
@@ -153,7 +154,8 @@ class FormationWorld:
         self.contact_events_this_step = 0
         self.obstacle_contacts_total = 0
         self.robot_contacts_total = 0
-        self._positions, self._velocities = self._read_state()
+        self._state = self._read_state()  # (2, N, 2): positions, velocities
+        self._positions, self._velocities = self._state
         # The batch whose row k holds this world's state (its arrays are views of that row).
         self._owner: tuple[WorldBatch, int] | None = None
 
@@ -185,7 +187,7 @@ class FormationWorld:
 
     # -- internals ------------------------------------------------------------------------------
     def _begin_step(self) -> None:
-        self.contacts_this_step = np.zeros(self.scenario.n_agents, dtype=np.int64)
+        self.contacts_this_step = np.zeros(len(self._robot_bodies), dtype=np.int64)
         self.contact_events_this_step = 0
 
     def _advance(self, forces: FloatArray, substep: float) -> None:
@@ -194,7 +196,7 @@ class FormationWorld:
         self._force_records[:] = forces
         self._write_forces()
         self.space.step(substep)
-        self._read_state(self._positions, self._velocities)
+        self._read_state(self._state)
 
     def _write_forces(self) -> None:
         """Set every robot's ``body.force`` to its row of ``_force_records``."""
@@ -205,23 +207,24 @@ class FormationWorld:
                                   strict=True):
             body.force = (fx, fy)
 
-    def _read_state(self, positions: FloatArray | None = None,
-                    velocities: FloatArray | None = None) -> tuple[FloatArray, FloatArray]:
-        """The robots' state, written into ``positions`` and ``velocities`` if given."""
+    def _read_state(self, state: FloatArray | None = None) -> FloatArray:
+        """The robots' (2, N, 2) positions and velocities, written into ``state`` if given."""
         if not self.use_batch:
             bodies = self._robot_bodies
-            p = np.array([tuple(body.position) for body in bodies], dtype=np.float64)
-            v = np.array([tuple(body.velocity) for body in bodies], dtype=np.float64)
+            read = np.array([[tuple(body.position) for body in bodies],
+                             [tuple(body.velocity) for body in bodies]], dtype=np.float64)
         else:
             self._state_buffer.clear()
             pymunk.batch.get_space_bodies(self.space, _STATE_FIELDS, self._state_buffer)
             records = np.frombuffer(self._state_buffer.float_buf(), dtype=np.float64)
-            records = records.reshape(-1, self._stride)[: self.scenario.n_agents]
-            p, v = records[:, self._pos], records[:, self._vel]
-        if positions is None or velocities is None:
-            return p.copy(), v.copy()
-        positions[:], velocities[:] = p, v
-        return positions, velocities
+            n = len(self._robot_bodies)
+            # (N, position | velocity, xy) records as (position | velocity, N, xy).
+            read = records.reshape(-1, self._stride)[:n, self._fields].reshape(n, 2, 2)
+            read = read.transpose(1, 0, 2)
+        if state is None:
+            return read.copy()
+        state[...] = read
+        return state
 
     def _check_batch_order(self) -> None:
         """The batch records must start with the robots in insertion order (Pymunk 7.4)."""
@@ -290,14 +293,16 @@ class WorldBatch:
         a copy of its last state and leaves the batch."""
         old = self.worlds[k]
         if old is not world and old._owner == (self, k):
-            old._positions, old._velocities = old._positions.copy(), old._velocities.copy()
+            old._state = old._state.copy()
+            old._positions, old._velocities = old._state
             old._owner = None
         self.worlds[k] = world
         self._adopt(k, world)
 
     def _adopt(self, k: int, world: FormationWorld) -> None:
-        self.positions[k], self.velocities[k] = world._positions, world._velocities
-        world._positions, world._velocities = self.positions[k], self.velocities[k]
+        self.state[:, k] = world._state
+        world._state = self.state[:, k]
+        world._positions, world._velocities = world._state
         world._owner = (self, k)
 
     def step(self, command_forces: FloatArray, active: NDArray[np.bool_] | None = None) -> None:
