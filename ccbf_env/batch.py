@@ -299,7 +299,8 @@ def rest_length_errors(positions: FloatArray, scenario: Scenario,
     i, j = np.nonzero(np.triu(scenario.graph)) if edges is None else edges
     if i.size == 0:
         return np.zeros(positions.shape[0])
-    offset = positions[:, i] - positions[:, j]  # (not take: its memory order sets the sum's)
+    # Fancy indexing, not take: the memory order of its result fixes the sum's order below.
+    offset = positions[:, i] - positions[:, j]
     square = offset * offset
     error = np.sqrt(square[..., 0] + square[..., 1]) - scenario.rest_lengths[i, j]
     return np.sqrt((error * error).sum(axis=1) / i.size)
