@@ -129,22 +129,113 @@ def observation_bounds(scenario: Scenario, n_neighbors: int,
     return np.asarray(low, dtype=np.float32), np.asarray(high, dtype=np.float32)
 
 
-def _nearest_slots(dist_sq: FloatArray, sensing_radius: float | None,
-                   k: int) -> tuple[NDArray[np.intp], NDArray[np.bool_]]:
-    """Indices (N, k') of the k' = min(k, columns) nearest sensed columns per row and a mask.
-
-    ``dist_sq`` holds squared distances, ``inf`` for columns that can never be sensed.
-    """
-    if sensing_radius is None:
-        keys = dist_sq
-        sensed = np.isfinite(dist_sq)
-    else:
-        sensed = dist_sq <= sensing_radius * sensing_radius  # inf is never within it
-        keys = np.where(sensed, dist_sq, np.inf)
+def _slot_index(keys: FloatArray, columns: FloatArray, slots: int,
+                row_start: NDArray[np.intp], padding: int) -> NDArray[np.intp]:
+    """Rows of a feature table for the ``slots`` nearest sensed of ``columns`` (a column
+    block of ``keys``) in each row of ``keys`` (squared distances, ``inf`` where not sensed;
+    table row = flat index into ``keys``): ``row_start`` + the column's place in the block,
+    or ``padding`` (the table's all-zero row) where the column is not sensed."""
     # Ties in index order, as :func:`ccbf_env.cbf.sensing.nearest_within` breaks them.
-    order = np.argsort(keys, axis=1, kind="stable")[:, :k]
-    rows, columns = keys.shape
-    return order, sensed.ravel()[order + (np.arange(rows) * columns)[:, None]]
+    rows = columns.argsort(axis=1, kind="stable")[:, :slots] + row_start
+    # NaN and inf keys (never sensed) fail the comparison.
+    return np.where(keys.take(rows) < np.inf, rows, padding)
+
+
+class ObservationBuilder:
+    """:func:`batch_observations` for K formations of one scenario and one layout, with what
+    does not change between steps (index arrays, the obstacle features) built once: the
+    batched core calls it every step.
+
+    Each slot is gathered from one table with a column per (robot, target) pair, the targets
+    being the formation's N robots then the M obstacles, and a row per feature: p_t - p_i,
+    then v_t - v_i and mask 1 for a robot, r_io, mask 1 and 0 for an obstacle (whose slots
+    read the first four). One extra all-zero column is what padding slots gather (exact +0.0,
+    sign bits included). Feature-major, each pass runs along whole rows of targets. The table
+    and the distances are scratch arrays that every call rewrites (only gathered copies
+    leave them), so a builder is not shared between threads.
+    """
+
+    def __init__(self, scenario: Scenario, n_formations: int, n_neighbors: int,
+                 n_obstacles: int) -> None:
+        self.scenario = scenario
+        self.layout = layout = ObservationLayout(n_neighbors, n_obstacles)
+        n, m = scenario.n_agents, scenario.n_obstacles
+        self.shape = (n_formations, n, layout.size)
+        robots, targets = n_formations * n, n + m
+        # The layout's slices, read once (properties).
+        self._neighbors, self._obstacles = layout.neighbors, layout.obstacles
+        self._correction = layout.correction
+        self._tree = n_formations == 1 and n * (n + m) > DENSE_MAX_PAIRS  # sensing.py's k-d trees
+        radius = scenario.sensing_radius
+        self._radius_sq = None if radius is None else radius * radius
+        robot = np.arange(robots)
+        self._own_pair = robot * targets + robot % n  # (i, i) in the flat (K N, N + M) keys
+        self._robot_rows = (robot * targets)[:, None]
+        self._neighbor_slots, self._obstacle_slots = min(n_neighbors, n), min(n_obstacles, m)
+        # The scratch arrays (constant parts written here) and their views.
+        self._targets = np.zeros((2, n_formations, 1, targets))  # (axis, K, 1, target)
+        self._targets[:, :, 0, n:] = scenario.obstacles[:, :2].T[:, None]
+        self._target_robots = self._targets[:, :, 0, :n]  # the state's, per call
+        self._table = np.zeros((layout.NEIGHBOR_FEATURES, robots * targets + 1))
+        pairs = self._table[:, :-1].reshape(-1, n_formations, n, targets)  # (feature, K, i, t)
+        pairs[4, :, :, :n] = 1.0
+        pairs[2, :, :, n:], pairs[3, :, :, n:] = scenario.obstacles[:, 2], 1.0
+        self._offsets, self._velocity_offsets = pairs[0:2], pairs[2:4, :, :, :n]
+        self._square = np.empty(self._offsets.shape)
+        self._keys = np.empty((n_formations, n, targets))
+        keys = self._keys.reshape(robots, targets)
+        self._robot_keys, self._obstacle_keys = keys[:, :n], keys[:, n:]
+
+    def __call__(self, positions: FloatArray, velocities: FloatArray,
+                 scaled_corrections: FloatArray) -> NDArray[np.float32]:
+        """(K, N, D) float32 observations (a new array) of states (K, N, 2) [m], [m/s] and the
+        last corrections / u_max (K, N, 2)."""
+        scenario, layout = self.scenario, self.layout
+        robots = self.shape[0] * self.shape[1]
+        obs = np.zeros((robots, layout.size), dtype=np.float32)  # float64 values cast on write
+        P, V = positions.reshape(robots, 2), velocities.reshape(robots, 2)
+        obs[:, layout.VELOCITY] = V
+        if scenario.goal is not None:
+            obs[:, layout.GOAL_VECTOR] = scenario.goal - P
+        if self._tree:
+            _fill_tree_observation_slots(obs, layout, P, V, scenario)
+        elif self._neighbor_slots or self._obstacle_slots:
+            self._fill_slots(obs, positions, velocities)
+        obs[:, self._correction] = scaled_corrections.reshape(robots, 2)
+        return obs.reshape(self.shape)
+
+    def _fill_slots(self, obs: NDArray[np.float32], positions: FloatArray,
+                    velocities: FloatArray) -> None:
+        """The neighbour and obstacle slots of ``obs``, from dense distances within each
+        formation."""
+        layout, table, n = self.layout, self._table, positions.shape[1]
+        robots, padding = obs.shape[0], table.shape[1] - 1
+        P, V = positions.transpose(2, 0, 1), velocities.transpose(2, 0, 1)  # (axis, K, i)
+        self._target_robots[...] = P
+        # [axis, k, i, t]: target t's position (velocity) minus robot i's, in formation k.
+        np.subtract(self._targets, P[..., None], out=self._offsets)
+        np.subtract(V[:, :, None], V[..., None], out=self._velocity_offsets)
+        square = np.multiply(self._offsets, self._offsets, out=self._square)
+        np.add(square[0], square[1], out=self._keys)  # dx * dx + dy * dy, as sensing.py
+        keys = self._keys.reshape(robots, -1)
+        keys.reshape(-1)[self._own_pair] = np.inf  # not oneself
+        robot_keys, obstacle_keys = self._robot_keys, self._obstacle_keys
+        if self._radius_sq is not None:
+            keys = np.where(keys <= self._radius_sq, keys, np.inf)
+            robot_keys, obstacle_keys = keys[:, :n], keys[:, n:]
+        if self._neighbor_slots:
+            rows = _slot_index(keys, robot_keys, self._neighbor_slots, self._robot_rows,
+                               padding)
+            block = obs[:, self._neighbors].reshape(robots, layout.n_neighbors,
+                                                    layout.NEIGHBOR_FEATURES)
+            block[:, :self._neighbor_slots] = table.take(rows, axis=1).transpose(1, 2, 0)
+        if self._obstacle_slots:
+            rows = _slot_index(keys, obstacle_keys, self._obstacle_slots,
+                               self._robot_rows + n, padding)
+            block = obs[:, self._obstacles].reshape(robots, layout.n_obstacles,
+                                                    layout.OBSTACLE_FEATURES)
+            features = table[:layout.OBSTACLE_FEATURES].take(rows, axis=1)
+            block[:, :self._obstacle_slots] = features.transpose(1, 2, 0)
 
 
 def batch_observations(positions: FloatArray, velocities: FloatArray, scenario: Scenario,
@@ -160,59 +251,8 @@ def batch_observations(positions: FloatArray, velocities: FloatArray, scenario: 
     scaled_corrections : (K, N, 2) last safety correction divided by ``u_max``.
     n_neighbors, n_obstacles : slots k for robots and for obstacles (zero-padded).
     """
-    n_formations, n = positions.shape[:2]
-    robots = n_formations * n
-    layout = ObservationLayout(n_neighbors, n_obstacles)
-    obs = np.zeros((robots, layout.size), dtype=np.float32)  # float64 values cast on write
-    P, V = positions.reshape(robots, 2), velocities.reshape(robots, 2)
-    obs[:, layout.VELOCITY] = V
-    if scenario.goal is not None:
-        obs[:, layout.GOAL_VECTOR] = scenario.goal - P
-    if n_formations == 1 and n * (n + scenario.n_obstacles) > DENSE_MAX_PAIRS:
-        # One large formation: sensing.py's k-d trees (the same slots as the dense pass).
-        _fill_tree_observation_slots(obs, layout, P, V, scenario)
-    else:
-        _fill_dense_observation_slots(obs, layout, positions, V, scenario)
-    obs[:, layout.correction] = scaled_corrections.reshape(robots, 2)
-    return obs.reshape(n_formations, n, layout.size)
-
-
-def _fill_dense_observation_slots(obs: NDArray[np.float32], layout: ObservationLayout,
-                                  positions: FloatArray, V: FloatArray,
-                                  scenario: Scenario) -> None:
-    """The neighbour and obstacle slots of K formations' observations (rows of ``obs``,
-    formation-major), from dense distances within each formation."""
-    n_formations, n = positions.shape[:2]
-    robots, m = n_formations * n, scenario.n_obstacles
-    robot = np.arange(robots)[:, None]
-    P = positions.reshape(robots, 2)
-    if layout.n_neighbors:
-        # Per-axis (K, N, N) offsets p_j - p_i within each formation, as (K N, N) rows.
-        dx = (positions[:, None, :, 0] - positions[:, :, 0:1]).reshape(robots, n)
-        dy = (positions[:, None, :, 1] - positions[:, :, 1:2]).reshape(robots, n)
-        dist_sq = dx * dx + dy * dy
-        dist_sq.ravel()[robot[:, 0] * n + robot[:, 0] % n] = np.inf  # not oneself
-        order, mask = _nearest_slots(dist_sq, scenario.sensing_radius, layout.n_neighbors)
-        slots, flat = order.shape[1], robot * n + order
-        block = obs[:, layout.neighbors].reshape(robots, layout.n_neighbors,
-                                                 layout.NEIGHBOR_FEATURES)
-        block[:, :slots, 0] = np.where(mask, dx.ravel()[flat], 0.0)
-        block[:, :slots, 1] = np.where(mask, dy.ravel()[flat], 0.0)
-        first = robot - robot % n  # each robot's formation's robot 0
-        block[:, :slots, 2:4] = np.where(mask[..., None], V[first + order] - V[:, None, :], 0.0)
-        block[:, :slots, 4] = mask
-    if layout.n_obstacles and m:
-        dx = scenario.obstacles[None, :, 0] - P[:, 0:1]  # p_o - p_i, per axis
-        dy = scenario.obstacles[None, :, 1] - P[:, 1:2]
-        order, mask = _nearest_slots(dx * dx + dy * dy, scenario.sensing_radius,
-                                     layout.n_obstacles)
-        slots, flat = order.shape[1], robot * m + order
-        block = obs[:, layout.obstacles].reshape(robots, layout.n_obstacles,
-                                                 layout.OBSTACLE_FEATURES)
-        block[:, :slots, 0] = np.where(mask, dx.ravel()[flat], 0.0)
-        block[:, :slots, 1] = np.where(mask, dy.ravel()[flat], 0.0)
-        block[:, :slots, 2] = np.where(mask, scenario.obstacles[order, 2], 0.0)
-        block[:, :slots, 3] = mask
+    builder = ObservationBuilder(scenario, positions.shape[0], n_neighbors, n_obstacles)
+    return builder(positions, velocities, scaled_corrections)
 
 
 def _fill_tree_observation_slots(obs: NDArray[np.float32], layout: ObservationLayout, P: FloatArray,
@@ -259,9 +299,10 @@ def rest_length_errors(positions: FloatArray, scenario: Scenario,
     i, j = np.nonzero(np.triu(scenario.graph)) if edges is None else edges
     if i.size == 0:
         return np.zeros(positions.shape[0])
+    # Fancy indexing, not take: the memory order of its result fixes the sum's order below.
     offset = positions[:, i] - positions[:, j]
-    lengths = np.sqrt(offset[..., 0] ** 2 + offset[..., 1] ** 2)
-    error = lengths - scenario.rest_lengths[i, j]
+    square = offset * offset
+    error = np.sqrt(square[..., 0] + square[..., 1]) - scenario.rest_lengths[i, j]
     return np.sqrt((error * error).sum(axis=1) / i.size)
 
 
@@ -353,8 +394,10 @@ class FormationBatch:
         self.init_noise = float(init_noise)
         self.reward_weights = reward_weights or RewardWeights()
         k, n = shield.n_formations, scenario.n_agents
-        self.n_formations = k
+        self.n_formations, self.n_agents = k, n
         self._edges = np.nonzero(np.triu(scenario.graph))
+        self._observe = ObservationBuilder(scenario, k, self.n_obs_neighbors,
+                                           self.n_obs_obstacles)
         self.np_random: list[np.random.Generator | None] = [None] * k
         self.physics = WorldBatch(scenario, [FormationWorld(scenario) for _ in range(k)])
         self.u_nominal = np.zeros((k, n, 2))
@@ -448,7 +491,7 @@ class FormationBatch:
         scaled_u = out.u_applied / scen.u_max
         corr = scaled_corrections
         contacts = np.array([world.contact_events_this_step for world in self.worlds])
-        n = scen.n_agents
+        n = self.n_agents
         rewards = -scen.dt * (
             w.formation_weight * rest_length_errors(positions, scen, self._edges)
             + w.effort_weight * (scaled_u * scaled_u).sum(axis=2).sum(axis=1) / n
@@ -463,22 +506,19 @@ class FormationBatch:
                         ) -> FloatArray:
         """``actions`` as (K, N, 2) float64 clipped to [-1, 1], an inactive formation's
         ignored (0); an ActionError names the formation and agent of a NaN or inf."""
-        array = action_array(actions, (self.n_formations, self.scenario.n_agents, 2),
+        array = action_array(actions, (self.n_formations, self.n_agents, 2),
                              "formations, robots, xy")
         if active is not None:
             array = np.where(active[:, None, None], array, 0.0)
-        finite = np.isfinite(array).all(axis=2)
-        if not finite.all():
-            k, i = (int(x) for x in np.argwhere(~finite)[0])
+        if not np.isfinite(array).all():
+            k, i = (int(x) for x in np.argwhere(~np.isfinite(array).all(axis=2))[0])
             raise ActionError(f"formation {k}, agent_{i}: action contains NaN or inf: "
                               f"{array[k, i]}")
-        return np.clip(array, -1.0, 1.0)
+        return array.clip(-1.0, 1.0)
 
     def observations(self) -> NDArray[np.float32]:
         """(K, N, D) float32 observations of the current states."""
-        return batch_observations(self.positions, self.velocities, self.scenario,
-                                  self.scaled_corrections, self.n_obs_neighbors,
-                                  self.n_obs_obstacles)
+        return self._observe(self.positions, self.velocities, self.scaled_corrections)
 
     def frames(self) -> list[NDArray[np.uint8]]:
         """One (H, W, 3) frame per formation (the ``render`` extra; the renderer is made on
@@ -525,10 +565,10 @@ class FormationBatch:
     def _check_state(self) -> None:
         """Raise a ConfigError naming the first robot whose state the physics step left
         non-finite or beyond :data:`DIVERGED`."""
-        state = np.concatenate([self.positions, self.velocities], axis=2)
-        bad = ~np.all(np.abs(state) <= DIVERGED, axis=2)  # NaN fails the comparison too
-        if not bad.any():
+        if np.abs(self.physics.state).max() <= DIVERGED:  # NaN fails the comparison
             return
+        state = np.concatenate([self.positions, self.velocities], axis=2)
+        bad = ~np.all(np.abs(state) <= DIVERGED, axis=2)
         k, i = (int(x) for x in np.argwhere(bad)[0])
         where = f"formation {k}: " if self.n_formations > 1 else ""  # a vector env's sub-env k
         raise ConfigError(

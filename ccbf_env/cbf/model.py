@@ -27,6 +27,7 @@ FloatArray = NDArray[np.float64]
 # Below this separation [m] two robots count as coincident: the spring direction is undefined,
 # so the spring contributes no force and no stiffness (never NaN).
 COINCIDENT_EPS = 1e-9
+_AXES = np.arange(2)
 
 
 def edges(K: FloatArray) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
@@ -35,24 +36,40 @@ def edges(K: FloatArray) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     return ei, ej
 
 
+def scatter_bins(ei: NDArray[np.intp]) -> NDArray[np.intp]:
+    """(2E,) bins 2 i + axis of the (E, 2) edge values, row-major: :func:`scatter_add` by i."""
+    return (2 * ei[:, None] + _AXES).ravel()
+
+
+def scatter_add(bins: NDArray[np.intp], values: FloatArray, n: int) -> FloatArray:
+    """(n, 2) sums by robot i of (E, 2) edge values, each robot's in edge order (the sums of
+    a per-axis ``np.bincount``, both axes in one pass; faster than ``np.add.at``)."""
+    return np.bincount(bins, values.ravel(), 2 * n).reshape(n, 2)
+
+
 def edge_formation_acceleration(P: FloatArray, V: FloatArray, ei: NDArray[np.intp],
                                 ej: NDArray[np.intp], k: FloatArray, R: FloatArray,
-                                b: FloatArray, m: FloatArray) -> FloatArray:
+                                b: FloatArray, m: FloatArray,
+                                bins: NDArray[np.intp] | None = None) -> FloatArray:
     """Formation drift a_i^f over an edge list (docs/math.md §4.2).
 
     a_i^f = (1/m_i) [ sum_j k_ij (1 - R_ij / L_ij) (p_j - p_i) - b_i v_i ]
 
-    ``ei, ej, k, R`` are (E,) edge arrays. The printed seed has the spring direction reversed
-    (§4.1); this is the attractive form the authors simulate. Coincident robots exert no
-    spring force on each other. Cost O(N + E).
+    ``ei, ej, k, R`` are (E,) edge arrays; ``bins`` is ``scatter_bins(ei)``, passed by
+    callers that step the same edges often. The printed seed has the spring direction
+    reversed (§4.1); this is the attractive form the authors simulate. Coincident robots
+    exert no spring force on each other. Cost O(N + E).
     """
-    offset = P[ej] - P[ei]  # p_j - p_i
-    L = np.sqrt(offset[:, 0] ** 2 + offset[:, 1] ** 2)
-    ok = L > COINCIDENT_EPS
-    coeff = np.where(ok, k * (1.0 - R / np.where(ok, L, 1.0)), 0.0)
-    n = P.shape[0]
-    spring = np.column_stack([np.bincount(ei, coeff * offset[:, 0], n),  # scatter-add by i:
-                              np.bincount(ei, coeff * offset[:, 1], n)])  # faster than add.at
+    offset = P.take(ej, axis=0) - P.take(ei, axis=0)  # p_j - p_i
+    square = offset * offset
+    L = np.sqrt(square[:, 0] + square[:, 1])
+    if L.min(initial=np.inf) > COINCIDENT_EPS:  # no coincident pair (nor NaN): no masks
+        coeff = k * (1.0 - R / L)
+    else:
+        ok = L > COINCIDENT_EPS
+        coeff = np.where(ok, k * (1.0 - R / np.where(ok, L, 1.0)), 0.0)
+    spring = scatter_add(scatter_bins(ei) if bins is None else bins, coeff[:, None] * offset,
+                         P.shape[0])
     return (spring - b[:, None] * V) / m[:, None]
 
 
@@ -63,17 +80,25 @@ def edge_stiffness_blocks(P: FloatArray, ei: NDArray[np.intp], ej: NDArray[np.in
     S_ij is symmetric, d a_i^f / d p_j = S_ij / m_i and d a_i^f / d p_i = -(1/m_i) sum_j S_ij
     (§4.2). Zero for coincident pairs.
     """
-    delta = P[ei] - P[ej]
-    L = np.sqrt(delta[:, 0] ** 2 + delta[:, 1] ** 2)
+    delta = P.take(ei, axis=0) - P.take(ej, axis=0)
+    square = delta * delta
+    L = np.sqrt(square[:, 0] + square[:, 1])
+    if L.min(initial=np.inf) > COINCIDENT_EPS:  # no coincident pair (nor NaN): no masks
+        return k[:, None, None] * _unit_blocks(delta, L, R / L)
     ok = L > COINCIDENT_EPS
     safe_L = np.where(ok, L, 1.0)
-    ux, uy = delta[:, 0] / safe_L, delta[:, 1] / safe_L
-    ratio = np.where(ok, R / safe_L, 0.0)
-    S = np.empty((ei.size, 2, 2))
+    S = _unit_blocks(delta, safe_L, np.where(ok, R / safe_L, 0.0))
+    return np.where(ok[:, None, None], k[:, None, None] * S, 0.0)
+
+
+def _unit_blocks(delta: FloatArray, L: FloatArray, ratio: FloatArray) -> FloatArray:
+    """(E, 2, 2) I - ratio (I - u u^T), u = delta / L."""
+    ux, uy = delta[:, 0] / L, delta[:, 1] / L
+    S = np.empty((delta.shape[0], 2, 2))
     S[:, 0, 0] = 1.0 - ratio * (1.0 - ux * ux)
     S[:, 1, 1] = 1.0 - ratio * (1.0 - uy * uy)
     S[:, 0, 1] = S[:, 1, 0] = ratio * ux * uy
-    return np.where(ok[:, None, None], k[:, None, None] * S, 0.0)
+    return S
 
 
 def formation_acceleration(P: FloatArray, V: FloatArray, K: FloatArray, R: FloatArray,
