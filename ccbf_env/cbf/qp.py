@@ -42,6 +42,9 @@ FloatArray = NDArray[np.float64]
 _DAQP_INF = 1e30
 # Residual above which a returned point is rejected as garbage [same units as the rows].
 FEASIBILITY_TOL = 1e-6
+# Problems from which the batched path beats one call per problem (two-variable QPs and
+# capability LPs of ~26 rows, measured: equal at 4 QPs, 5 LPs).
+BATCH_FROM = 5
 
 
 @dataclass
@@ -105,14 +108,11 @@ def _solve_many(P: FloatArray | None, c: FloatArray, G: FloatArray, h: FloatArra
     """:func:`_solve` of M problems sharing ``P`` and ``c``: problem i has the rows
     ``G[bounds[i]:bounds[i + 1]]`` and the box ``lb[i], ub[i]`` ((M, n) arrays).
 
-    Each is solved alone. With daqp direct the bounds of all are laid out at once and the
-    points are checked in one array pass, the checks of :func:`_solve` (the tests hold the two
-    equal); other solvers go through :func:`_solve` one problem at a time.
+    Each is solved alone by daqp direct; the bounds of all are laid out at once and the
+    points are checked in one array pass, the checks of :func:`_solve` (the tests hold the
+    two equal).
     """
     M, n = lb.shape
-    if solver != "daqp":
-        return [_solve(P, c, G[bounds[i]:bounds[i + 1]], h[bounds[i]:bounds[i + 1]], lb[i],
-                       ub[i], solver) for i in range(M)]
     X = np.full((M, n), np.nan)
     failed: dict[int, QpResult] = {}
     _daqp_many(P, c, G, h, bounds, lb, ub, X, failed)
@@ -192,6 +192,12 @@ def _epigraph_lp(A: FloatArray, s: FloatArray, G: FloatArray, h: FloatArray, lb:
     return QpResult("optimal", x=res.x[1:]), float(res.x[0])
 
 
+def _batched(n_problems: int, backend: str) -> bool:
+    """Whether :func:`_solve_many` pays: the backend is daqp direct, and there are
+    :data:`BATCH_FROM` problems or more (fewer go one call at a time, which is then cheaper)."""
+    return backend == "daqp" and n_problems >= BATCH_FROM
+
+
 def _epigraph_lps(problems: Sequence[tuple[FloatArray, FloatArray, FloatArray, FloatArray]],
                   lb: FloatArray, ub: FloatArray, t_max: float,
                   solver: str) -> list[tuple[QpResult, float]]:
@@ -199,6 +205,9 @@ def _epigraph_lps(problems: Sequence[tuple[FloatArray, FloatArray, FloatArray, F
     (rowwise), G u <= h, lb <= u <= ub, t <= t_max; x = (t, u). Results for u, and t (nan
     unless found)."""
     M, n = lb.shape
+    if not _batched(M, _lp_solver(solver)):
+        return [_epigraph_lp(A, s, G, h, lb[i], ub[i], t_max, solver)
+                for i, (A, s, G, h) in enumerate(problems)]
     blocks: list[FloatArray] = []
     rhs: list[FloatArray] = []
     sizes = []
@@ -230,6 +239,8 @@ def min_norm_points(problems: Sequence[tuple[FloatArray, FloatArray]], lb: Float
     """:func:`min_norm_point` of each problem (G, h) with the box ``lb[i], ub[i]`` ((M, n)):
     each solved alone, the same results, with the per-call work shared."""
     M, n = lb.shape
+    if not _batched(M, solver):
+        return [min_norm_point(G, h, lb[i], ub[i], solver) for i, (G, h) in enumerate(problems)]
     bounds = np.zeros(M + 1, dtype=np.intp)
     np.cumsum([G.shape[0] for G, _ in problems], out=bounds[1:])
     G_all = np.concatenate([G for G, _ in problems]) if M else np.zeros((0, n))

@@ -38,6 +38,8 @@ def own_rows_commands(rows: BatchRows, robots: IntArray, config: ShieldConfig,
                       ) -> list[FinalCommand]:
     """Each robot's command over its box and own rows (:func:`own_rows_command`), the QPs
     solved together (:func:`~ccbf_env.cbf.qp.min_norm_points`)."""
+    if not robots.size:
+        return []
     zero_ok = (rows.zero_admissible | rows.zero_within(ROW_TOL)).ravel()
     solving = [g for g in robots.tolist() if not zero_ok[g]]
     problems = [rows.own_rows(g) for g in solving]
@@ -72,10 +74,13 @@ def opening_capabilities(rows: BatchRows, robots: IntArray, config: ShieldConfig
     needs_lp = rows.n_rows > 0
     if config.capability_lp == "recommended":
         # NegotiatingAgent.capability's shortcut: gamma* >= min q >= 0 when u = 0 is
-        # admissible; and its generalisation to the robot's own point (NaN: not a witness).
-        needs_lp &= ~(rows.q_nonnegative
-                      & (rows.zero_admissible | rows.zero_within(ROW_TOL, in_base)))
-        needs_lp &= ~(rows.capability_at(points) >= 0.0)
+        # admissible; then its generalisation to the robot's own point (NaN: no witness).
+        # Cheapest test first: most robots are settled by the exact flags.
+        needs_lp &= ~(rows.q_nonnegative & rows.zero_admissible)
+        if needs_lp.any():
+            needs_lp &= ~(rows.q_nonnegative & rows.zero_within(ROW_TOL, in_base))
+        if needs_lp.any():
+            needs_lp &= ~(rows.capability_at(points) >= 0.0)
     slots = np.flatnonzero(needs_lp.ravel()[robots])
     lp_robots = robots[slots]
     lps = [(*rows.capability_rows(g), *(rows.own_rows(g) if in_base else _NO_ROWS))
