@@ -2,7 +2,7 @@
 
 In most steps the shield's work is per robot: a robot whose u = 0 breaks a row solves its own
 QP, and the collaborative shield first checks with the capability LP that nobody has a deficit
-(docs/math.md §3.3 step 1; the paper's passage: every negotiation of the default scenario ends
+(docs/math.md §3.3 step 1; in the paper demo's obstacle passage every negotiation ends
 there). These functions do exactly that for a list of robots of a :class:`BatchRows` (global
 indices ``k * N + i``), with the same solver calls on the same arrays as a robot's
 :class:`~ccbf_env.cbf.constraints.LocalProblem` would make, so the commands are bit for bit
