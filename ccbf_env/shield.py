@@ -395,6 +395,7 @@ class CertificateArrays:
 
 
 CERTIFICATE_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(Certificate))
+_CAPPED, _STALLED = (_code("termination", t) for t in ("round_cap", "stalled"))
 # CertificateArrays.dicts reads one robot's blocks as one row: these fields in this order.
 _ROW_FIELDS = ("mode", *_BOOL_FIELDS, *_INT_FIELDS, *FLAT_OPTIONAL, "correction", "message")
 _ROW_CODES = tuple((name, _ROW_FIELDS.index(name)) for name in ("termination", "fallback"))
@@ -665,15 +666,14 @@ class ShieldBatch:
         fallbacks = (a["fallback"] != 0).sum(axis=1).tolist()
         termination = a["termination"][:, 0].tolist()
         uncertified = (~a["certified"]).any(axis=1).tolist()
-        capped, stalled = (_code("termination", t) for t in ("round_cap", "stalled"))
         for k, state in enumerate(self.states):
             if active is not None and not active[k]:
                 continue
             stats = state.episode_stats
             stats["steps"] += 1
             stats["fallbacks"] += fallbacks[k]
-            stats["capped_steps"] += termination[k] == capped
-            stats["stalled_steps"] += termination[k] == stalled
+            stats["capped_steps"] += termination[k] == _CAPPED
+            stats["stalled_steps"] += termination[k] == _STALLED
             if not uncertified[k]:
                 continue
             stats["uncertified_steps"] += 1

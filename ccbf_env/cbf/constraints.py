@@ -229,8 +229,7 @@ class BatchRows:
         self._bounds, self._obstacle_bounds = bounds, pairs.obstacle_bounds
         self._arrays, self._S_edges = arrays, S_edges
         self.lb, self.ub = lb, ub
-        robots = bounds.size - 1
-        n_rows = bounds[1:] - bounds[:-1]
+        robots, n_rows = bounds.size - 1, pairs.n_rows
         owner = pairs.rows  # each row's robot (the rows are sorted by robot)
         self._owner, self._obstacle_owner = owner, pairs.obstacle_owner
         self._zero_within: dict[tuple[float, bool], NDArray[np.bool_]] = {}
@@ -244,7 +243,7 @@ class BatchRows:
         q_nonnegative = np.bincount(owner, arrays["q"] < 0.0, robots) == 0
         # Segment minima; the appended inf closes the last segment and fills empty ones.
         minima = np.minimum.reduceat(np.concatenate([arrays["h"], _INF]), bounds[:-1])
-        min_h = np.where(n_rows > 0, minima, np.inf)
+        min_h = minima if pairs.no_empty else np.where(n_rows > 0, minima, np.inf)
         shape = (n_formations, robots // n_formations)
         self.zero_admissible = zero_admissible.reshape(shape)
         self.q_nonnegative = q_nonnegative.reshape(shape)
@@ -322,6 +321,8 @@ class _PairIndex:
                  talks: NDArray[np.bool_]) -> None:
         n, m = builder.model.n_agents, builder.n_obstacles
         self.rows, self.cols, self.bounds, self.talks = rows, cols, bounds, talks
+        self.n_rows = bounds[1:] - bounds[:-1]
+        self.no_empty = bool((self.n_rows > 0).all())  # every robot has rows: min_h as is
         self.robot = cols >= m
         # The sensed robot's global index (0 for an obstacle, whose values are masked).
         self.other = np.where(self.robot, rows - rows % n + cols - m, 0)
