@@ -294,11 +294,9 @@ class CertificateArrays:
         """Every field's array by name (views of the blocks; made on first use, as a step's
         infos may never read them)."""
         if self._arrays is None:
-            self._arrays = {}
-            for names, block in zip((_BOOL_FIELDS, _INT_FIELDS, FLAT_OPTIONAL), self._blocks,
-                                    strict=True):
-                self._arrays.update(zip(names, block, strict=True))
-            self._arrays["correction"] = self._correction
+            bools, ints, floats = self._blocks
+            self._arrays = dict(zip(_ARRAY_FIELDS, (*bools, *ints, *floats, self._correction),
+                                    strict=True))
         return self._arrays
 
     def __getattr__(self, name: str) -> NDArray[Any]:
@@ -395,6 +393,8 @@ class CertificateArrays:
 
 
 CERTIFICATE_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(Certificate))
+# CertificateArrays.arrays: every block's rows in order, then the correction.
+_ARRAY_FIELDS = (*_BOOL_FIELDS, *_INT_FIELDS, *FLAT_OPTIONAL, "correction")
 _CAPPED, _STALLED = (_code("termination", t) for t in ("round_cap", "stalled"))
 # CertificateArrays.dicts reads one robot's blocks as one row: these fields in this order.
 _ROW_FIELDS = ("mode", *_BOOL_FIELDS, *_INT_FIELDS, *FLAT_OPTIONAL, "correction", "message")
