@@ -241,9 +241,13 @@ class BatchRows:
                                                   robots)
         zero_admissible = box_ok & (violated == 0)
         q_nonnegative = np.bincount(owner, arrays["q"] < 0.0, robots) == 0
-        # Segment minima; the appended inf closes the last segment and fills empty ones.
-        minima = np.minimum.reduceat(np.concatenate([arrays["h"], _INF]), bounds[:-1])
-        min_h = minima if pairs.no_empty else np.where(n_rows > 0, minima, np.inf)
+        # Segment minima; with an empty segment, an appended inf closes the last one and
+        # fills the empty ones.
+        if pairs.no_empty:
+            min_h = np.minimum.reduceat(arrays["h"], bounds[:-1])
+        else:
+            minima = np.minimum.reduceat(np.concatenate([arrays["h"], _INF]), bounds[:-1])
+            min_h = np.where(n_rows > 0, minima, np.inf)
         shape = (n_formations, robots // n_formations)
         self.zero_admissible = zero_admissible.reshape(shape)
         self.q_nonnegative = q_nonnegative.reshape(shape)
