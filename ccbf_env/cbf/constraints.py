@@ -333,12 +333,11 @@ class _PairIndex:
         self.obstacle = np.nonzero(~self.robot)[0]
         self.obstacle_owner = rows[self.obstacle]
         self.obstacle_bounds = np.searchsorted(self.obstacle_owner, np.arange(bounds.size))
-        self.b_over_m, self.inv_m = st.b_over_m[rows], st.inv_m[rows]
         self.object_r, self.labels = builder.object_r[cols], builder.labels[cols]
         # pair_rows' per-pair constants.
         self.r_sq = self.object_r * self.object_r
         g = builder.gains
-        self.b_coef = (2.0 * (g.alpha0 + g.beta - self.b_over_m))[:, None]
+        self.b_coef = (2.0 * (g.alpha0 + g.beta - st.b_over_m[rows]))[:, None]
         # Where pair_rows' vectors come from in st.table, as minuend and subtrahend: d = p_i -
         # (p_k or the obstacle centre), v_i - 0, a_bar_i - 0, X_i - 0, w = v_i - (v_k or 0),
         # a_rel = a_bar_i - (a_bar_k or 0, the estimate of a robot that does not talk).
@@ -391,6 +390,8 @@ class ConstraintBuilder:
     :func:`agent_rows` pass. Row-major pair indices are already sorted by agent with obstacles
     before robots (§4.6), so nothing is re-sorted. Without a sensing radius the pairs are fixed
     and indexed once; with one, a step costs O(N (M + N) + E) array work, no Python loop.
+    Each step writes the robots' values into a scratch table of :meth:`stacked` before the
+    pairs gather them, so a builder is not shared between threads.
     """
 
     def __init__(self, model: FormationModel, barrier: BarrierParams, obstacles: FloatArray,
