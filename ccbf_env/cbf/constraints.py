@@ -386,12 +386,13 @@ class ConstraintBuilder:
     """Builds every agent's rows each step; the formation's fixed structure is prepared once.
 
     Every sensed object is a column of one list, the M obstacles then the N robots; a static
-    obstacle is a robot at rest with no drift, so all rows come from one vectorised
-    :func:`agent_rows` pass. Row-major pair indices are already sorted by agent with obstacles
-    before robots (§4.6), so nothing is re-sorted. Without a sensing radius the pairs are fixed
-    and indexed once; with one, a step costs O(N (M + N) + E) array work, no Python loop.
-    Each step writes the robots' values into a scratch table of :meth:`stacked` before the
-    pairs gather them, so a builder is not shared between threads.
+    obstacle is a robot at rest with no drift, so all rows (those of
+    :func:`~ccbf_env.cbf.barriers.agent_rows`) come from one vectorised
+    :func:`~ccbf_env.cbf.barriers.pair_rows` pass. Row-major pair indices are already sorted by
+    agent with obstacles before robots (§4.6), so nothing is re-sorted. Without a sensing
+    radius the pairs are fixed and indexed once; with one, a step costs O(N (M + N) + E) array
+    work, no Python loop. Each step writes the robots' values into a scratch table of
+    :meth:`stacked` before the pairs gather them, so a builder is not shared between threads.
     """
 
     def __init__(self, model: FormationModel, barrier: BarrierParams, obstacles: FloatArray,
