@@ -142,11 +142,10 @@ def pair_rows(vectors: FloatArray, r_sq: FloatArray, b_coef: FloatArray,
     h = dots[dd] - r_sq
     phi1 = twice[dv] + a0 * h
     psi = twice[wv] + twice[da] + twice_a0[dw]
-    two_v = 2.0 * v_i
-    B = -(two_v + 4.0 * w + b_coef * d)
+    B = -(2.0 * v_i + 4.0 * w + b_coef * d)
     q = (twice[rv] + 4.0 * dots[wa] + twice[dX] + twice_a0[ww] + twice_a0[dr] + beta * psi
          + g.alpha1 * g.alpha2 * phi1)
-    exact_k = two_v + 2.0 * a0 * d
+    exact_k = 2.0 * v_i + 2.0 * a0 * d
     return RowTerms(h, phi1, psi, 2.0 * d, psi + g.alpha1 * phi1, B, q), exact_k
 
 
