@@ -1,11 +1,13 @@
 """Do the fast tests catch real bugs? Apply known mutations to a copy and run the suite on each.
 
 Each mutation replaces one piece of source text in a temporary copy of the package and its
-tests; the fast suite (the unit tests of the rows, barriers, solvers, negotiation, shield and
-scenarios; not the golden demo table nor the rollouts) then runs on the copy, stopping at the
-first failure. A mutation that the suite passes is a bug the tests would miss. The unmutated
-copy must pass first. The first three mutations are the ones the row builder's tests missed
-before ``tests/ccbf_env/test_cbf_rows.py`` existed; the last one undoes the exact-LP fix.
+tests; the fast suite (the unit tests of the rows, barriers, solvers, negotiation, shield, the
+shield's per-robot screen and scenarios; not the golden demo table nor the rollouts) then
+runs on the copy, stopping at the first failure. A mutation that the suite passes is a bug
+the tests would miss. The unmutated copy must pass first. The first three mutations are the
+ones the row builder's tests missed before ``tests/ccbf_env/test_cbf_rows.py`` existed; two
+undo the exact-LP fix (one LP at a time, and batched); the last one loosens the collaborative
+screen's witness of the capability LP.
 
     python scripts/mutation_check.py [--only NAME ...] [--tests tests/ccbf_env/test_cbf_rows.py ...]
 
@@ -25,23 +27,24 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST_SUITE = tuple(f"tests/ccbf_env/test_{name}.py" for name in (
-    "cbf_rows", "cbf_barriers", "cbf_qp", "cbf_negotiation", "shield", "scenarios"))
+    "cbf_rows", "cbf_barriers", "cbf_qp", "cbf_negotiation", "shield", "screen", "scenarios"))
 CONSTRAINTS = "ccbf_env/cbf/constraints.py"
 # name -> (file, text, replacement)
 MUTATIONS: dict[str, tuple[str, str, str]] = {
     "robot drift zero (a_bar_i = 0 in the rows)": (
-        CONSTRAINTS, "agent_rows(d, V[rows], v_k, a_bar[rows],",
-        "agent_rows(d, V[rows], v_k, 0.0 * a_bar[rows],"),
+        CONSTRAINTS, "table[0], table[1], table[2] = Pf, Vf, a_bar",
+        "table[0], table[1], table[2] = Pf, Vf, 0.0 * a_bar"),
     "spring-velocity term sign flipped": (
-        CONSTRAINTS, 'S_e, V[self.ej] - V[self.ei])', 'S_e, V[self.ei] - V[self.ej])'),
+        CONSTRAINTS, "S_e, Vf[st.ej] - Vf[st.ei])", "S_e, Vf[st.ei] - Vf[st.ej])"),
     "damping over mass zero": (
         CONSTRAINTS, "self.b_over_m = model.damping * self.inv_m",
         "self.b_over_m = 0.0 * model.damping * self.inv_m"),
     "neighbour drift zero (a_bar_k = 0)": (
-        CONSTRAINTS, "a_bar_k = np.where(talks[:, None], a_bar[other], 0.0)",
-        "a_bar_k = np.zeros_like(a_bar[other])"),
+        CONSTRAINTS, "a_bar_k = np.where(talks, self.other, zero)",
+        "a_bar_k = np.full_like(self.other, zero)"),
     "inverse mass 1 in the rows": (
-        CONSTRAINTS, "b_over_m[rows], inv_m[rows],", "b_over_m[rows], 1.0 + 0.0 * inv_m[rows],"),
+        CONSTRAINTS, "np.subtract(st.inv_m[:, None] * SV,",
+        "np.subtract((1.0 + 0.0 * st.inv_m[:, None]) * SV,"),
     "look-ahead scale inverted (1/tau for tau)": (
         CONSTRAINTS, "self.scale = (barrier.tau if", "self.scale = (1.0 / barrier.tau if"),
     "exact coefficient of the sensed neighbour dropped": (
@@ -57,6 +60,12 @@ MUTATIONS: dict[str, tuple[str, str, str]] = {
     "LPs back to daqp with a zero Hessian": (
         "ccbf_env/cbf/qp.py", "res = _solve(None, c, G_lp,",
         "res = _solve(np.zeros((n + 1, n + 1)), c, G_lp,"),
+    "batched LPs back to daqp with a zero Hessian": (
+        "ccbf_env/cbf/qp.py", "results = _solve_many(None, c, G_lp,",
+        "results = _solve_many(np.zeros((n + 1, n + 1)), c, G_lp,"),
+    "witness accepted with a negative capability row": (
+        "ccbf_env/cbf/screen.py", "rows.capability_at(points) >= 0.0",
+        "rows.capability_at(points) >= -1.0"),
 }
 
 
