@@ -32,19 +32,17 @@ CONSTRAINTS = "ccbf_env/cbf/constraints.py"
 # name -> (file, text, replacement)
 MUTATIONS: dict[str, tuple[str, str, str]] = {
     "robot drift zero (a_bar_i = 0 in the rows)": (
-        CONSTRAINTS, "table[0], table[1], table[2] = Pf, Vf, a_bar",
-        "table[0], table[1], table[2] = Pf, Vf, 0.0 * a_bar"),
+        CONSTRAINTS, "v_k, a_bar.take(rows, axis=0),", "v_k, 0.0 * a_bar.take(rows, axis=0),"),
     "spring-velocity term sign flipped": (
         CONSTRAINTS, "S_e, Vf[st.ej] - Vf[st.ei])", "S_e, Vf[st.ei] - Vf[st.ej])"),
     "damping over mass zero": (
         CONSTRAINTS, "self.b_over_m = model.damping * self.inv_m",
         "self.b_over_m = 0.0 * model.damping * self.inv_m"),
     "neighbour drift zero (a_bar_k = 0)": (
-        CONSTRAINTS, "a_bar_k = np.where(talks, self.other, zero)",
-        "a_bar_k = np.full_like(self.other, zero)"),
+        CONSTRAINTS, "a_bar_k = np.where(pairs.talks[:, None], a_bar.take(other, axis=0), 0.0)",
+        "a_bar_k = np.zeros_like(a_bar.take(other, axis=0))"),
     "inverse mass 1 in the rows": (
-        CONSTRAINTS, "np.subtract(st.inv_m[:, None] * SV,",
-        "np.subtract((1.0 + 0.0 * st.inv_m[:, None]) * SV,"),
+        CONSTRAINTS, "pairs.b_over_m, pairs.inv_m,", "pairs.b_over_m, 1.0 + 0.0 * pairs.inv_m,"),
     "look-ahead scale inverted (1/tau for tau)": (
         CONSTRAINTS, "self.scale = (barrier.tau if", "self.scale = (1.0 / barrier.tau if"),
     "exact coefficient of the sensed neighbour dropped": (

@@ -66,6 +66,16 @@ def _dot(x: FloatArray, y: FloatArray) -> FloatArray:
     return x[:, 0] * y[:, 0] + x[:, 1] * y[:, 1]
 
 
+def _columns(x: FloatArray) -> tuple[FloatArray, FloatArray]:
+    return x[:, 0], x[:, 1]
+
+
+def _dot_columns(x: tuple[FloatArray, FloatArray],
+                 y: tuple[FloatArray, FloatArray]) -> FloatArray:
+    # _dot of arrays split once by _columns (several dot products of the same arrays).
+    return x[0] * y[0] + x[1] * y[1]
+
+
 def obstacle_rows(d: FloatArray, v: FloatArray, a_bar: FloatArray, SV: FloatArray,
                   b_over_m: FloatArray, inv_m: FloatArray, r: FloatArray, g: Gains) -> RowTerms:
     """Rows of agent i against a static obstacle (docs/math.md §4.3).
@@ -109,41 +119,18 @@ def agent_rows(d: FloatArray, v_i: FloatArray, v_k: FloatArray, a_bar_i: FloatAr
         psi = 2 w.v_i + 2 d.a_bar_i + 2 alpha0 d.w, w = v_i - v_k.
     exact_k : (R, 2) exact acceleration-level coefficient of u_k^s in Phi: 2 v_i + 2 alpha0 d.
     """
-    vectors = np.stack([d, v_i, a_bar_i, inv_m[:, None] * SV - b_over_m[:, None] * a_bar_i,
-                        v_i - v_k, a_bar_i - a_bar_k])
-    return pair_rows(vectors, r * r, (2.0 * (g.alpha0 + g.beta - b_over_m))[:, None], g)
-
-
-# pair_rows' dot products, as (left, right) planes of its ``vectors``: d.d, d.v, d.a, d.X, d.w,
-# d.a_rel, w.v, w.a, w.w, a_rel.v.
-_DOT_LEFT = np.array([0, 0, 0, 0, 0, 0, 4, 4, 4, 5])
-_DOT_RIGHT = np.array([0, 1, 2, 3, 4, 5, 1, 2, 4, 1])
-
-
-def pair_rows(vectors: FloatArray, r_sq: FloatArray, b_coef: FloatArray,
-              g: Gains) -> tuple[RowTerms, FloatArray]:
-    """:func:`agent_rows` from its per-row vectors and constants (the shield's row builder
-    gathers them in one pass; fixed pairs keep the constants).
-
-    Parameters
-    ----------
-    vectors : (6, R, 2) d, v_i, a_bar_i, X = SV / m_i - (b_i / m_i) a_bar_i, w = v_i - v_k
-        and a_rel = a_bar_i - a_bar_k.
-    r_sq : (R,) r * r.
-    b_coef : (R, 1) 2 (alpha0 + beta - b_i / m_i).
-    """
     a0, beta = g.alpha0, g.beta
-    d, v_i, _, _, w, _ = vectors
-    # Every row-wise dot product in one pass: x0 * y0 + x1 * y1, as one at a time.
-    products = vectors.take(_DOT_LEFT, axis=0) * vectors.take(_DOT_RIGHT, axis=0)
-    dots = products[..., 0] + products[..., 1]
-    twice, twice_a0 = 2.0 * dots, (2.0 * a0) * dots
-    dd, dv, da, dX, dw, dr, wv, wa, ww, rv = range(10)
-    h = dots[dd] - r_sq
-    phi1 = twice[dv] + a0 * h
-    psi = twice[wv] + twice[da] + twice_a0[dw]
-    B = -(2.0 * v_i + 4.0 * w + b_coef * d)
-    q = (twice[rv] + 4.0 * dots[wa] + twice[dX] + twice_a0[ww] + twice_a0[dr] + beta * psi
+    w = v_i - v_k
+    a_rel = a_bar_i - a_bar_k
+    d_, v_, w_, a_, r_ = (_columns(x) for x in (d, v_i, w, a_bar_i, a_rel))
+    dw = _dot_columns(d_, w_)
+    h = _dot_columns(d_, d_) - r * r
+    phi1 = 2.0 * _dot_columns(d_, v_) + a0 * h
+    psi = 2.0 * _dot_columns(w_, v_) + 2.0 * _dot_columns(d_, a_) + 2.0 * a0 * dw
+    B = -(2.0 * v_i + 4.0 * w + (2.0 * (a0 + beta - b_over_m))[:, None] * d)
+    q = (2.0 * _dot_columns(r_, v_) + 4.0 * _dot_columns(w_, a_)
+         + 2.0 * _dot(d, inv_m[:, None] * SV - b_over_m[:, None] * a_bar_i)
+         + 2.0 * a0 * _dot_columns(w_, w_) + 2.0 * a0 * _dot_columns(d_, r_) + beta * psi
          + g.alpha1 * g.alpha2 * phi1)
     exact_k = 2.0 * v_i + 2.0 * a0 * d
     return RowTerms(h, phi1, psi, 2.0 * d, psi + g.alpha1 * phi1, B, q), exact_k

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from ccbf_env.cbf.barriers import Gains, braking_rows, neighbor_effect, pair_rows
+from ccbf_env.cbf.barriers import Gains, agent_rows, braking_rows, neighbor_effect
 from ccbf_env.cbf.config import ShieldConfig
 from ccbf_env.cbf.model import (
     edge_formation_acceleration,
@@ -229,7 +229,8 @@ class BatchRows:
         self._bounds, self._obstacle_bounds = bounds, pairs.obstacle_bounds
         self._arrays, self._S_edges = arrays, S_edges
         self.lb, self.ub = lb, ub
-        robots, n_rows = bounds.size - 1, pairs.n_rows
+        robots = bounds.size - 1
+        n_rows = bounds[1:] - bounds[:-1]
         owner = pairs.rows  # each row's robot (the rows are sorted by robot)
         self._owner, self._obstacle_owner = owner, pairs.obstacle_owner
         self._zero_within: dict[tuple[float, bool], NDArray[np.bool_]] = {}
@@ -241,13 +242,9 @@ class BatchRows:
                                                   robots)
         zero_admissible = box_ok & (violated == 0)
         q_nonnegative = np.bincount(owner, arrays["q"] < 0.0, robots) == 0
-        # Segment minima; with an empty segment, an appended inf closes the last one and
-        # fills the empty ones.
-        if pairs.no_empty:
-            min_h = np.minimum.reduceat(arrays["h"], bounds[:-1])
-        else:
-            minima = np.minimum.reduceat(np.concatenate([arrays["h"], _INF]), bounds[:-1])
-            min_h = np.where(n_rows > 0, minima, np.inf)
+        # Segment minima; the appended inf closes the last segment and fills empty ones.
+        minima = np.minimum.reduceat(np.concatenate([arrays["h"], _INF]), bounds[:-1])
+        min_h = np.where(n_rows > 0, minima, np.inf)
         shape = (n_formations, robots // n_formations)
         self.zero_admissible = zero_admissible.reshape(shape)
         self.q_nonnegative = q_nonnegative.reshape(shape)
@@ -325,31 +322,14 @@ class _PairIndex:
                  talks: NDArray[np.bool_]) -> None:
         n, m = builder.model.n_agents, builder.n_obstacles
         self.rows, self.cols, self.bounds, self.talks = rows, cols, bounds, talks
-        self.n_rows = bounds[1:] - bounds[:-1]
-        self.no_empty = bool((self.n_rows > 0).all())  # every robot has rows: min_h as is
         self.robot = cols >= m
         # The sensed robot's global index (0 for an obstacle, whose values are masked).
         self.other = np.where(self.robot, rows - rows % n + cols - m, 0)
         self.obstacle = np.nonzero(~self.robot)[0]
         self.obstacle_owner = rows[self.obstacle]
         self.obstacle_bounds = np.searchsorted(self.obstacle_owner, np.arange(bounds.size))
+        self.b_over_m, self.inv_m = st.b_over_m[rows], st.inv_m[rows]
         self.object_r, self.labels = builder.object_r[cols], builder.labels[cols]
-        # pair_rows' per-pair constants.
-        self.r_sq = self.object_r * self.object_r
-        g = builder.gains
-        self.b_coef = (2.0 * (g.alpha0 + g.beta - st.b_over_m[rows]))[:, None]
-        # Where pair_rows' vectors come from in st.table, as minuend and subtrahend: d = p_i -
-        # (p_k or the obstacle centre), v_i - 0, a_bar_i - 0, X_i - 0, w = v_i - (v_k or 0),
-        # a_rel = a_bar_i - (a_bar_k or 0, the estimate of a robot that does not talk).
-        slots, zero = st.table.shape[1], st.zero_slot
-        target = np.where(self.robot, self.other, st.robots + cols)
-        v_k = np.where(self.robot, self.other, zero)
-        a_bar_k = np.where(talks, self.other, zero)
-        planes = np.arange(4)[:, None] * slots
-        own = planes[[0, 1, 2, 3, 1, 2]] + rows
-        sub = (np.stack([target, *np.full((3, rows.size), zero), v_k, a_bar_k])
-               + planes[[0, 0, 0, 0, 1, 2]])
-        self.gather = np.stack([own, sub])
 
 
 class _Stacked:
@@ -365,13 +345,6 @@ class _Stacked:
         self.mass, self.damping = np.tile(model.mass, k), np.tile(model.damping, k)
         self.inv_m, self.b_over_m = np.tile(builder.inv_m, k), np.tile(builder.b_over_m, k)
         self.braking_budget = np.tile(builder.braking_budget, k)
-        # Scratch per-robot planes p, v, a_bar, X (pair_rows' vectors) that each step writes,
-        # then the obstacle centres in the p plane, then a zero slot; the pairs gather from it.
-        self.robots = k * n
-        self.table = np.zeros((4, self.robots + builder.n_obstacles + 1, 2))
-        self.table[0, self.robots:-1] = builder.obstacle_xy
-        self.zero_slot = self.table.shape[1] - 1
-        self.robot_planes, self.flat_table = self.table[:, :self.robots], self.table.reshape(-1, 2)
         self.pairs = None
         if builder.fixed_pairs is not None:
             rows, cols, bounds, talks = builder.fixed_pairs
@@ -380,19 +353,20 @@ class _Stacked:
             self.pairs = _PairIndex(builder, self, rows, np.tile(cols, k),
                                     np.searchsorted(rows, np.arange(k * n + 1)),
                                     np.tile(talks, k))
+            # Each pair's obstacle centre (0 for a robot, taken from the state per step).
+            self.static_targets = np.zeros((rows.size, 2))
+            obstacle = self.pairs.obstacle
+            self.static_targets[obstacle] = builder.obstacle_xy[self.pairs.cols[obstacle]]
 
 
 class ConstraintBuilder:
     """Builds every agent's rows each step; the formation's fixed structure is prepared once.
 
     Every sensed object is a column of one list, the M obstacles then the N robots; a static
-    obstacle is a robot at rest with no drift, so all rows (those of
-    :func:`~ccbf_env.cbf.barriers.agent_rows`) come from one vectorised
-    :func:`~ccbf_env.cbf.barriers.pair_rows` pass. Row-major pair indices are already sorted by
-    agent with obstacles before robots (§4.6), so nothing is re-sorted. Without a sensing
-    radius the pairs are fixed and indexed once; with one, a step costs O(N (M + N) + E) array
-    work, no Python loop. Each step writes the robots' values into a scratch table of
-    :meth:`stacked` before the pairs gather them, so a builder is not shared between threads.
+    obstacle is a robot at rest with no drift, so all rows come from one vectorised
+    :func:`agent_rows` pass. Row-major pair indices are already sorted by agent with obstacles
+    before robots (§4.6), so nothing is re-sorted. Without a sensing radius the pairs are fixed
+    and indexed once; with one, a step costs O(N (M + N) + E) array work, no Python loop.
     """
 
     def __init__(self, model: FormationModel, barrier: BarrierParams, obstacles: FloatArray,
@@ -476,9 +450,6 @@ class ConstraintBuilder:
         SV_e = np.einsum("eab,eb->ea", S_e, Vf[st.ej] - Vf[st.ei])
         robots = n_formations * n
         SV = scatter_add(st.bins, SV_e, robots)
-        table = st.robot_planes
-        table[0], table[1], table[2] = Pf, Vf, a_bar
-        np.subtract(st.inv_m[:, None] * SV, st.b_over_m[:, None] * a_bar, out=table[3])
         lb, ub = correction_box(Wf, a_bar, model, self.config.box, st.mass)
 
         if st.pairs is None and n_formations == 1:
@@ -487,6 +458,7 @@ class ConstraintBuilder:
             rows, cols = self.sensing.pairs(Pf)
             pairs = _PairIndex(self, st, rows, cols, np.searchsorted(rows, np.arange(robots + 1)),
                                self.communicates.ravel()[rows * (m + n) + cols])
+            d = Pf[rows] - np.concatenate([self.obstacle_xy, Pf])[cols]
         elif st.pairs is None:
             # K small formations: per-axis (K, N, M + N) differences, dense.
             dx = np.concatenate([P[:, :, 0:1] - self.obstacle_xy[None, None, :, 0],
@@ -498,13 +470,19 @@ class ConstraintBuilder:
             rows = kk * n + ii
             pairs = _PairIndex(self, st, rows, cols, np.searchsorted(rows, np.arange(robots + 1)),
                                self.communicates[ii, cols])
+            d = np.column_stack([dx[kk, ii, cols], dy[kk, ii, cols]])
         else:
             pairs = st.pairs
-        # Every pair's vectors in one gather and one subtraction (x - 0.0 is x, bit for bit).
-        gathered = st.flat_table.take(pairs.gather, axis=0)
-        vectors = gathered[0] - gathered[1]
-        terms, exact = pair_rows(vectors, pairs.r_sq, pairs.b_coef, self.gains)
-        d = vectors[0]
+            rows = pairs.rows
+            target = np.where(pairs.robot[:, None], Pf.take(pairs.other, axis=0),
+                              st.static_targets)
+            d = Pf.take(rows, axis=0) - target
+        robot, other = pairs.robot, pairs.other
+        v_k = np.where(robot[:, None], Vf.take(other, axis=0), 0.0)
+        a_bar_k = np.where(pairs.talks[:, None], a_bar.take(other, axis=0), 0.0)
+        terms, exact = agent_rows(d, Vf.take(rows, axis=0), v_k, a_bar.take(rows, axis=0),
+                                  a_bar_k, SV.take(rows, axis=0), pairs.b_over_m, pairs.inv_m,
+                                  pairs.object_r, self.gains)
         arrays = {"h": terms.h, "G1": terms.G1, "h1": terms.h1, "B": terms.B, "q": terms.q,
                   "d": d, "labels": pairs.labels, "exact": exact}
         # Braking and stop rows: static obstacles only (robots keep their reciprocal rows).
