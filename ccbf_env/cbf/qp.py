@@ -217,7 +217,7 @@ def _epigraph_lps(problems: Sequence[tuple[FloatArray, FloatArray, FloatArray, F
         rhs += (s, h)
         sizes += (A.shape[0], G.shape[0])
         bounds[i + 1] = bounds[i] + A.shape[0] + G.shape[0]
-    rows = np.concatenate(blocks) if blocks else np.zeros((0, n))
+    rows = np.concatenate(blocks)
     epigraph = np.repeat(np.tile([1.0, 0.0], M), sizes)  # 1 on the rows t <= A u + s
     G_lp = np.empty((rows.shape[0], n + 1))
     G_lp[:, 0] = epigraph
@@ -228,8 +228,8 @@ def _epigraph_lps(problems: Sequence[tuple[FloatArray, FloatArray, FloatArray, F
     lb_lp[:, 1:], ub_lp[:, 1:] = lb, ub
     c = np.zeros(n + 1)
     c[0] = -1.0
-    results = _solve_many(None, c, G_lp, np.concatenate(rhs) if rhs else np.zeros(0), bounds,
-                          lb_lp, ub_lp, _lp_solver(solver))
+    results = _solve_many(None, c, G_lp, np.concatenate(rhs), bounds, lb_lp, ub_lp,
+                          _lp_solver(solver))
     return [(QpResult("optimal", x=res.x[1:]), float(res.x[0])) if res.x is not None
             else (res, float("nan")) for res in results]
 
@@ -243,8 +243,8 @@ def min_norm_points(problems: Sequence[tuple[FloatArray, FloatArray]], lb: Float
         return [min_norm_point(G, h, lb[i], ub[i], solver) for i, (G, h) in enumerate(problems)]
     bounds = np.zeros(M + 1, dtype=np.intp)
     np.cumsum([G.shape[0] for G, _ in problems], out=bounds[1:])
-    G_all = np.concatenate([G for G, _ in problems]) if M else np.zeros((0, n))
-    h_all = np.concatenate([h for _, h in problems]) if M else np.zeros(0)
+    G_all = np.concatenate([G for G, _ in problems])
+    h_all = np.concatenate([h for _, h in problems])
     return _solve_many(np.eye(n), np.zeros(n), G_all, h_all, bounds, lb, ub, solver)
 
 

@@ -54,7 +54,7 @@ def own_rows_commands(rows: BatchRows, robots: IntArray, config: ShieldConfig,
         if res.found:
             assert res.x is not None
             commands.append(FinalCommand(res.x, True, None))
-        else:  # the fallback chain, from the failed QP on
+        else:  # the fallback chain (rare: it poses the failed QP once more first)
             commands.append(qp_with_fallback(G, h, G, h, rows.lb[g], rows.ub[g], config))
     return commands
 
