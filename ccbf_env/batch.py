@@ -21,6 +21,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium.utils import seeding
+from numba import njit
 from numpy.typing import NDArray
 
 from ccbf_env.cbf.sensing import DENSE_MAX_PAIRS, nearest_within
@@ -55,6 +56,12 @@ class RewardWeights:
             if not (isinstance(value, (int, float)) and np.isfinite(value) and value >= 0):
                 raise ConfigError(f"reward weight {name} must be a finite number >= 0, "
                                   f"got {value!r}")
+
+    def values(self) -> tuple[float, ...]:
+        """The weights as floats, in :data:`REWARD_KEYS` order."""
+        return (float(self.progress_weight), float(self.formation_weight),
+                float(self.effort_weight), float(self.correction_weight),
+                float(self.contact_penalty), float(self.goal_bonus))
 
 
 REWARD_KEYS = tuple(f.name for f in fields(RewardWeights))
@@ -129,30 +136,14 @@ def observation_bounds(scenario: Scenario, n_neighbors: int,
     return np.asarray(low, dtype=np.float32), np.asarray(high, dtype=np.float32)
 
 
-def _slot_index(keys: FloatArray, columns: FloatArray, slots: int,
-                row_start: NDArray[np.intp], padding: int) -> NDArray[np.intp]:
-    """Rows of a feature table for the ``slots`` nearest sensed of ``columns`` (a column
-    block of ``keys``) in each row of ``keys`` (squared distances, ``inf`` where not sensed;
-    table row = flat index into ``keys``): ``row_start`` + the column's place in the block,
-    or ``padding`` (the table's all-zero row) where the column is not sensed."""
-    # Ties in index order, as :func:`ccbf_env.cbf.sensing.nearest_within` breaks them.
-    rows = columns.argsort(axis=1, kind="stable")[:, :slots] + row_start
-    # NaN and inf keys (never sensed) fail the comparison.
-    return np.where(keys.take(rows) < np.inf, rows, padding)
-
-
 class ObservationBuilder:
-    """:func:`batch_observations` for K formations of one scenario and one layout, with what
-    does not change between steps (index arrays, the obstacle features) built once: the
-    batched core calls it every step.
+    """:func:`batch_observations` for K formations of one scenario and one layout, with the
+    scenario's constant arrays prepared once: the batched core calls it every step.
 
-    Each slot is gathered from one table with a column per (robot, target) pair, the targets
-    being the formation's N robots then the M obstacles, and a row per feature: p_t - p_i,
-    then v_t - v_i and mask 1 for a robot, r_io, mask 1 and 0 for an obstacle (whose slots
-    read the first four). One extra all-zero column is what padding slots gather (exact +0.0,
-    sign bits included). Feature-major, each pass runs along whole rows of targets. The table
-    and the distances are scratch arrays that every call rewrites (only gathered copies
-    leave them), so a builder is not shared between threads.
+    K small formations go through one compiled pass (:func:`_observe`) that senses each
+    robot's targets (its formation's robots, then the obstacles) densely; one large formation
+    (more than ``DENSE_MAX_PAIRS`` pairs) senses through sensing.py's k-d trees. Both give the
+    same slots.
     """
 
     def __init__(self, scenario: Scenario, n_formations: int, n_neighbors: int,
@@ -161,81 +152,93 @@ class ObservationBuilder:
         self.layout = layout = ObservationLayout(n_neighbors, n_obstacles)
         n, m = scenario.n_agents, scenario.n_obstacles
         self.shape = (n_formations, n, layout.size)
-        robots, targets = n_formations * n, n + m
-        # The layout's slices, read once (properties).
-        self._neighbors, self._obstacles = layout.neighbors, layout.obstacles
-        self._correction = layout.correction
-        self._tree = n_formations == 1 and n * (n + m) > DENSE_MAX_PAIRS  # sensing.py's k-d trees
+        self._tree = n_formations == 1 and n * (n + m) > DENSE_MAX_PAIRS
         radius = scenario.sensing_radius
-        self._radius_sq = None if radius is None else radius * radius
-        robot = np.arange(robots)
-        self._own_pair = robot * targets + robot % n  # (i, i) in the flat (K N, N + M) keys
-        self._robot_rows = (robot * targets)[:, None]
-        self._neighbor_slots, self._obstacle_slots = min(n_neighbors, n), min(n_obstacles, m)
-        # The scratch arrays (constant parts written here) and their views.
-        self._targets = np.zeros((2, n_formations, 1, targets))  # (axis, K, 1, target)
-        self._targets[:, :, 0, n:] = scenario.obstacles[:, :2].T[:, None]
-        self._target_robots = self._targets[:, :, 0, :n]  # the state's, per call
-        self._table = np.zeros((layout.NEIGHBOR_FEATURES, robots * targets + 1))
-        pairs = self._table[:, :-1].reshape(-1, n_formations, n, targets)  # (feature, K, i, t)
-        pairs[4, :, :, :n] = 1.0
-        pairs[2, :, :, n:], pairs[3, :, :, n:] = scenario.obstacles[:, 2], 1.0
-        self._offsets, self._velocity_offsets = pairs[0:2], pairs[2:4, :, :, :n]
-        self._square = np.empty(self._offsets.shape)
-        self._keys = np.empty((n_formations, n, targets))
-        keys = self._keys.reshape(robots, targets)
-        self._robot_keys, self._obstacle_keys = keys[:, :n], keys[:, n:]
+        self._radius_sq = np.inf if radius is None else float(radius) * radius
+        self._goal = np.zeros(2) if scenario.goal is None else np.asarray(scenario.goal, float)
+        self._obstacles = np.ascontiguousarray(scenario.obstacles, dtype=np.float64)
+        # The tree path fills the slots itself; the compiled pass then writes none.
+        self._slots = (0, 0) if self._tree else (min(n_neighbors, n), min(n_obstacles, m))
 
     def __call__(self, positions: FloatArray, velocities: FloatArray,
                  scaled_corrections: FloatArray) -> NDArray[np.float32]:
         """(K, N, D) float32 observations (a new array) of states (K, N, 2) [m], [m/s] and the
         last corrections / u_max (K, N, 2)."""
-        scenario, layout = self.scenario, self.layout
+        layout = self.layout
         robots = self.shape[0] * self.shape[1]
         obs = np.zeros((robots, layout.size), dtype=np.float32)  # float64 values cast on write
-        P, V = positions.reshape(robots, 2), velocities.reshape(robots, 2)
-        obs[:, layout.VELOCITY] = V
-        if scenario.goal is not None:
-            obs[:, layout.GOAL_VECTOR] = scenario.goal - P
+        P = np.asarray(positions, dtype=np.float64).reshape(robots, 2)
+        V = np.asarray(velocities, dtype=np.float64).reshape(robots, 2)
+        C = np.asarray(scaled_corrections, dtype=np.float64).reshape(robots, 2)
+        _observe(P, V, C, self.shape[1], self._obstacles, self._goal,
+                 self.scenario.goal is not None, self._radius_sq, *self._slots,
+                 layout.neighbors.start, layout.obstacles.start, obs)
         if self._tree:
-            _fill_tree_observation_slots(obs, layout, P, V, scenario)
-        elif self._neighbor_slots or self._obstacle_slots:
-            self._fill_slots(obs, positions, velocities)
-        obs[:, self._correction] = scaled_corrections.reshape(robots, 2)
+            _fill_tree_observation_slots(obs, layout, P, V, self.scenario)
         return obs.reshape(self.shape)
 
-    def _fill_slots(self, obs: NDArray[np.float32], positions: FloatArray,
-                    velocities: FloatArray) -> None:
-        """The neighbour and obstacle slots of ``obs``, from dense distances within each
-        formation."""
-        layout, table, n = self.layout, self._table, positions.shape[1]
-        robots, padding = obs.shape[0], table.shape[1] - 1
-        P, V = positions.transpose(2, 0, 1), velocities.transpose(2, 0, 1)  # (axis, K, i)
-        self._target_robots[...] = P
-        # [axis, k, i, t]: target t's position (velocity) minus robot i's, in formation k.
-        np.subtract(self._targets, P[..., None], out=self._offsets)
-        np.subtract(V[:, :, None], V[..., None], out=self._velocity_offsets)
-        square = np.multiply(self._offsets, self._offsets, out=self._square)
-        np.add(square[0], square[1], out=self._keys)  # dx * dx + dy * dy, as sensing.py
-        keys = self._keys.reshape(robots, -1)
-        keys.reshape(-1)[self._own_pair] = np.inf  # not oneself
-        robot_keys, obstacle_keys = self._robot_keys, self._obstacle_keys
-        if self._radius_sq is not None:
-            keys = np.where(keys <= self._radius_sq, keys, np.inf)
-            robot_keys, obstacle_keys = keys[:, :n], keys[:, n:]
-        if self._neighbor_slots:
-            rows = _slot_index(keys, robot_keys, self._neighbor_slots, self._robot_rows,
-                               padding)
-            block = obs[:, self._neighbors].reshape(robots, layout.n_neighbors,
-                                                    layout.NEIGHBOR_FEATURES)
-            block[:, :self._neighbor_slots] = table.take(rows, axis=1).transpose(1, 2, 0)
-        if self._obstacle_slots:
-            rows = _slot_index(keys, obstacle_keys, self._obstacle_slots,
-                               self._robot_rows + n, padding)
-            block = obs[:, self._obstacles].reshape(robots, layout.n_obstacles,
-                                                    layout.OBSTACLE_FEATURES)
-            features = table[:layout.OBSTACLE_FEATURES].take(rows, axis=1)
-            block[:, :self._obstacle_slots] = features.transpose(1, 2, 0)
+
+@njit(cache=True)
+def _observe(P: FloatArray, V: FloatArray, corrections: FloatArray, n: int,
+             obstacles: FloatArray, goal: FloatArray, has_goal: bool, radius_sq: float,
+             neighbor_slots: int, obstacle_slots: int, neighbors_at: int, obstacles_at: int,
+             obs: NDArray[np.float32]) -> None:
+    """Write every robot's observation into the zeroed (K N, D) ``obs``: own velocity, goal
+    vector, last correction, and (with slots) its nearest sensed robots of its own formation
+    (n robots each, formation-major) and obstacles, nearest first. Squared distances as
+    sensing.py computes them; ties go to the lower index (a stable argsort's order); a NaN
+    or unsensed target is never a slot, and padding slots stay +0.0."""
+    robot_keys, obstacle_keys = np.empty(n), np.empty(obstacles.shape[0])
+    last = obs.shape[1] - 2
+    for r in range(P.shape[0]):
+        px, py = P[r, 0], P[r, 1]
+        obs[r, 0], obs[r, 1] = V[r, 0], V[r, 1]
+        if has_goal:
+            obs[r, 2], obs[r, 3] = goal[0] - px, goal[1] - py
+        obs[r, last], obs[r, last + 1] = corrections[r, 0], corrections[r, 1]
+        first = r - r % n  # the formation's first robot
+        if neighbor_slots:
+            for t in range(n):
+                dx, dy = P[first + t, 0] - px, P[first + t, 1] - py
+                key = dx * dx + dy * dy
+                robot_keys[t] = key if key <= radius_sq and first + t != r else np.inf
+            for s in range(neighbor_slots):
+                t = _nearest(robot_keys)
+                if t < 0:
+                    break
+                at = neighbors_at + 5 * s
+                obs[r, at] = P[first + t, 0] - px
+                obs[r, at + 1] = P[first + t, 1] - py
+                obs[r, at + 2] = V[first + t, 0] - V[r, 0]
+                obs[r, at + 3] = V[first + t, 1] - V[r, 1]
+                obs[r, at + 4] = 1.0
+        if obstacle_slots:
+            for t in range(obstacles.shape[0]):
+                dx, dy = obstacles[t, 0] - px, obstacles[t, 1] - py
+                key = dx * dx + dy * dy
+                obstacle_keys[t] = key if key <= radius_sq else np.inf
+            for s in range(obstacle_slots):
+                t = _nearest(obstacle_keys)
+                if t < 0:
+                    break
+                at = obstacles_at + 4 * s
+                obs[r, at] = obstacles[t, 0] - px
+                obs[r, at + 1] = obstacles[t, 1] - py
+                obs[r, at + 2] = obstacles[t, 2]
+                obs[r, at + 3] = 1.0
+
+
+@njit(cache=True)
+def _nearest(keys: FloatArray) -> int:
+    """Index of the smallest finite key, the lowest on ties, then marked taken (inf); -1 if
+    none is left."""
+    best, best_key = -1, np.inf
+    for t in range(keys.size):
+        if keys[t] < best_key:
+            best, best_key = t, keys[t]
+    if best >= 0:
+        keys[best] = np.inf
+    return best
 
 
 def batch_observations(positions: FloatArray, velocities: FloatArray, scenario: Scenario,
@@ -297,13 +300,80 @@ def rest_length_errors(positions: FloatArray, scenario: Scenario,
     ``edges`` (i, j) with i < j may be passed precomputed (the env does, once).
     """
     i, j = np.nonzero(np.triu(scenario.graph)) if edges is None else edges
+    P = np.asarray(positions, dtype=np.float64)
+    return np.array([_rest_length_error(P[k], i, j, scenario.rest_lengths)
+                     for k in range(P.shape[0])])
+
+
+@njit(cache=True)
+def _rest_length_error(P: FloatArray, i: NDArray[np.intp], j: NDArray[np.intp],
+                       rest: FloatArray) -> float:
+    """One state's RMS of L_ij - R_ij over the edges (i, j), summed in edge order; 0.0
+    without edges."""
     if i.size == 0:
-        return np.zeros(positions.shape[0])
-    # Fancy indexing, not take: the memory order of its result fixes the sum's order below.
-    offset = positions[:, i] - positions[:, j]
-    square = offset * offset
-    error = np.sqrt(square[..., 0] + square[..., 1]) - scenario.rest_lengths[i, j]
-    return np.sqrt((error * error).sum(axis=1) / i.size)
+        return 0.0
+    total = 0.0
+    for e in range(i.size):
+        dx, dy = P[i[e], 0] - P[j[e], 0], P[i[e], 1] - P[j[e], 1]
+        error = np.sqrt(dx * dx + dy * dy) - rest[i[e], j[e]]
+        total += error * error
+    return np.sqrt(total / i.size)
+
+
+@njit(cache=True)
+def _pairwise_sum(a: FloatArray) -> float:
+    """The sum of a contiguous float64 array in numpy's order (its pairwise summation), so
+    that compiled reductions give ``a.sum()`` bit for bit."""
+    n = a.size
+    if n < 8:
+        total = 0.0
+        for x in a:
+            total += x
+        return total
+    if n <= 128:
+        r = a[:8].copy()
+        i = 8
+        while i < n - n % 8:
+            for j in range(8):
+                r[j] += a[i + j]
+            i += 8
+        total = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+        while i < n:
+            total += a[i]
+            i += 1
+        return total
+    half = n // 2
+    half -= half % 8
+    return _pairwise_sum(a[:half]) + _pairwise_sum(a[half:])
+
+
+@njit(cache=True)
+def _rewards(P: FloatArray, scaled_u: FloatArray, scaled_corrections: FloatArray,
+             ei: NDArray[np.intp], ej: NDArray[np.intp], rest: FloatArray,
+             weights: tuple[float, ...], dt: float, contacts: NDArray[np.int64], has_goal: bool,
+             before: FloatArray, after: FloatArray, reached: NDArray[np.bool_],
+             out: FloatArray) -> None:
+    """Each formation's reward (:class:`~ccbf_env.env.FormationEnv`, Rewards) into ``out``
+    (K,): ``weights`` in :data:`REWARD_KEYS` order, (K, N, 2) applied commands and
+    corrections over u_max, the (K,) contact events and goal distances before and after."""
+    progress, formation, effort, correction, contact, goal = weights
+    n = P.shape[1]
+    per_robot = np.empty(n)
+    for k in range(P.shape[0]):
+        error = _rest_length_error(P[k], ei, ej, rest)
+        for i in range(n):
+            u = scaled_u[k, i]
+            per_robot[i] = u[0] * u[0] + u[1] * u[1]
+        effort_sum = _pairwise_sum(per_robot)
+        for i in range(n):
+            c = scaled_corrections[k, i]
+            per_robot[i] = np.sqrt(c[0] * c[0] + c[1] * c[1])
+        reward = (-dt * (formation * error + effort * effort_sum / n
+                         + correction * _pairwise_sum(per_robot) / n)
+                  - contact * contacts[k])
+        if has_goal:
+            reward = reward + progress * (before[k] - after[k])
+        out[k] = reward + goal * (1.0 if reached[k] else 0.0)
 
 
 def rest_length_error(positions: FloatArray, scenario: Scenario,
@@ -396,6 +466,7 @@ class FormationBatch:
         k, n = shield.n_formations, scenario.n_agents
         self.n_formations, self.n_agents = k, n
         self._edges = np.nonzero(np.triu(scenario.graph))
+        self._no_goal = np.zeros(k)  # the rewards' goal distances without a goal
         self._observe = ObservationBuilder(scenario, k, self.n_obs_neighbors,
                                            self.n_obs_obstacles)
         self.np_random: list[np.random.Generator | None] = [None] * k
@@ -460,7 +531,7 @@ class FormationBatch:
             If the physics left a robot's state non-finite or beyond :data:`DIVERGED` (the
             formation and the agent are named); the step's state is not passed on.
         """
-        scen, w = self.scenario, self.reward_weights
+        scen = self.scenario
         u_nominal = self.checked_actions(actions, active) * scen.u_max
         # Warnings point at the caller of the env's step (core.step <- env.step <- caller).
         out = self.shield.certify(self.positions, self.velocities, u_nominal, active, 3)
@@ -488,18 +559,13 @@ class FormationBatch:
         reached = (after <= scen.goal_radius if after is not None
                    else np.zeros(self.n_formations, bool))
         truncated = self.cycles >= scen.max_cycles
-        scaled_u = out.u_applied / scen.u_max
-        corr = scaled_corrections
         contacts = np.array([world.contact_events_this_step for world in self.worlds])
-        n = self.n_agents
-        rewards = -scen.dt * (
-            w.formation_weight * rest_length_errors(positions, scen, self._edges)
-            + w.effort_weight * (scaled_u * scaled_u).sum(axis=2).sum(axis=1) / n
-            + w.correction_weight * np.sqrt((corr * corr).sum(axis=2)).sum(axis=1) / n
-        ) - w.contact_penalty * contacts
-        if before is not None:
-            rewards = rewards + w.progress_weight * (before - after)
-        rewards = rewards + w.goal_bonus * reached
+        rewards = np.empty(self.n_formations)
+        no_goal = self._no_goal
+        _rewards(positions, out.u_applied / scen.u_max, scaled_corrections, *self._edges,
+                 scen.rest_lengths, self.reward_weights.values(), scen.dt, contacts,
+                 after is not None, no_goal if before is None else before,
+                 no_goal if after is None else after, reached, rewards)
         return BatchStep(rewards, reached, truncated, out)
 
     def checked_actions(self, actions: Any, active: NDArray[np.bool_] | None = None,

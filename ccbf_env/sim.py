@@ -279,7 +279,6 @@ class WorldBatch:
         self._R_e = np.tile(scenario.rest_lengths[ei, ej], k)
         self._damping = np.tile(scenario.agent_damping, k)
         self._mass = np.tile(scenario.mass, k)
-        self._bins = model.scatter_bins(self._ei)
         self._substep = scenario.dt / scenario.physics_substeps
         self.state = np.zeros((2, k, n, 2))
         self.positions, self.velocities = self.state
@@ -319,6 +318,6 @@ class WorldBatch:
             upcoming = P + substep * V  # where Pymunk moves them
             forces = (mass * model.edge_formation_acceleration(
                 upcoming, V, self._ei, self._ej, self._k_e, self._R_e, self._damping,
-                self._mass, self._bins) + commands).reshape(command_forces.shape)
+                self._mass) + commands).reshape(command_forces.shape)
             for k, world in worlds:
                 world._advance(forces[k], substep)

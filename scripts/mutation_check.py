@@ -6,8 +6,9 @@ shield's per-robot screen and scenarios; not the golden demo table nor the rollo
 runs on the copy, stopping at the first failure. A mutation that the suite passes is a bug
 the tests would miss. The unmutated copy must pass first. The first three mutations are the
 ones the row builder's tests missed before ``tests/ccbf_env/test_cbf_rows.py`` existed; two
-undo the exact-LP fix (one LP at a time, and batched); the last one loosens the collaborative
-screen's witness of the capability LP.
+undo the exact-LP fix (one LP at a time, and batched); one loosens the collaborative screen's
+witness of the capability LP; the last three break the compiled observations and formation
+force (``tests/ccbf_env/test_compiled.py``).
 
     python scripts/mutation_check.py [--only NAME ...] [--tests tests/ccbf_env/test_cbf_rows.py ...]
 
@@ -27,7 +28,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST_SUITE = tuple(f"tests/ccbf_env/test_{name}.py" for name in (
-    "cbf_rows", "cbf_barriers", "cbf_qp", "cbf_negotiation", "shield", "screen", "scenarios"))
+    "cbf_rows", "cbf_barriers", "cbf_qp", "cbf_negotiation", "shield", "screen", "scenarios",
+    "compiled"))
 CONSTRAINTS = "ccbf_env/cbf/constraints.py"
 # name -> (file, text, replacement)
 MUTATIONS: dict[str, tuple[str, str, str]] = {
@@ -64,6 +66,13 @@ MUTATIONS: dict[str, tuple[str, str, str]] = {
     "witness accepted with a negative capability row": (
         "ccbf_env/cbf/screen.py", "rows.capability_at(points) >= 0.0",
         "rows.capability_at(points) >= -1.0"),
+    "observation slots tied to the higher index": (
+        "ccbf_env/batch.py", "if keys[t] < best_key:", "if keys[t] <= best_key:"),
+    "a robot on the sensing radius not sensed": (
+        "ccbf_env/batch.py", "key if key <= radius_sq and first + t != r",
+        "key if key < radius_sq and first + t != r"),
+    "coincident robots pull each other": (
+        "ccbf_env/cbf/model.py", "if L > COINCIDENT_EPS else 0.0", "if L > 0.0 else 0.0"),
 }
 
 

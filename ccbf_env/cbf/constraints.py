@@ -444,7 +444,7 @@ class ConstraintBuilder:
         Pf, Vf = P.reshape(-1, 2), V.reshape(-1, 2)
         Wf = u_nominal.reshape(-1, 2)
         a_bar = (edge_formation_acceleration(Pf, Vf, st.ei, st.ej, st.k_e, st.R_e, st.damping,
-                                             st.mass, st.bins)
+                                             st.mass)
                  + Wf * st.inv_m[:, None])
         S_e = edge_stiffness_blocks(Pf, st.ei, st.ej, st.k_e, st.R_e)
         SV_e = np.einsum("eab,eb->ea", S_e, Vf[st.ej] - Vf[st.ei])

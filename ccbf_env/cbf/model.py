@@ -20,6 +20,7 @@ S_ij       S           (N, N, 2, 2)  stiffness blocks, dA_i/dp_j = S_ij / m_i
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
@@ -49,28 +50,37 @@ def scatter_add(bins: NDArray[np.intp], values: FloatArray, n: int) -> FloatArra
 
 def edge_formation_acceleration(P: FloatArray, V: FloatArray, ei: NDArray[np.intp],
                                 ej: NDArray[np.intp], k: FloatArray, R: FloatArray,
-                                b: FloatArray, m: FloatArray,
-                                bins: NDArray[np.intp] | None = None) -> FloatArray:
+                                b: FloatArray, m: FloatArray) -> FloatArray:
     """Formation drift a_i^f over an edge list (docs/math.md §4.2).
 
     a_i^f = (1/m_i) [ sum_j k_ij (1 - R_ij / L_ij) (p_j - p_i) - b_i v_i ]
 
-    ``ei, ej, k, R`` are (E,) edge arrays; ``bins`` is ``scatter_bins(ei)``, passed by
-    callers that step the same edges often. The printed seed has the spring direction
+    ``ei, ej, k, R`` are (E,) edge arrays. The printed seed has the spring direction
     reversed (§4.1); this is the attractive form the authors simulate. Coincident robots
-    exert no spring force on each other. Cost O(N + E).
+    exert no spring force on each other. Cost O(N + E), in one compiled pass (it runs every
+    physics substep and in every row build).
     """
-    offset = P.take(ej, axis=0) - P.take(ei, axis=0)  # p_j - p_i
-    square = offset * offset
-    L = np.sqrt(square[:, 0] + square[:, 1])
-    if L.min(initial=np.inf) > COINCIDENT_EPS:  # no coincident pair (nor NaN): no masks
-        coeff = k * (1.0 - R / L)
-    else:
-        ok = L > COINCIDENT_EPS
-        coeff = np.where(ok, k * (1.0 - R / np.where(ok, L, 1.0)), 0.0)
-    spring = scatter_add(scatter_bins(ei) if bins is None else bins, coeff[:, None] * offset,
-                         P.shape[0])
-    return (spring - b[:, None] * V) / m[:, None]
+    out = np.empty(P.shape)
+    _edge_formation_acceleration(P, V, ei, ej, k, R, b, m, out)
+    return out
+
+
+@njit(cache=True)
+def _edge_formation_acceleration(P: FloatArray, V: FloatArray, ei: NDArray[np.intp],
+                                 ej: NDArray[np.intp], k: FloatArray, R: FloatArray,
+                                 b: FloatArray, m: FloatArray, out: FloatArray) -> None:
+    # Each robot's spring sum in edge order from 0.0, as np.bincount adds its weights.
+    out[:] = 0.0
+    for e in range(ei.size):
+        i, j = ei[e], ej[e]
+        dx, dy = P[j, 0] - P[i, 0], P[j, 1] - P[i, 1]
+        L = np.sqrt(dx * dx + dy * dy)
+        coeff = k[e] * (1.0 - R[e] / L) if L > COINCIDENT_EPS else 0.0  # NaN fails too
+        out[i, 0] += coeff * dx
+        out[i, 1] += coeff * dy
+    for i in range(P.shape[0]):
+        out[i, 0] = (out[i, 0] - b[i] * V[i, 0]) / m[i]
+        out[i, 1] = (out[i, 1] - b[i] * V[i, 1]) / m[i]
 
 
 def edge_stiffness_blocks(P: FloatArray, ei: NDArray[np.intp], ej: NDArray[np.intp],

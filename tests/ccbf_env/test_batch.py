@@ -9,6 +9,7 @@ import pytest
 import ccbf_env  # noqa: F401  (registers the ids)
 from ccbf_env import ActionError, ConfigError, ShieldConfig
 from ccbf_env.cbf.constraints import ConstraintBuilder
+from ccbf_env.env import make_core
 from ccbf_env.gym_envs import CentralFormationEnv, LeaderFormationEnv
 from ccbf_env.scenarios import make_scenario
 from ccbf_env.shield import SHIELD_MODES
@@ -351,3 +352,22 @@ def test_vector_env_renders_one_frame_per_sub_env():
     frames = envs.render()
     assert len(frames) == 2 and frames[0].dtype == np.uint8 and frames[0].ndim == 3
     envs.close()
+
+
+def test_batch_rewards_equal_single_formation_rewards_bit_for_bit():
+    # Nine robots: more than eight edges, where a sum's order shows in its last bit (a
+    # formation's edge errors were once summed in a different order alone than in a batch).
+    kw = dict(scenario="random", n_agents=9, seed=2, shield="none", max_cycles=10**6,
+              init_noise=0.2)
+    batch = make_core(3, **kw)
+    alone = [make_core(1, **kw) for _ in range(3)]
+    assert np.count_nonzero(np.triu(batch.scenario.graph)) > 8
+    for k in range(3):
+        batch.reset(k, seed=k)
+        alone[k].reset(0, seed=k)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        actions = rng.uniform(-1, 1, (3, 9, 2))
+        rewards = batch.step(actions).rewards
+        for k in range(3):
+            assert rewards[k] == alone[k].step(actions[k:k + 1]).rewards[0]
