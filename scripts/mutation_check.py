@@ -56,7 +56,8 @@ MUTATIONS: dict[str, tuple[str, str, str]] = {
         CONSTRAINTS, 'centre = u_nominal / m if box == "additive" else a_bar',
         'centre = a_bar if box == "additive" else u_nominal / m'),
     "relative-velocity factor of B halved": (
-        "ccbf_env/cbf/barriers.py", "B = -(2.0 * v_i + 4.0 * w +", "B = -(2.0 * v_i + 2.0 * w +"),
+        "ccbf_env/cbf/barriers.py", "-(2.0 * vx + 4.0 * wx + c * dx)",
+        "-(2.0 * vx + 2.0 * wx + c * dx)"),
     "LPs back to daqp with a zero Hessian": (
         "ccbf_env/cbf/qp.py", "res = _solve(None, c, G_lp,",
         "res = _solve(np.zeros((n + 1, n + 1)), c, G_lp,"),

@@ -29,6 +29,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
@@ -118,22 +119,54 @@ def agent_rows(d: FloatArray, v_i: FloatArray, v_k: FloatArray, a_bar_i: FloatAr
     terms : the rows; first-order row 2 d.u_i^s <= psi + alpha1 phi1 with
         psi = 2 w.v_i + 2 d.a_bar_i + 2 alpha0 d.w, w = v_i - v_k.
     exact_k : (R, 2) exact acceleration-level coefficient of u_k^s in Phi: 2 v_i + 2 alpha0 d.
+
+    Notes
+    -----
+    With w = v_i - v_k and a_rel = a_bar_i - a_bar_k:
+    B = -[2 v_i + 4 w + 2 (alpha0 + beta - b_i/m_i) d];
+    q = 2 a_rel.v_i + 4 w.a_bar_i + 2 d.((1/m_i) SV - (b_i/m_i) a_bar_i) + 2 alpha0 |w|^2
+        + 2 alpha0 d.a_rel + beta psi + alpha1 alpha2 phi1.
+    One compiled pass over the rows (the shield builds them every step).
     """
-    a0, beta = g.alpha0, g.beta
-    w = v_i - v_k
-    a_rel = a_bar_i - a_bar_k
-    d_, v_, w_, a_, r_ = (_columns(x) for x in (d, v_i, w, a_bar_i, a_rel))
-    dw = _dot_columns(d_, w_)
-    h = _dot_columns(d_, d_) - r * r
-    phi1 = 2.0 * _dot_columns(d_, v_) + a0 * h
-    psi = 2.0 * _dot_columns(w_, v_) + 2.0 * _dot_columns(d_, a_) + 2.0 * a0 * dw
-    B = -(2.0 * v_i + 4.0 * w + (2.0 * (a0 + beta - b_over_m))[:, None] * d)
-    q = (2.0 * _dot_columns(r_, v_) + 4.0 * _dot_columns(w_, a_)
-         + 2.0 * _dot(d, inv_m[:, None] * SV - b_over_m[:, None] * a_bar_i)
-         + 2.0 * a0 * _dot_columns(w_, w_) + 2.0 * a0 * _dot_columns(d_, r_) + beta * psi
-         + g.alpha1 * g.alpha2 * phi1)
-    exact_k = 2.0 * v_i + 2.0 * a0 * d
-    return RowTerms(h, phi1, psi, 2.0 * d, psi + g.alpha1 * phi1, B, q), exact_k
+    rows = d.shape[0]
+    scalars, vectors = np.empty((5, rows)), np.empty((3, rows, 2))
+    _agent_rows(d, v_i, v_k, a_bar_i, a_bar_k, SV, b_over_m, inv_m, r, float(g.alpha0),
+                float(g.alpha1), float(g.alpha2), scalars, vectors)
+    h, phi1, psi, h1, q = scalars
+    G1, B, exact_k = vectors
+    return RowTerms(h, phi1, psi, G1, h1, B, q), exact_k
+
+
+@njit(cache=True)
+def _agent_rows(d: FloatArray, v_i: FloatArray, v_k: FloatArray, a_bar_i: FloatArray,
+                a_bar_k: FloatArray, SV: FloatArray, b_over_m: FloatArray, inv_m: FloatArray,
+                r: FloatArray, a0: float, alpha1: float, alpha2: float, scalars: FloatArray,
+                vectors: FloatArray) -> None:
+    # scalars: h, phi1, psi, h1, q; vectors: G1, B, exact_k. The operations in the order
+    # of the formulas above, left to right (the rows' tests hold them to the model's).
+    beta = alpha1 + alpha2
+    for e in range(d.shape[0]):
+        dx, dy, vx, vy = d[e, 0], d[e, 1], v_i[e, 0], v_i[e, 1]
+        wx, wy = vx - v_k[e, 0], vy - v_k[e, 1]
+        ax, ay = a_bar_i[e, 0], a_bar_i[e, 1]
+        rx, ry = ax - a_bar_k[e, 0], ay - a_bar_k[e, 1]
+        bm = b_over_m[e]
+        h = (dx * dx + dy * dy) - r[e] * r[e]
+        phi1 = 2.0 * (dx * vx + dy * vy) + a0 * h
+        psi = (2.0 * (wx * vx + wy * vy) + 2.0 * (dx * ax + dy * ay)
+               + 2.0 * a0 * (dx * wx + dy * wy))
+        sx, sy = inv_m[e] * SV[e, 0] - bm * ax, inv_m[e] * SV[e, 1] - bm * ay
+        q = (2.0 * (rx * vx + ry * vy) + 4.0 * (wx * ax + wy * ay) + 2.0 * (dx * sx + dy * sy)
+             + 2.0 * a0 * (wx * wx + wy * wy) + 2.0 * a0 * (dx * rx + dy * ry) + beta * psi
+             + alpha1 * alpha2 * phi1)
+        c = 2.0 * (a0 + beta - bm)
+        scalars[0, e], scalars[1, e], scalars[2, e] = h, phi1, psi
+        scalars[3, e], scalars[4, e] = psi + alpha1 * phi1, q
+        vectors[0, e, 0], vectors[0, e, 1] = 2.0 * dx, 2.0 * dy
+        vectors[1, e, 0] = -(2.0 * vx + 4.0 * wx + c * dx)
+        vectors[1, e, 1] = -(2.0 * vy + 4.0 * wy + c * dy)
+        vectors[2, e, 0] = 2.0 * vx + 2.0 * a0 * dx
+        vectors[2, e, 1] = 2.0 * vy + 2.0 * a0 * dy
 
 
 def neighbor_effect(S_ij: FloatArray, d: FloatArray, inv_m_i: float) -> FloatArray:
