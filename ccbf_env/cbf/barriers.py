@@ -67,16 +67,6 @@ def _dot(x: FloatArray, y: FloatArray) -> FloatArray:
     return x[:, 0] * y[:, 0] + x[:, 1] * y[:, 1]
 
 
-def _columns(x: FloatArray) -> tuple[FloatArray, FloatArray]:
-    return x[:, 0], x[:, 1]
-
-
-def _dot_columns(x: tuple[FloatArray, FloatArray],
-                 y: tuple[FloatArray, FloatArray]) -> FloatArray:
-    # _dot of arrays split once by _columns (several dot products of the same arrays).
-    return x[0] * y[0] + x[1] * y[1]
-
-
 def obstacle_rows(d: FloatArray, v: FloatArray, a_bar: FloatArray, SV: FloatArray,
                   b_over_m: FloatArray, inv_m: FloatArray, r: FloatArray, g: Gains) -> RowTerms:
     """Rows of agent i against a static obstacle (docs/math.md §4.3).
