@@ -21,9 +21,9 @@ from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium.utils import seeding
-from numba import njit
 from numpy.typing import NDArray
 
+from ccbf_env.cbf.compiled import compiled
 from ccbf_env.cbf.sensing import DENSE_MAX_PAIRS, nearest_within
 from ccbf_env.errors import ActionError, ConfigError
 from ccbf_env.scenarios import Scenario
@@ -59,9 +59,7 @@ class RewardWeights:
 
     def values(self) -> tuple[float, ...]:
         """The weights as floats, in :data:`REWARD_KEYS` order."""
-        return (float(self.progress_weight), float(self.formation_weight),
-                float(self.effort_weight), float(self.correction_weight),
-                float(self.contact_penalty), float(self.goal_bonus))
+        return tuple(float(getattr(self, key)) for key in REWARD_KEYS)
 
 
 REWARD_KEYS = tuple(f.name for f in fields(RewardWeights))
@@ -154,11 +152,14 @@ class ObservationBuilder:
         self.shape = (n_formations, n, layout.size)
         self._tree = n_formations == 1 and n * (n + m) > DENSE_MAX_PAIRS
         radius = scenario.sensing_radius
-        self._radius_sq = np.inf if radius is None else float(radius) * radius
+        self._radius_sq = np.inf if radius is None else float(radius) * float(radius)
         self._goal = np.zeros(2) if scenario.goal is None else np.asarray(scenario.goal, float)
         self._obstacles = np.ascontiguousarray(scenario.obstacles, dtype=np.float64)
         # The tree path fills the slots itself; the compiled pass then writes none.
         self._slots = (0, 0) if self._tree else (min(n_neighbors, n), min(n_obstacles, m))
+        self._places = (layout.VELOCITY.start, layout.GOAL_VECTOR.start, layout.neighbors.start,
+                        layout.NEIGHBOR_FEATURES, layout.obstacles.start,
+                        layout.OBSTACLE_FEATURES, layout.correction.start)
 
     def __call__(self, positions: FloatArray, velocities: FloatArray,
                  scaled_corrections: FloatArray) -> NDArray[np.float32]:
@@ -171,30 +172,32 @@ class ObservationBuilder:
         V = np.asarray(velocities, dtype=np.float64).reshape(robots, 2)
         C = np.asarray(scaled_corrections, dtype=np.float64).reshape(robots, 2)
         _observe(P, V, C, self.shape[1], self._obstacles, self._goal,
-                 self.scenario.goal is not None, self._radius_sq, *self._slots,
-                 layout.neighbors.start, layout.obstacles.start, obs)
+                 self.scenario.goal is not None, self._radius_sq, *self._slots, self._places,
+                 obs)
         if self._tree:
             _fill_tree_observation_slots(obs, layout, P, V, self.scenario)
         return obs.reshape(self.shape)
 
 
-@njit(cache=True)
+@compiled
 def _observe(P: FloatArray, V: FloatArray, corrections: FloatArray, n: int,
              obstacles: FloatArray, goal: FloatArray, has_goal: bool, radius_sq: float,
-             neighbor_slots: int, obstacle_slots: int, neighbors_at: int, obstacles_at: int,
+             neighbor_slots: int, obstacle_slots: int, places: tuple[int, ...],
              obs: NDArray[np.float32]) -> None:
     """Write every robot's observation into the zeroed (K N, D) ``obs``: own velocity, goal
     vector, last correction, and (with slots) its nearest sensed robots of its own formation
-    (n robots each, formation-major) and obstacles, nearest first. Squared distances as
+    (n robots each, formation-major) and obstacles, nearest first. ``places``: where the
+    velocity, goal vector, neighbour slots (and their width), obstacle slots (and their
+    width) and correction start (:class:`ObservationLayout`). Squared distances as
     sensing.py computes them; ties go to the lower index (a stable argsort's order); a NaN
     or unsensed target is never a slot, and padding slots stay +0.0."""
+    velocity, goal_at, neighbors_at, neighbor_width, obstacles_at, obstacle_width, last = places
     robot_keys, obstacle_keys = np.empty(n), np.empty(obstacles.shape[0])
-    last = obs.shape[1] - 2
     for r in range(P.shape[0]):
         px, py = P[r, 0], P[r, 1]
-        obs[r, 0], obs[r, 1] = V[r, 0], V[r, 1]
+        obs[r, velocity], obs[r, velocity + 1] = V[r, 0], V[r, 1]
         if has_goal:
-            obs[r, 2], obs[r, 3] = goal[0] - px, goal[1] - py
+            obs[r, goal_at], obs[r, goal_at + 1] = goal[0] - px, goal[1] - py
         obs[r, last], obs[r, last + 1] = corrections[r, 0], corrections[r, 1]
         first = r - r % n  # the formation's first robot
         if neighbor_slots:
@@ -206,7 +209,7 @@ def _observe(P: FloatArray, V: FloatArray, corrections: FloatArray, n: int,
                 t = _nearest(robot_keys)
                 if t < 0:
                     break
-                at = neighbors_at + 5 * s
+                at = neighbors_at + neighbor_width * s
                 obs[r, at] = P[first + t, 0] - px
                 obs[r, at + 1] = P[first + t, 1] - py
                 obs[r, at + 2] = V[first + t, 0] - V[r, 0]
@@ -221,14 +224,14 @@ def _observe(P: FloatArray, V: FloatArray, corrections: FloatArray, n: int,
                 t = _nearest(obstacle_keys)
                 if t < 0:
                     break
-                at = obstacles_at + 4 * s
+                at = obstacles_at + obstacle_width * s
                 obs[r, at] = obstacles[t, 0] - px
                 obs[r, at + 1] = obstacles[t, 1] - py
                 obs[r, at + 2] = obstacles[t, 2]
                 obs[r, at + 3] = 1.0
 
 
-@njit(cache=True)
+@compiled
 def _nearest(keys: FloatArray) -> int:
     """Index of the smallest finite key, the lowest on ties, then marked taken (inf); -1 if
     none is left."""
@@ -294,8 +297,8 @@ def rest_length_errors(positions: FloatArray, scenario: Scenario,
                        edges: tuple[NDArray[np.intp], NDArray[np.intp]] | None = None,
                        ) -> FloatArray:
     """(K,) RMS over formation edges of L_ij - R_ij at K states (K, N, 2) (the reward's e_t)
-    [m]; 0 without edges. (The evaluation metric against a policy's shape is
-    :func:`ccbf_env.metrics.formation_error`.)
+    [m], in float64 and summed in edge order; 0 without edges. (The evaluation metric against
+    a policy's shape is :func:`ccbf_env.metrics.formation_error`.)
 
     ``edges`` (i, j) with i < j may be passed precomputed (the env does, once).
     """
@@ -305,7 +308,7 @@ def rest_length_errors(positions: FloatArray, scenario: Scenario,
                      for k in range(P.shape[0])])
 
 
-@njit(cache=True)
+@compiled
 def _rest_length_error(P: FloatArray, i: NDArray[np.intp], j: NDArray[np.intp],
                        rest: FloatArray) -> float:
     """One state's RMS of L_ij - R_ij over the edges (i, j), summed in edge order; 0.0
@@ -320,7 +323,7 @@ def _rest_length_error(P: FloatArray, i: NDArray[np.intp], j: NDArray[np.intp],
     return np.sqrt(total / i.size)
 
 
-@njit(cache=True)
+@compiled
 def _pairwise_sum(a: FloatArray) -> float:
     """The sum of a contiguous float64 array in numpy's order (its pairwise summation), so
     that compiled reductions give ``a.sum()`` bit for bit."""
@@ -347,7 +350,7 @@ def _pairwise_sum(a: FloatArray) -> float:
     return _pairwise_sum(a[:half]) + _pairwise_sum(a[half:])
 
 
-@njit(cache=True)
+@compiled
 def _rewards(P: FloatArray, scaled_u: FloatArray, scaled_corrections: FloatArray,
              ei: NDArray[np.intp], ej: NDArray[np.intp], rest: FloatArray,
              weights: tuple[float, ...], dt: float, contacts: NDArray[np.int64], has_goal: bool,

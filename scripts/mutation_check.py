@@ -7,7 +7,7 @@ runs on the copy, stopping at the first failure. A mutation that the suite passe
 the tests would miss. The unmutated copy must pass first. The first three mutations are the
 ones the row builder's tests missed before ``tests/ccbf_env/test_cbf_rows.py`` existed; two
 undo the exact-LP fix (one LP at a time, and batched); one loosens the collaborative screen's
-witness of the capability LP; the last three break the compiled observations and formation
+witness of the capability LP; the last four break the compiled observations and formation
 force (``tests/ccbf_env/test_compiled.py``).
 
     python scripts/mutation_check.py [--only NAME ...] [--tests tests/ccbf_env/test_cbf_rows.py ...]
@@ -72,6 +72,9 @@ MUTATIONS: dict[str, tuple[str, str, str]] = {
     "a robot on the sensing radius not sensed": (
         "ccbf_env/batch.py", "key if key <= radius_sq and first + t != r",
         "key if key < radius_sq and first + t != r"),
+    "an obstacle on the sensing radius not sensed": (
+        "ccbf_env/batch.py", "obstacle_keys[t] = key if key <= radius_sq",
+        "obstacle_keys[t] = key if key < radius_sq"),
     "coincident robots pull each other": (
         "ccbf_env/cbf/model.py", "if L > COINCIDENT_EPS else 0.0", "if L > 0.0 else 0.0"),
 }

@@ -29,8 +29,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
+
+from ccbf_env.cbf.compiled import compiled
 
 FloatArray = NDArray[np.float64]
 
@@ -127,7 +128,7 @@ def agent_rows(d: FloatArray, v_i: FloatArray, v_k: FloatArray, a_bar_i: FloatAr
     return RowTerms(h, phi1, psi, G1, h1, B, q), exact_k
 
 
-@njit(cache=True)
+@compiled
 def _agent_rows(d: FloatArray, v_i: FloatArray, v_k: FloatArray, a_bar_i: FloatArray,
                 a_bar_k: FloatArray, SV: FloatArray, b_over_m: FloatArray, inv_m: FloatArray,
                 r: FloatArray, a0: float, alpha1: float, alpha2: float, scalars: FloatArray,

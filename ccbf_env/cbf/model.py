@@ -20,8 +20,9 @@ S_ij       S           (N, N, 2, 2)  stiffness blocks, dA_i/dp_j = S_ij / m_i
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
+
+from ccbf_env.cbf.compiled import compiled
 
 FloatArray = NDArray[np.float64]
 
@@ -65,7 +66,7 @@ def edge_formation_acceleration(P: FloatArray, V: FloatArray, ei: NDArray[np.int
     return out
 
 
-@njit(cache=True)
+@compiled
 def _edge_formation_acceleration(P: FloatArray, V: FloatArray, ei: NDArray[np.intp],
                                  ej: NDArray[np.intp], k: FloatArray, R: FloatArray,
                                  b: FloatArray, m: FloatArray, out: FloatArray) -> None:

@@ -355,7 +355,7 @@ def test_vector_env_renders_one_frame_per_sub_env():
 
 
 def test_batch_rewards_equal_single_formation_rewards_bit_for_bit():
-    # Nine robots: more than eight edges, where a sum's order shows in its last bit (a
+    # Nine robots: at least eight edges, where a sum's order shows in its last bits (a
     # formation's edge errors were once summed in a different order alone than in a batch).
     kw = dict(scenario="random", n_agents=9, seed=2, shield="none", max_cycles=10**6,
               init_noise=0.2)

@@ -53,13 +53,16 @@ def reference_observation(P, V, C, i, scenario, k_slots, m_slots):
 @pytest.mark.parametrize("radius", [None, 3.0])
 @pytest.mark.parametrize("slots", [(4, 4), (1, 2), (9, 30), (0, 0)])
 def test_observations_equal_a_per_robot_sort(radius, slots) -> None:
-    scen = make_scenario("random", n_agents=6, seed=3, sensing_radius=radius)
+    base = make_scenario("random", n_agents=6, seed=3, sensing_radius=radius)
+    # Two obstacles 1 m either side of (20.5, 0.25) and one 3 m from it (on the radius).
+    extra = [[19.5, 0.25, 0.5], [21.5, 0.25, 0.5], [23.5, 0.25, 0.5]]
+    scen = base.replace(obstacles=np.vstack([base.obstacles, extra]))
     rng = np.random.default_rng(0)
     K = 3
     P = scen.initial_positions + rng.normal(0, 0.5, (K, 6, 2))
     P[1, 3] = P[1, 1]  # coincident robots: equal keys, the lower index first
-    P[2, :2] = scen.obstacles[0, :2] + [[1.0, 0.0], [0.0, 1.0]]
-    P[2, 2] = 2 * scen.obstacles[0, :2] - P[2, 0]  # equal distances to obstacle 0
+    P[1, 5] = np.nan  # a diverged robot: never sensed, and it senses nothing
+    P[2, 0] = [20.5, 0.25]  # equidistant from two obstacles, a third on the radius
     P[0, 0], P[0, 4] = [0.5, 0.25], [3.5, 0.25]  # exactly 3 m apart: on the sensing radius
     V, C = rng.normal(0, 1, (K, 6, 2)), rng.normal(0, 1, (K, 6, 2))
     obs = batch_observations(P, V, scen, C, *slots)
@@ -70,27 +73,22 @@ def test_observations_equal_a_per_robot_sort(radius, slots) -> None:
                 err_msg=f"formation {k}, robot {i}")
 
 
-def test_observations_of_an_unsensed_nan_state_are_padding() -> None:
-    scen = make_scenario("paper")
-    P, V = scen.initial_positions.copy()[None], np.zeros((1, 3, 2))
-    P[0, 2] = np.nan
-    obs = batch_observations(P, V, scen, np.zeros((1, 3, 2)), 4, 4)[0]
-    # agent_0 senses agent_1 only; agent_2's slots hold no target at all.
-    assert obs[0, 4 + 4] == 1.0 and obs[0, 9 + 4] == 0.0
-    np.testing.assert_array_equal(obs[2, 4:-2], 0.0)
+def reference_error(P, scen):
+    """One state's rest-length RMS written out, the edges summed in edge order."""
+    i, j = np.nonzero(np.triu(scen.graph))
+    total = 0.0
+    for a, b in zip(i, j, strict=True):
+        d = P[a] - P[b]
+        total += (np.sqrt(d[0] * d[0] + d[1] * d[1]) - scen.rest_lengths[a, b]) ** 2
+    return np.sqrt(total / i.size) if i.size else 0.0
 
 
 def reference_rewards(P, scaled_u, scaled_c, scen, w, contacts, before, after, reached):
     """The reward of FormationEnv's docstring written out: the edge errors summed in edge
-    order, the per-robot terms with numpy's sum."""
-    i, j = np.nonzero(np.triu(scen.graph))
+    order, the per-robot terms with numpy's sum; ``before`` None without a goal."""
     out = []
     for k in range(P.shape[0]):
-        total = 0.0
-        for a, b in zip(i, j, strict=True):
-            d = P[k, a] - P[k, b]
-            total += (np.sqrt(d[0] * d[0] + d[1] * d[1]) - scen.rest_lengths[a, b]) ** 2
-        error = np.sqrt(total / i.size) if i.size else 0.0
+        error = reference_error(P[k], scen)
         u, c = scaled_u[k], scaled_c[k]
         effort = np.add.reduce(u[:, 0] * u[:, 0] + u[:, 1] * u[:, 1])
         correction = np.add.reduce(np.sqrt(c[:, 0] * c[:, 0] + c[:, 1] * c[:, 1]))
@@ -98,13 +96,15 @@ def reference_rewards(P, scaled_u, scaled_c, scen, w, contacts, before, after, r
         r = (-scen.dt * (w.formation_weight * error + w.effort_weight * effort / n
                          + w.correction_weight * correction / n)
              - w.contact_penalty * contacts[k])
-        r = r + w.progress_weight * (before[k] - after[k])
+        if before is not None:
+            r = r + w.progress_weight * (before[k] - after[k])
         out.append(r + w.goal_bonus * float(reached[k]))
     return np.array(out)
 
 
-@pytest.mark.parametrize("n_agents", [3, 9, 20])
-def test_rewards_equal_the_formula(n_agents: int) -> None:
+@pytest.mark.parametrize("has_goal", [True, False])
+@pytest.mark.parametrize("n_agents", [1, 3, 9, 20])
+def test_rewards_equal_the_formula(n_agents: int, has_goal: bool) -> None:
     scen = make_scenario("random", n_agents=n_agents, seed=1)
     i, j = np.nonzero(np.triu(scen.graph))
     rng = np.random.default_rng(n_agents)
@@ -118,19 +118,45 @@ def test_rewards_equal_the_formula(n_agents: int) -> None:
         contacts = rng.integers(0, 3, K)
         before, after = rng.uniform(0, 9, K), rng.uniform(0, 9, K)
         reached = after < 2
+        if not has_goal:
+            before, after, reached = np.full(K, 7.0), np.zeros(K), np.zeros(K, bool)
         out = np.empty(K)
-        _rewards(P, u, c, i, j, scen.rest_lengths, w.values(), scen.dt, contacts, True,
+        _rewards(P, u, c, i, j, scen.rest_lengths, w.values(), scen.dt, contacts, has_goal,
                  before, after, reached, out)
-        np.testing.assert_array_equal(
-            out, reference_rewards(P, u, c, scen, w, contacts, before, after, reached))
-        errors = rest_length_errors(P, scen)
-        np.testing.assert_array_equal(errors, rest_length_errors(P, scen, (i, j)))
-        assert errors.shape == (K,) and np.all(errors >= 0)
+        np.testing.assert_array_equal(out, reference_rewards(
+            P, u, c, scen, w, contacts, before if has_goal else None, after, reached))
+        np.testing.assert_array_equal(rest_length_errors(P, scen),
+                                      [reference_error(P[k], scen) for k in range(K)])
 
 
-def test_rest_length_error_is_zero_without_edges() -> None:
-    scen = make_scenario("paper", n_agents=1)
-    np.testing.assert_array_equal(rest_length_errors(np.zeros((2, 1, 2)), scen), [0.0, 0.0])
+def test_env_rewards_are_the_formula_of_its_state() -> None:
+    # The core's wiring of the compiled rewards: its applied commands, corrections, contacts
+    # and goal distances in the formula, with non-default weights.
+    from ccbf_env.batch import goal_distances
+    from ccbf_env.env import make_core
+
+    w = RewardWeights(progress_weight=0.7, formation_weight=1.3, effort_weight=0.2,
+                      correction_weight=0.9, contact_penalty=4, goal_bonus=10.0)
+    core = make_core(2, scenario="paper", shield="collaborative", init_noise=0.1,
+                     **{key: getattr(w, key) for key in ("progress_weight", "formation_weight",
+                        "effort_weight", "correction_weight", "contact_penalty",
+                        "goal_bonus")})
+    scen = core.scenario
+    for k in range(2):
+        core.reset(k, seed=k)
+    rng = np.random.default_rng(0)
+    corrected = 0
+    for _ in range(200):
+        before = goal_distances(core.positions, scen)
+        step = core.step(np.clip(scen.leader_command / scen.u_max
+                                 + rng.normal(0, 0.5, (2, 3, 2)), -1, 1))
+        contacts = np.array([world.contact_events_this_step for world in core.worlds])
+        expected = reference_rewards(
+            core.positions, step.shield.u_applied / scen.u_max, core.scaled_corrections, scen,
+            w, contacts, before, goal_distances(core.positions, scen), step.terminated)
+        np.testing.assert_array_equal(step.rewards, expected)
+        corrected += bool(np.any(core.scaled_corrections != 0))
+    assert corrected, "no correction: the correction term was not exercised"
 
 
 def test_formation_acceleration_equals_the_dense_spring_sum() -> None:
@@ -152,3 +178,27 @@ def test_formation_acceleration_equals_the_dense_spring_sum() -> None:
                     spring = spring + K[i, ej[e]] * (1.0 - R[i, ej[e]] / L) * d
             expected = (spring - scen.agent_damping[i] * V[i]) / scen.mass[i]
             np.testing.assert_array_equal(got[i], expected, err_msg=f"robot {i}")
+
+
+def test_an_edge_index_out_of_range_raises_instead_of_reading_past_the_arrays() -> None:
+    P, V = np.zeros((3, 2)), np.zeros((3, 2))
+    edges_ = np.array([0, 5]), np.array([1, 0])
+    with pytest.raises(IndexError):
+        edge_formation_acceleration(P, V, *edges_, np.ones(2), np.ones(2), np.ones(3),
+                                    np.ones(3))
+
+
+def test_compiled_works_where_no_cache_location_is_writable(monkeypatch) -> None:
+    import numba
+    import numba.core.caching
+
+    from ccbf_env.cbf.compiled import compiled
+
+    monkeypatch.setattr(numba.core.caching.CacheImpl, "_locator_classes", [])
+
+    def twice(x):
+        return 2 * x
+
+    with pytest.raises(RuntimeError, match="no locator"):
+        numba.njit(cache=True)(twice)  # numba alone refuses
+    assert compiled(twice)(21) == 42
