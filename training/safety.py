@@ -237,9 +237,10 @@ def policy_episodes(env: FormationEnv, policy: AnyPolicy, n_episodes: int,
     batched core of ``n_episodes`` formations, each started from the generator state its
     reset in ``env`` would have had (the env's generator is left where those resets would
     have left it), so the records equal those of the episodes one after the other in ``env``
-    (the tests check 1e-9). Any other policy (a plain callable, a stateful or sampling
-    policy), a custom shield, message faults or a render mode: each episode is one
-    :func:`ccbf_env.runner.run_steps` in ``env``.
+    (the tests check 1e-9). Episodes that start from the same state (all of them without
+    start jitter) are the same episode: each distinct start is run once. Any other policy (a
+    plain callable, a stateful or sampling policy), a custom shield, message faults or a
+    render mode: each episode is one :func:`ccbf_env.runner.run_steps` in ``env``.
 
     Parameters
     ----------
@@ -298,9 +299,15 @@ def _batch_core(env: FormationEnv, policy: AnyPolicy, n_episodes: int,
             or shield.model is not base.core.scenario.model  # a shield of another setting
             or base.render_mode is not None):
         return None
-    core = base.core
+    return _core_like(base.core, n_episodes)
+
+
+def _core_like(core: FormationBatch, n_formations: int) -> FormationBatch:
+    """A new core of ``n_formations`` formations with ``core``'s scenario, shield and env
+    settings."""
+    shield = core.shield
     return FormationBatch(core.scenario, ShieldBatch(core.scenario, shield.mode, shield.config,
-                                                     n_episodes),
+                                                     n_formations),
                           core.n_obs_neighbors, core.n_obs_obstacles, core.init_noise,
                           core.reward_weights)
 
@@ -318,17 +325,26 @@ def _batched_episodes(env: FormationEnv, core: FormationBatch, policies: Sequenc
         starts.append(copy.deepcopy(rng))
         core.np_random[k] = rng
         core.reset(k)
-    core.np_random[:] = starts
     base.np_random = rng  # where the env's n_episodes resets would have left it
+    # Episodes from the same start are the same episode (a deterministic, stateless policy;
+    # no message faults): run each distinct start once (without start jitter, all of them).
+    start_of = [(core.positions[k].tobytes(), core.velocities[k].tobytes())
+                for k in range(n_episodes)]
+    distinct = list(dict.fromkeys(start_of))
+    firsts = [start_of.index(start) for start in distinct]
+    if len(firsts) < n_episodes:
+        core = _core_like(core, len(firsts))
+    core.np_random[:] = [starts[k] for k in firsts]
     records = []
-    for episode in run_episodes(core, policies, [seed] + [None] * (n_episodes - 1)):
+    for episode in run_episodes(core, [policies[k] for k in firsts],
+                                [seed if k == 0 else None for k in firsts]):
         recorder = EpisodeRecorder()
         safety = batch_safety(core.scenario, episode.positions[1:], episode.contacts,
                               episode.certified, episode.corrections)
         for step, reward in zip(safety_dicts(safety), episode.rewards.tolist(), strict=True):
             recorder.step(step, reward)
         records.append(recorder.record(finished=episode.terminated))
-    return records
+    return [copy.deepcopy(records[distinct.index(start)]) for start in start_of]
 
 
 def correction_mask(observation_size: int, agent_observation_size: int) -> NDArray[np.bool_]:

@@ -107,6 +107,38 @@ def test_batched_episodes_equal_the_episodes_one_after_the_other(
             assert min(record["intervention_rate"] for record in single) > 0
 
 
+def test_episodes_from_the_same_start_run_once(models: dict[str, Any],
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    """Without start jitter every episode is the same one: the batch runs it once, and the
+    records equal the episodes one after the other."""
+    from dataclasses import replace
+
+    import training.safety
+    from training.safety import policy_episodes
+    from training.train import model_policy
+
+    config, model = models[PETTINGZOO_ID]
+    config = replace(config, init_noise=0.0)
+    env, policy = model_policy(config, model)
+    single = policy_episodes(env, _one_at_a_time(policy), 3, seed=5)
+    run = training.safety.run_episodes
+    sizes = []
+
+    def counting(core: Any, *args: Any) -> Any:
+        sizes.append(core.n_formations)
+        return run(core, *args)
+
+    env, policy = model_policy(config, model)
+    with monkeypatch.context() as patch:
+        _forbid_env_steps(patch)
+        patch.setattr("training.safety.run_episodes", counting)
+        batched = policy_episodes(env, policy, 3, seed=5)
+    _assert_same_records(batched, single)
+    assert sizes == [1]
+    assert batched[0] == batched[2] and batched[0] is not batched[2]  # copies
+    assert min(record["intervention_rate"] for record in single) > 0
+
+
 def test_unseeded_evaluations_continue_the_env_generator(models: dict[str, Any]) -> None:
     """With ``seed=None`` every evaluation continues the env's generator, batched or not."""
     from training.safety import policy_episodes
