@@ -66,6 +66,20 @@ except ImportError:  # pragma: no cover - Gymnasium 1.0
 ObsArray = NDArray[np.float32]
 
 
+def sub_env_seeds(seed: int | list[int | None] | None, num_envs: int) -> list[int | None]:
+    """The reset seed of each of ``num_envs`` sub-envs: ``seed + k`` for an int, one per
+    sub-env from a list, or None for all (their generators continue)."""
+    if seed is None:
+        return [None] * num_envs
+    if isinstance(seed, (int, np.integer)):
+        return [int(seed) + k for k in range(num_envs)]
+    seeds = list(seed)
+    if len(seeds) != num_envs:
+        raise ConfigError(f"seed must be an int, None or a list of {num_envs} seeds (one per "
+                          f"sub-env), got {len(seeds)}")
+    return seeds
+
+
 class _FormationVectorEnv(VectorEnv):
     """The shared plumbing of the two views: the core, seeding, autoreset and infos."""
 
@@ -128,7 +142,7 @@ class _FormationVectorEnv(VectorEnv):
         seeds, or None (the generators continue). ``options={"reset_mask": m}`` (a (K,) bool
         array, as Gymnasium 1.x) resets only the sub-envs where m is True; the infos' masks
         say which. Other options are accepted, unused."""
-        seeds = self._seeds(seed)
+        seeds = sub_env_seeds(seed, self.num_envs)
         mask = np.ones(self.num_envs, dtype=bool)
         if options is not None and options.get("reset_mask") is not None:
             mask = np.asarray(options["reset_mask"])
@@ -198,17 +212,6 @@ class _FormationVectorEnv(VectorEnv):
             core.close()
 
     # -- internals ------------------------------------------------------------------------------
-    def _seeds(self, seed: int | list[int | None] | None) -> list[int | None]:
-        if seed is None:
-            return [None] * self.num_envs
-        if isinstance(seed, (int, np.integer)):
-            return [int(seed) + k for k in range(self.num_envs)]
-        seeds = list(seed)
-        if len(seeds) != self.num_envs:
-            raise ConfigError(f"seed must be an int, None or a list of {self.num_envs} seeds "
-                              f"(one per sub-env), got {len(seeds)}")
-        return seeds
-
     def _infos(self, certificates: CertificateArrays | None, fresh: NDArray[np.bool_],
                present: NDArray[np.bool_]) -> dict[str, Any]:
         """Per-formation info arrays; the ``fresh`` sub-envs (just reset) get reset infos;

@@ -1,10 +1,11 @@
 """PPO through the safety shield on Ray RLlib: ``ccbf train --backend rllib``.
 
-RLlib samples ``formation_v0`` through its PettingZoo parallel-env wrapper
-(:class:`RLlibFormationEnv`): every env runner holds ``n_envs`` env copies, each with its own
-shield, so every action of every robot is filtered where it is sampled. One policy is shared by
-every robot (``policy_mapping="shared"``, the default), or agent_0 has a ``leader`` policy and
-the other robots a ``follower`` policy (``"per_role"``); :func:`policy_mapping_fn` maps them.
+Every env runner (:class:`training.rllib_env.FormationEnvRunner`) holds ``n_envs`` formation
+env copies stepped as one batched core (:class:`training.rllib_env.RLlibFormationVectorEnv`),
+so every action of every robot is filtered by the shield where it is sampled. One policy is
+shared by every robot (``policy_mapping="shared"``, the default), or agent_0 has a ``leader``
+policy and the other robots a ``follower`` policy (``"per_role"``); :func:`policy_mapping_fn`
+maps them.
 
 :func:`train_rllib` writes to its output folder what :func:`training.train.train` writes, with
 RLlib checkpoints in place of SB3 zips:
@@ -47,8 +48,6 @@ from ray.rllib.callbacks.callbacks import RLlibCallback
 from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
 from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
 from ray.rllib.core.rl_module.rl_module import RLModuleSpec
-from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
-from ray.tune.registry import register_env
 
 from ccbf_env.env import FormationEnv
 from ccbf_env.errors import ConfigError, ShieldWarning
@@ -57,71 +56,21 @@ from evaluation.ray_backend import ray_session
 from policies.rllib import FOLLOWER, LEADER, LEADER_AGENT, SHARED, RLlibPolicy
 from training.config import EVAL_SEED_OFFSET, TrainConfig, save_config
 from training.outputs import write_outputs
+from training.rllib_env import EPISODE_KEY, FormationEnvRunner, RLlibFormationVectorEnv
 from training.safety import (
     SAFETY_KEY,
-    EpisodeRecorder,
     EpisodeStats,
-    mask_correction,
     policy_episodes,
-    step_safety,
     summarize,
 )
 
-ENV_NAME = "ccbf_env/formation-v0-rllib"
 DEFAULT_ENV_RUNNERS = 2  # at most the cluster's CPUs; on 2 cores as fast as 0, faster than 1
-EPISODE_KEY = "episode_record"  # the leader's info at an episode's last step
 METRIC = "ccbf"  # prefix of the safety metrics the env runners log
 # SB3 PPO keyword -> RLlib PPOConfig.training keyword, for the ones that are the same thing
 PPO_NAMES = {"learning_rate": "lr", "gamma": "gamma", "gae_lambda": "lambda_",
              "clip_range": "clip_param", "ent_coef": "entropy_coeff", "n_epochs": "num_epochs",
              "batch_size": "minibatch_size", "vf_coef": "vf_loss_coeff",
              "max_grad_norm": "grad_clip"}
-
-
-class RLlibFormationEnv(ParallelPettingZooEnv):
-    """:class:`ccbf_env.env.FormationEnv` as an RLlib ``MultiAgentEnv``.
-
-    The leader's (agent_0's) info carries ``info["safety"]``
-    (:func:`training.safety.step_safety`) every step and, at an episode's last step,
-    ``info["episode_record"]`` (the record of :mod:`training.safety`).
-
-    Parameters
-    ----------
-    env_config : keywords of :class:`FormationEnv`, plus ``mask_correction`` (zero the
-        correction entries of every observation: the correction feedback switched off).
-    """
-
-    def __init__(self, env_config: dict[str, Any]) -> None:
-        kwargs = dict(env_config)
-        self.mask = bool(kwargs.pop("mask_correction", False))
-        super().__init__(FormationEnv(**kwargs))
-        # RLlib's wrapper lists the agents from a set; keep the env's order.
-        self.agents = list(self.par_env.possible_agents)
-        self.possible_agents = list(self.par_env.possible_agents)
-        self.recorder = EpisodeRecorder()
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None,
-              ) -> tuple[dict[str, Any], dict[str, Any]]:
-        """Reset the formation env and start a new episode record."""
-        observations, infos = super().reset(seed=seed, options=options)
-        self.recorder = EpisodeRecorder()
-        return self._masked(observations), infos
-
-    def step(self, action_dict: dict[str, Any]) -> tuple[dict[str, Any], ...]:
-        """Step every robot through the shield; add the safety entries to the leader's info."""
-        observations, rewards, terminations, truncations, infos = super().step(action_dict)
-        safety = step_safety(self.par_env, [infos[a]["certificate"] for a in self.possible_agents])
-        self.recorder.step(safety, rewards[LEADER_AGENT])
-        infos[LEADER_AGENT][SAFETY_KEY] = safety
-        if terminations["__all__"] or truncations["__all__"]:
-            infos[LEADER_AGENT][EPISODE_KEY] = self.recorder.record(
-                finished=terminations[LEADER_AGENT])
-        return self._masked(observations), rewards, terminations, truncations, infos
-
-    def _masked(self, observations: dict[str, Any]) -> dict[str, Any]:
-        if not self.mask:
-            return observations
-        return {agent: mask_correction(obs) for agent, obs in observations.items()}
 
 
 class SafetyMetricsCallback(RLlibCallback):
@@ -151,11 +100,6 @@ class SafetyMetricsCallback(RLlibCallback):
                            ("correction", part.correction_sum)):
             metrics_logger.log_value(f"{METRIC}/{key}", value, reduce="sum")
         metrics_logger.log_value(f"{METRIC}/min_margin", part.min_margin, reduce="min")
-
-
-def make_env(env_config: dict[str, Any]) -> RLlibFormationEnv:
-    """The env creator registered with RLlib as :data:`ENV_NAME`."""
-    return RLlibFormationEnv(env_config)
 
 
 def policy_mapping_fn(agent_id: str, episode: Any = None, **kwargs: Any) -> str:
@@ -238,7 +182,7 @@ def algorithm_config(config: TrainConfig) -> PPOConfig:
     env_config = {**config.env_kwargs, "mask_correction": not config.correction_feedback}
     return (
         PPOConfig()
-        .environment(ENV_NAME, env_config=env_config)
+        .environment(RLlibFormationVectorEnv, env_config=env_config)
         .multi_agent(policies=set(ids), policy_mapping_fn=(
             policy_mapping_fn if config.policy_mapping == "per_role" else shared_mapping_fn),
             count_steps_by="agent_steps")
@@ -246,7 +190,7 @@ def algorithm_config(config: TrainConfig) -> PPOConfig:
             rl_module_spec=MultiRLModuleSpec(rl_module_specs={i: RLModuleSpec() for i in ids}),
             model_config=DefaultModelConfig(fcnet_hiddens=hidden, fcnet_activation="tanh",
                                             free_log_std=True))
-        .env_runners(num_env_runners=env_runners(config),
+        .env_runners(env_runner_cls=FormationEnvRunner, num_env_runners=env_runners(config),
                      num_envs_per_env_runner=config.n_envs)
         .learners(num_gpus_per_learner=_learner_gpus(config.device))
         .training(**training)
@@ -268,21 +212,17 @@ def _learner_gpus(device: str) -> int:
 
 
 def build_algorithm(config: TrainConfig) -> Algorithm:
-    """The RLlib PPO algorithm of ``config`` on the running Ray (the env registered first).
+    """The RLlib PPO algorithm of ``config`` on the running Ray.
 
     Raises
     ------
     ConfigError
         If RLlib's own validation refuses the settings (batch sizes, ...).
     """
-    register_env(ENV_NAME, make_env)
-    with warnings.catch_warnings():
-        # RLlib registers its vector env with Gymnasium anew for each algorithm it builds.
-        warnings.filterwarnings("ignore", message=".*Overriding environment rllib-multi-agent")
-        try:
-            return algorithm_config(config).build_algo()
-        except ValueError as exc:
-            raise ConfigError(f"RLlib refused the training configuration: {exc}") from exc
+    try:
+        return algorithm_config(config).build_algo()
+    except ValueError as exc:
+        raise ConfigError(f"RLlib refused the training configuration: {exc}") from exc
 
 
 def train_rllib(config: TrainConfig, out: str | Path) -> dict[str, Any]:

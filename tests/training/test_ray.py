@@ -18,10 +18,12 @@ import numpy as np
 import pytest
 
 from ccbf_app.cli import main
-from ccbf_env import ConfigError, DependencyNotInstalled
+from ccbf_env import ActionError, ConfigError, DependencyNotInstalled
 from ccbf_env.env import FormationEnv
+from ccbf_env.shield import SHIELD_MODES
 from evaluation.evaluate import TIMING_KEYS, expand, parse_list, run_jobs
 from policies import ConstantLeaderPolicy
+from tests.ccbf_env.test_batch import KW, STEPS, K, _config
 from training.config import TrainConfig
 
 pytestmark = pytest.mark.ray
@@ -102,24 +104,127 @@ def test_ray_eval_against_a_cluster_address(tmp_path: Path) -> None:
 
 
 # -- the RLlib env -------------------------------------------------------------------------------
-def test_rllib_env_records_the_episode_as_the_evaluation_does(ray_local: Any) -> None:
-    from training.rllib_train import EPISODE_KEY, RLlibFormationEnv
+def _actions(rng: np.random.Generator, n_agents: int, restarting: np.ndarray) -> list[dict]:
+    """One action dict per copy, as RLlib's runner sends them (empty for a restarting copy)."""
+    return [{} if restart else {f"agent_{i}": rng.uniform(-1, 1, 2).astype(np.float32)
+                                for i in range(n_agents)} for restart in restarting]
+
+
+@pytest.mark.parametrize("mode", SHIELD_MODES)
+def test_rllib_vector_env_copies_equal_single_envs_across_autoresets(mode: str) -> None:
+    """Copy c is a FormationEnv seeded seed + c under RLlib's next-step autoreset: the same
+    observations, rewards, episode ends, safety dicts and episode records, bit for bit."""
+    from training.rllib_env import EPISODE_KEY, RLlibFormationVectorEnv
+    from training.safety import SAFETY_KEY, EpisodeRecorder, step_safety
+
+    kwargs = {**KW, "shield": mode, "shield_config": _config(mode)}
+    envs = RLlibFormationVectorEnv({**kwargs, "mask_correction": mode == "independent"}, K)
+    singles = [FormationEnv(**kwargs) for _ in range(K)]
+    observations, infos = envs.reset(seed=11)
+    expected = [env.reset(seed=11 + c)[0] for c, env in enumerate(singles)]
+    recorders = [EpisodeRecorder() for _ in range(K)]
+    restarting = np.zeros(K, dtype=bool)
+    rng = np.random.default_rng(7)
+    ended = corrected = 0
+    for t in range(STEPS):
+        for c in range(K):
+            for agent, obs in observations[c].items():
+                single = expected[c][agent]
+                if mode == "independent":  # masked: the correction entries are zero
+                    single = single.copy()
+                    single[-2:] = 0.0
+                np.testing.assert_array_equal(obs, single, err_msg=f"step {t}, copy {c}")
+        actions = _actions(rng, KW["n_agents"], restarting)
+        observations, rewards, terminations, truncations, infos = envs.step(actions)
+        for c, env in enumerate(singles):
+            if restarting[c]:
+                expected[c] = env.reset()[0]
+                recorders[c] = EpisodeRecorder()
+                assert rewards[c] == dict.fromkeys(env.possible_agents, 0.0)
+                assert not terminations[c]["__all__"] and not truncations[c]["__all__"]
+                assert infos[c] == {agent: {} for agent in env.possible_agents}
+                continue
+            expected[c], s_rewards, s_terms, s_truncs, s_infos = env.step(actions[c])
+            assert rewards[c] == s_rewards
+            assert terminations[c] == {**s_terms, "__all__": all(s_terms.values())}
+            assert truncations[c] == {**s_truncs, "__all__": all(s_truncs.values())}
+            certificates = [s_infos[a]["certificate"] for a in env.possible_agents]
+            safety = step_safety(env, certificates)
+            assert infos[c]["agent_0"][SAFETY_KEY] == safety
+            recorders[c].step(safety, s_rewards["agent_0"])
+            if terminations[c]["__all__"] or truncations[c]["__all__"]:
+                assert infos[c]["agent_0"][EPISODE_KEY] == recorders[c].record(
+                    finished=s_terms["agent_0"])
+                ended += 1
+            else:
+                assert EPISODE_KEY not in infos[c]["agent_0"]
+            corrected += any(np.any(cert["correction"] != 0) for cert in certificates)
+        restarting = np.array([terminations[c]["__all__"] or truncations[c]["__all__"]
+                               for c in range(K)])
+    assert ended >= K, "no autoreset happened: the comparison misses them"
+    if mode != "none":
+        assert corrected > 0, "the shield never acted: the comparison proves little"
+
+
+def test_rllib_vector_env_records_the_episode_as_the_evaluation_does() -> None:
+    from training.rllib_env import EPISODE_KEY, RLlibFormationVectorEnv
     from training.safety import SAFETY_KEY, policy_episodes
 
     kwargs = {"scenario": "paper", "shield": "collaborative", "max_cycles": 50}
-    env = RLlibFormationEnv({**kwargs, "mask_correction": True})
-    assert env.agents == ["agent_0", "agent_1", "agent_2"]
-    policy = ConstantLeaderPolicy(env.par_env.scenario)
-    observations, _ = env.reset(seed=3)
+    envs = RLlibFormationVectorEnv({**kwargs, "mask_correction": True}, 2)
+    assert envs.possible_agents == ["agent_0", "agent_1", "agent_2"]
+    assert envs.envs[1].get_observation_space("agent_2") == envs.single_observation_spaces[
+        "agent_2"]
+    policy = ConstantLeaderPolicy(envs.scenario)
+    observations, _ = envs.reset(seed=3)
     done = False
     while not done:
-        observations, _, terminations, truncations, infos = env.step(policy(observations))
-        assert SAFETY_KEY in infos["agent_0"]
-        assert all(np.all(obs[-2:] == 0.0) for obs in observations.values())  # masked
-        done = terminations["__all__"] or truncations["__all__"]
-    expected = policy_episodes(FormationEnv(**kwargs), policy, 1, seed=3, masked=True)[0]
-    assert infos["agent_0"][EPISODE_KEY] == expected
-    assert expected["length"] == 50 and expected["all_certified_rate"] == 1.0
+        observations, _, terminations, truncations, infos = envs.step(
+            [policy(obs) for obs in observations])
+        assert all(SAFETY_KEY in info["agent_0"] for info in infos)
+        assert all(np.all(obs[-2:] == 0.0) for o in observations for obs in o.values())
+        done = terminations[0]["__all__"] or truncations[0]["__all__"]
+    for c in range(2):
+        expected = policy_episodes(FormationEnv(**kwargs), policy, 1, seed=3 + c,
+                                   masked=True)[0]
+        assert infos[c]["agent_0"][EPISODE_KEY] == expected
+        assert expected["length"] == 50 and expected["all_certified_rate"] == 1.0
+
+
+@pytest.mark.parametrize(("actions", "message"), [
+    ([{}], "list of 2 dicts"),
+    ("agent_0", "list of 2 dicts"),
+    ([{"agent_0": [0, 0], "agent_1": [0, 0]}, {}], r"env copy 1: .*, got \[\]"),
+    ([{"agent_0": [0, 0], "agent_1": [0, 0], "agent_2": [0, 0]}] * 2,
+     r"env copy 0: .*, got \['agent_0', 'agent_1', 'agent_2'\]"),
+    ([{"agent_0": [0, 0], "agent_1": [0, 0, 0]}] * 2,
+     r"env copy 0, agent_1: .*shape \(2,\), got \(3,\)"),
+    ([{"agent_0": "up", "agent_1": [0, 0]}] * 2,
+     "env copy 0, agent_0: action must be numeric, got 'up'"),
+    ([{"agent_0": [0, 0], "agent_1": [0, 0]}, {"agent_0": [0, 0], "agent_1": [np.nan, 0]}],
+     "formation 1, agent_1: action contains NaN"),
+])
+def test_rllib_vector_env_bad_actions_name_the_copy(actions: Any, message: str) -> None:
+    from training.rllib_env import RLlibFormationVectorEnv
+
+    envs = RLlibFormationVectorEnv({"scenario": "random", "n_agents": 2, "seed": 1}, 2)
+    envs.reset(seed=0)
+    before = envs.core.positions.copy()
+    with pytest.raises(ActionError, match=message):
+        envs.step(actions)
+    np.testing.assert_array_equal(envs.core.positions, before)  # nothing moved
+
+
+@pytest.mark.parametrize(("num_envs", "seed", "message"), [
+    (0, None, "num_envs must be an integer >= 1"),
+    (True, None, "num_envs must be an integer >= 1"),
+    (2, [1, 2, 3], "a list of 2 seeds"),
+])
+def test_rllib_vector_env_bad_settings(num_envs: Any, seed: Any, message: str) -> None:
+    from training.rllib_env import RLlibFormationVectorEnv
+
+    with pytest.raises(ConfigError, match=message):
+        RLlibFormationVectorEnv({"scenario": "paper"}, num_envs).reset(seed=seed)
 
 
 # -- ccbf train --backend rllib ------------------------------------------------------------------
@@ -191,6 +296,39 @@ def test_rllib_per_role_policies(ray_local: Any, tmp_path: Path) -> None:
     assert set(policy.modules) == {"leader", "follower"}
     leader, follower = (policy.modules[i].state_dict() for i in ("leader", "follower"))
     assert any(not torch.equal(leader[k], follower[k]) for k in leader)  # two policies
+
+
+def test_rllib_env_runners_step_the_batched_env(ray_local: Any) -> None:
+    """Remote env runners hold the batched copies, and their creation callback sees them."""
+    from ray.rllib.callbacks.callbacks import RLlibCallback
+
+    from training.rllib_env import FormationEnvRunner, RLlibFormationVectorEnv
+    from training.rllib_train import algorithm_config, build_algorithm
+
+    config = TrainConfig(backend="rllib", n_envs=3, env_runners=1, max_cycles=50,
+                         ppo={"n_steps": 32, "batch_size": 32})
+    algo = build_algorithm(config)
+    try:
+        envs = algo.env_runner_group.foreach_env_runner(
+            lambda runner: (type(runner.env).__name__, runner.env.num_envs),
+            local_env_runner=False)
+    finally:
+        algo.stop()
+    assert envs == [("RLlibFormationVectorEnv", 3)]
+
+    created = []
+
+    class Created(RLlibCallback):
+        def on_environment_created(self, *, env: Any, env_context: Any, **kwargs: Any) -> None:
+            created.append((env, dict(env_context)))
+
+    runner = FormationEnvRunner(config=algorithm_config(config).callbacks(Created))
+    assert isinstance(runner.env, RLlibFormationVectorEnv) and runner.num_envs == 3
+    assert created == [(runner.env, runner.config.env_config)]
+    episodes = runner.sample(num_timesteps=60, explore=True)
+    # 7 vector steps: each is 3 copies x 3 robots, and RLlib stops at the first past 60
+    assert len(episodes) == 3 and sum(len(e) for e in episodes) == 7 * 3
+    runner.stop()
 
 
 def test_rllib_policy_acts_as_the_env_runner(ray_local: Any) -> None:
