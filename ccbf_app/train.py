@@ -72,6 +72,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="agent-steps between safety evaluations (default: 20000)")
     parser.add_argument("--eval-episodes", type=int, default=None, metavar="N",
                         help="episodes per evaluation (default: 2)")
+    parser.add_argument("--eval-in-background", action=argparse.BooleanOptionalAction,
+                        default=None, help="sb3: run the evaluations in a forked worker "
+                        "process, on another CPU core, while PPO goes on (the same records; "
+                        "default: on Linux with more than one core)")
     parser.add_argument("--checkpoint-freq", type=int, default=None, metavar="N",
                         help="agent-steps between checkpoints, 0 for none (default: 50000)")
     parser.add_argument("--config", default=None, metavar="FILE",
@@ -132,7 +136,8 @@ def command(args: argparse.Namespace) -> int:
         shield=args.shield, timesteps=args.timesteps, n_envs=args.n_envs, seed=args.seed,
         max_cycles=args.max_cycles, correction_feedback=args.correction_feedback,
         eval_freq=args.eval_freq, eval_episodes=args.eval_episodes,
-        checkpoint_freq=args.checkpoint_freq, progress_bar=False if args.no_progress else None,
+        eval_in_background=args.eval_in_background, checkpoint_freq=args.checkpoint_freq,
+        progress_bar=False if args.no_progress else None,
         env_runners=args.env_runners, policy_mapping=args.policy_mapping,
         ray_address=args.ray_address)
     if scenario_overrides:

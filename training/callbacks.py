@@ -16,10 +16,12 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import DISABLED, KVWriter
 
 from ccbf_env.env import FormationEnv
 from ccbf_env.progress import Progress
 from ccbf_env.runner import AnyPolicy
+from training.background import BackgroundWorker, background_available
 from training.safety import SAFETY_KEY, EpisodeStats, policy_episodes, summarize
 
 
@@ -121,14 +123,22 @@ class SafetyEvalCallback(BaseCallback):
 
     Logs ``eval/mean_return``, ``eval/safe_rate``, ``eval/finish_rate``, ``eval/success_rate``,
     ``eval/contacts``, ``eval/min_margin``, ``eval/all_certified_rate``,
-    ``eval/intervention_rate`` and ``eval/mean_correction`` (see :func:`summarize`);
-    ``history`` keeps each evaluation with its ``timesteps``. The episodes run through the
-    episode runner (:func:`training.safety.policy_episodes`): with the SB3 model's policies,
-    all ``n_episodes`` together on one batched core (:func:`ccbf_env.runner.run_episodes`),
-    with the records of the episodes one after the other in ``eval_env``. SB3 calls callbacks
-    while it collects a rollout, so a periodic evaluation sees the policy before that rollout's
-    update; one more evaluation, of the final policy, runs at the end of training and is marked
-    ``"final": True``.
+    ``eval/intervention_rate`` and ``eval/mean_correction`` (see :func:`summarize`) at the
+    evaluation's agent-step; ``history`` keeps each evaluation with its ``timesteps``. The
+    episodes run through the episode runner (:func:`training.safety.policy_episodes`): with the
+    SB3 model's policies, all ``n_episodes`` together on one batched core
+    (:func:`ccbf_env.runner.run_episodes`), with the records of the episodes one after the
+    other in ``eval_env``. SB3 calls callbacks while it collects a rollout, so a periodic
+    evaluation sees the policy before that rollout's update; one more evaluation, of the final
+    policy, runs at the end of training and is marked ``"final": True``.
+
+    With ``background=True`` the evaluations run in one forked worker process
+    (:class:`training.background.BackgroundWorker`), on another CPU core, while PPO goes on: at
+    each evaluation the model's policy weights are sent to the worker, which loads them into its
+    copy of the model and runs the same episodes, so every record is the one the in-process
+    evaluation gives (tested). Results are logged and appended to ``history`` in order as they
+    arrive, all of them before training ends. ``policy`` must act with the callback's model
+    (``SB3Policy(model)``), whose weights are the ones sent.
 
     Parameters
     ----------
@@ -141,45 +151,97 @@ class SafetyEvalCallback(BaseCallback):
     n_episodes : episodes per evaluation.
     seed : the seed of every evaluation's first reset, so all evaluations share starts.
     masked : zero the correction entries of the observations the policy sees.
+    background : evaluate in a forked worker process (Linux; see
+        :func:`training.background.background_available`).
     """
 
     def __init__(self, eval_env: FormationEnv, policy: AnyPolicy, eval_freq: int,
                  n_episodes: int = 2, seed: int | None = 0, masked: bool = False,
-                 verbose: int = 0) -> None:
+                 background: bool = False, verbose: int = 0) -> None:
         super().__init__(verbose)
         if eval_freq < 0 or n_episodes < 1:
             raise ValueError(f"eval_freq must be >= 0 and n_episodes >= 1, got {eval_freq} and "
                              f"{n_episodes}")
+        if background and not background_available():
+            raise ValueError("background evaluation needs the fork start method (Linux) and a "
+                             "process that may have children")
         self.eval_env = eval_env
         self.policy = policy
         self.eval_freq = eval_freq
         self.n_episodes = n_episodes
         self.seed = seed
         self.masked = masked
+        self.background = background
         self.history: list[dict[str, Any]] = []
         self._next_eval = eval_freq
+        self._worker: BackgroundWorker | None = None
+        self._submitted: list[tuple[int, bool]] = []  # (timesteps, final) of pending results
+
+    def _on_training_start(self) -> None:
+        if self.background:
+            self._worker = BackgroundWorker(self._run_snapshot, "background evaluation")
 
     def _on_step(self) -> bool:
         if self.eval_freq and self.num_timesteps >= self._next_eval:
             while self._next_eval <= self.num_timesteps:
                 self._next_eval += self.eval_freq
-            self.evaluate()
+            self._start_evaluation()
+        if self._worker is not None and self._worker.pending:
+            self._log_results(self._worker.ready())
         return True
 
     def _on_training_end(self) -> None:
-        self.evaluate(final=True)
+        self._start_evaluation(final=True)
+        if self._worker is not None:
+            try:
+                self._log_results(self._worker.wait())
+            finally:
+                self._worker.close()
+                self._worker = None
 
     def evaluate(self, final: bool = False) -> dict[str, Any]:
-        """Run one evaluation now, log it and append it to ``history``."""
+        """Run one evaluation now, in this process, log it and append it to ``history``."""
         episodes = policy_episodes(self.eval_env, self.policy, self.n_episodes, self.seed,
                                    masked=self.masked)
-        summary = {"timesteps": self.num_timesteps, "final": final, **summarize(episodes)}
-        for key, value in summary.items():
-            if key not in ("timesteps", "final", "episodes") and value is not None:
-                self.logger.record(f"eval/{key}", value)
-        self.logger.dump(self.num_timesteps)
+        return self._log(episodes, self.num_timesteps, final)
+
+    def _start_evaluation(self, final: bool = False) -> None:
+        if self._worker is None:
+            self.evaluate(final)
+            return
+        weights = {key: value.detach().cpu().numpy().copy()
+                   for key, value in self.model.policy.state_dict().items()}
+        self._worker.submit(weights)
+        self._submitted.append((self.num_timesteps, final))
+
+    def _run_snapshot(self, weights: dict[str, Any]) -> list[dict[str, Any]]:
+        """In the worker: the evaluation's records with the model's weights set to
+        ``weights``."""
+        import torch
+
+        self.model.policy.load_state_dict({key: torch.as_tensor(value)
+                                           for key, value in weights.items()})
+        return policy_episodes(self.eval_env, self.policy, self.n_episodes, self.seed,
+                               masked=self.masked)
+
+    def _log_results(self, results: list[list[dict[str, Any]]]) -> None:
+        for episodes in results:
+            timesteps, final = self._submitted.pop(0)
+            self._log(episodes, timesteps, final)
+
+    def _log(self, episodes: list[dict[str, Any]], timesteps: int,
+             final: bool) -> dict[str, Any]:
+        """Log one evaluation at its agent-step and append it to ``history``."""
+        summary = {"timesteps": timesteps, "final": final, **summarize(episodes)}
+        scalars = {f"eval/{key}": value for key, value in summary.items()
+                   if key not in ("timesteps", "final", "episodes") and value is not None}
+        # Written straight to the logger's outputs at this evaluation's step, so the training
+        # values SB3 has recorded but not yet dumped stay for its own dump.
+        for output in self.logger.output_formats:
+            if self.logger.level != DISABLED and isinstance(output, KVWriter):
+                output.write(scalars, dict.fromkeys(scalars, ()), timesteps)
         self.history.append(summary)
         if self.verbose:
-            print(f"eval at {self.num_timesteps}: return {summary['mean_return']:.2f}, finished "
+            print(f"eval at {timesteps}: return {summary['mean_return']:.2f}, finished "
                   f"{summary['finish_rate']:.2f}, contacts {summary['contacts']}")
         return summary

@@ -19,6 +19,7 @@ from ccbf_env.env import REWARD_KEYS
 from ccbf_env.errors import ConfigError, DependencyNotInstalled
 from ccbf_env.scenarios import SCENARIOS
 from ccbf_env.shield import SHIELD_MODES
+from training.background import background_available
 
 ALGOS = ("ppo",)
 TRAIN_BACKENDS = ("sb3", "rllib")
@@ -70,6 +71,10 @@ class TrainConfig:
     seed : ``PPO(seed=...)``: torch, numpy, the action space and env copy c (seed + c).
     eval_freq : agent-steps between safety evaluations (0: only at the end).
     eval_episodes : episodes per evaluation (one separate env copy, deterministic actions).
+    eval_in_background : SB3 only: run the evaluations in a forked worker process, on another
+        CPU core, while PPO goes on (the same records; :class:`training.callbacks.
+        SafetyEvalCallback`); None: where that pays (Linux, more than one CPU core for this
+        process, not a daemonic process), False: in the training process. The RLlib backend evaluates in its driver.
     checkpoint_freq : agent-steps between checkpoints in ``checkpoints/`` (0: none).
     ppo : keyword arguments of ``stable_baselines3.PPO`` over ``PPO_DEFAULTS``.
     torch_threads : ``torch.set_num_threads``; one thread is as fast as two for this MLP.
@@ -99,6 +104,7 @@ class TrainConfig:
     seed: int = 0
     eval_freq: int = 20_000
     eval_episodes: int = 2
+    eval_in_background: bool | None = None
     checkpoint_freq: int = 50_000
     ppo: dict[str, Any] = field(default_factory=dict)
     torch_threads: int = 1
@@ -124,6 +130,16 @@ class TrainConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 raise ConfigError(f"{name} must be an integer >= 0, got {value!r}")
+        if self.eval_in_background not in (None, True, False):
+            raise ConfigError(f"eval_in_background must be true, false or null, got "
+                              f"{self.eval_in_background!r}")
+        if self.eval_in_background and self.backend != "sb3":
+            raise ConfigError("eval_in_background needs backend 'sb3' (the RLlib backend "
+                              "evaluates in its driver)")
+        if self.eval_in_background and not background_available():
+            raise ConfigError("eval_in_background needs the fork start method (Linux) and a "
+                              "process that may have children (not a multiprocessing pool "
+                              "worker); leave it unset or false here")
         if self.backend == "sb3":
             given = [name for name in RLLIB_ONLY if getattr(self, name) is not None]
             if given:

@@ -40,6 +40,7 @@ from ccbf_env.env import FormationEnv
 from ccbf_env.errors import ConfigError, ShieldWarning
 from policies import Policy, SB3Policy
 from policies.sb3 import SB3ViewPolicy
+from training.background import background_pays
 from training.callbacks import (
     ProgressBarCallback,
     SafetyEvalCallback,
@@ -106,7 +107,10 @@ def train(config: TrainConfig, out: str | Path,
     eval_env, eval_policy = model_policy(config, model)
     evaluator = SafetyEvalCallback(eval_env, eval_policy, config.eval_freq, config.eval_episodes,
                                    seed=config.seed + EVAL_SEED_OFFSET,
-                                   masked=not config.correction_feedback)
+                                   masked=not config.correction_feedback,
+                                   background=background_pays()
+                                   if config.eval_in_background is None
+                                   else config.eval_in_background)
     callbacks: list[BaseCallback] = [recorder, evaluator, *extra_callbacks]
     if config.checkpoint_freq:
         callbacks.append(CheckpointCallback(max(config.checkpoint_freq // env.num_envs, 1),

@@ -161,7 +161,7 @@ def test_unseeded_evaluations_continue_the_env_generator(models: dict[str, Any])
 
 def test_safety_eval_callback_logs_the_one_at_a_time_evaluation(
         models: dict[str, Any], monkeypatch: pytest.MonkeyPatch) -> None:
-    from stable_baselines3.common.logger import Logger
+    from stable_baselines3.common.logger import KVWriter, Logger
 
     from training.callbacks import SafetyEvalCallback
     from training.safety import policy_episodes, summarize
@@ -174,12 +174,14 @@ def test_safety_eval_callback_logs_the_one_at_a_time_evaluation(
     callback = SafetyEvalCallback(env, policy, eval_freq=0, n_episodes=3, seed=4, masked=True)
     callback.init_callback(model)
     logged: dict[str, Any] = {}
+    steps: list[int] = []
 
-    class Recording(Logger):
-        def record(self, key: str, value: Any, exclude: Any = None) -> None:
-            logged[key] = value
+    class Recording(KVWriter):
+        def write(self, key_values: dict[str, Any], key_excluded: Any, step: int = 0) -> None:
+            logged.update(key_values)
+            steps.append(step)
 
-    model.set_logger(Recording(None, []))
+    model.set_logger(Logger(None, [Recording()]))
     with monkeypatch.context() as patch:
         _forbid_env_steps(patch)
         summary = callback.evaluate()
@@ -189,6 +191,7 @@ def test_safety_eval_callback_logs_the_one_at_a_time_evaluation(
     assert set(logged) == {f"eval/{key}" for key in (
         "mean_return", "mean_length", "safe_rate", "finish_rate", "success_rate", "contacts",
         "min_margin", "all_certified_rate", "intervention_rate", "mean_correction")}
+    assert steps == [model.num_timesteps]  # written once, at the evaluation's step
 
 
 def test_batch_predict_is_one_model_call_per_step(models: dict[str, Any]) -> None:

@@ -7,6 +7,7 @@ neither. The configuration tests run everywhere.
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +19,7 @@ from ccbf_env import ConfigError, make_scenario
 from ccbf_env.env import FormationEnv
 from ccbf_env.metrics import safety_margin
 from tests.problems import PUSH
+from training.background import background_available
 from training.config import TrainConfig, load_config_file, resolve_train_config
 from training.safety import correction_mask
 
@@ -62,6 +64,8 @@ def test_no_correction_feedback_zeroes_the_penalty() -> None:
 @pytest.mark.parametrize("settings, word", [
     ({"shield": "magic"}, "shield"), ({"timesteps": 0}, "timesteps"),
     ({"reward": {"speed": 1.0}}, "speed"), ({"n_envs": 1.5}, "n_envs"),
+    ({"eval_in_background": "yes"}, "eval_in_background must be true, false or null"),
+    ({"eval_in_background": True, "backend": "rllib"}, "eval_in_background needs backend"),
 ])
 def test_bad_config_names_the_setting(settings: dict[str, Any], word: str) -> None:
     with pytest.raises(ConfigError, match=word):
@@ -300,6 +304,61 @@ def test_train_saves_reloads_and_evaluates(sb3: Any, tmp_path: Path) -> None:
     assert again["mean_return"] == pytest.approx(metrics["final_eval"]["mean_return"], rel=1e-6)
 
 
+def _eval_scalars(folder: Path) -> dict[str, list[tuple[int, float]]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(next(folder.rglob("events.out.tfevents.*")).parent))
+    events.Reload()
+    return {tag: [(e.step, e.value) for e in events.Scalars(tag)]
+            for tag in events.Tags()["scalars"] if tag.startswith("eval/")}
+
+
+@pytest.mark.skipif(not background_available(), reason="needs fork (Linux)")
+def test_background_evaluations_equal_the_in_process_ones(sb3: Any, tmp_path: Path) -> None:
+    """Evaluating in the forked worker gives the same records, logged at the same steps, and
+    leaves the training as it was."""
+    from training.train import train
+
+    config = TrainConfig(scenario="paper", shield="collaborative", max_cycles=120,
+                         timesteps=3000, n_envs=2, eval_freq=768, eval_episodes=2,
+                         init_noise=0.05, checkpoint_freq=0, progress_bar=False,
+                         ppo={"n_steps": 128, "batch_size": 256, "n_epochs": 2})
+    runs = {}
+    for background in (False, True):
+        out = tmp_path / str(background)
+        runs[background] = train(replace(config, eval_in_background=background), out)
+    assert [(h["timesteps"], h["final"]) for h in runs[True]["eval"]] == [
+        (768, False), (1536, False), (2304, False), (3072, False), (3072, True)]
+    assert runs[True]["eval"] == runs[False]["eval"]
+    assert runs[True]["final_eval"] == runs[False]["final_eval"]
+    assert len({h["mean_return"] for h in runs[True]["eval"]}) > 1  # the policy changed
+    scalars = _eval_scalars(tmp_path / "True")
+    assert scalars == _eval_scalars(tmp_path / "False")
+    assert [step for step, _ in scalars["eval/mean_return"]] == [768, 1536, 2304, 3072, 3072]
+    weights = [sb3.PPO.load(tmp_path / str(b) / "model.zip").policy.state_dict()
+               for b in (False, True)]
+    assert all(np.array_equal(weights[0][k], weights[1][k]) for k in weights[0])
+
+
+@pytest.mark.skipif(not background_available(), reason="needs fork (Linux)")
+def test_a_failed_background_evaluation_stops_the_training(sb3: Any, tmp_path: Path,
+                                                           monkeypatch: pytest.MonkeyPatch,
+                                                           ) -> None:
+    import training.callbacks
+    from training.train import train
+
+    def refuse(*args: Any, **kwargs: Any) -> None:
+        raise ValueError("evaluation refused")
+
+    monkeypatch.setattr(training.callbacks, "policy_episodes", refuse)  # the fork inherits it
+    config = TrainConfig(max_cycles=60, timesteps=384, n_envs=2, eval_freq=0,
+                         checkpoint_freq=0, progress_bar=False, eval_in_background=True,
+                         ppo={"n_steps": 64, "batch_size": 128, "n_epochs": 1})
+    with pytest.raises(RuntimeError, match=r"(?s)background evaluation process failed.*"
+                                           r"ValueError: evaluation refused"):
+        train(config, tmp_path)
+
+
 def test_cli_trains_a_gymnasium_view(sb3: Any, tmp_path: Path,
                                      capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "leader"
@@ -308,7 +367,8 @@ def test_cli_trains_a_gymnasium_view(sb3: Any, tmp_path: Path,
             "--config", str(tmp_path / "ppo.toml"), "--timesteps", "1024", "--n-envs", "2",
             "--max-cycles", "200", "--eval-freq", "0",
             "--eval-episodes", "1", "--checkpoint-freq", "0", "--no-correction-feedback",
-            "--no-progress", "--out", str(out)]
+            "--no-progress", "--out", str(out),
+            "--eval-in-background" if background_available() else "--no-eval-in-background"]
     assert main(argv) == 0
     assert "final evaluation" in capsys.readouterr().out
     metrics = json.loads((out / "train_metrics.json").read_text())
@@ -316,6 +376,7 @@ def test_cli_trains_a_gymnasium_view(sb3: Any, tmp_path: Path,
     config = json.loads((out / "config.json").read_text())
     assert config["env"] == "ccbf_env/LeaderFormation-v0"
     assert config["correction_feedback"] is False
+    assert config["eval_in_background"] is background_available()
 
 
 def test_cli_takes_a_scenario_spec_and_says_what_it_trains(
