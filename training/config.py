@@ -72,10 +72,10 @@ class TrainConfig:
     eval_freq : agent-steps between safety evaluations (0: only at the end).
     eval_episodes : episodes per evaluation (one separate env copy, deterministic actions).
     eval_in_background : SB3 only: run the evaluations in a forked worker process, on another
-        CPU core, while PPO goes on (the same records; :class:`training.callbacks.
-        SafetyEvalCallback`); None: where that pays (Linux, more than one CPU core for this
-        process, not a daemonic process), False: in the training process. The RLlib backend
-        evaluates in its driver.
+        CPU core, while PPO goes on (the same records; see
+        :class:`training.callbacks.SafetyEvalCallback`); None: where that pays (Linux, more
+        than one CPU core for this process, not a daemonic process), False: in the training
+        process. The RLlib backend evaluates in its driver.
     checkpoint_freq : agent-steps between checkpoints in ``checkpoints/`` (0: none).
     ppo : keyword arguments of ``stable_baselines3.PPO`` over ``PPO_DEFAULTS``.
     torch_threads : ``torch.set_num_threads``; one thread is as fast as two for this MLP.
