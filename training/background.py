@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 import sys
 import traceback
 from collections.abc import Callable
@@ -59,15 +60,18 @@ class BackgroundWorker:
         self.name = name
         context = multiprocessing.get_context("fork")
         self._conn, child = context.Pipe()
-        self._process = context.Process(target=_serve, args=(child, run), name=name,
-                                        daemon=True)
+        self._process = context.Process(target=_serve, args=(child, self._conn, run),
+                                        name=name, daemon=True)
         self._process.start()
         child.close()
         self.pending = 0
 
     def submit(self, job: Any) -> None:
         """Queue ``job`` (pickled) for the worker."""
-        self._conn.send(job)
+        try:
+            self._conn.send(job)
+        except OSError as exc:
+            raise self._died() from exc
         self.pending += 1
 
     def ready(self) -> list[Any]:
@@ -81,14 +85,15 @@ class BackgroundWorker:
         """Every outstanding result, in submission order, waiting for them."""
         return [self._receive() for _ in range(self.pending)]
 
-    def close(self) -> None:
-        """Stop the worker (after its current job) and wait for it to exit."""
+    def close(self, wait: bool = True) -> None:
+        """Stop the worker: after its current job (``wait``, at most 30 s) or at once."""
         if self._process.is_alive():
-            try:
-                self._conn.send(None)
-            except OSError:
-                pass
-            self._process.join(timeout=30)
+            if wait:
+                try:
+                    self._conn.send(None)
+                except OSError:
+                    pass
+                self._process.join(timeout=30)
             if self._process.is_alive():
                 self._process.terminate()
                 self._process.join()
@@ -98,17 +103,24 @@ class BackgroundWorker:
         try:
             ok, value = self._conn.recv()
         except (EOFError, OSError) as exc:
-            self._process.join(timeout=5)  # for its exit code
-            raise RuntimeError(f"the {self.name} process exited unexpectedly (exit code "
-                               f"{self._process.exitcode})") from exc
+            raise self._died() from exc
         self.pending -= 1
         if not ok:
             raise RuntimeError(f"a job of the {self.name} process failed:\n{value}")
         return value
 
 
-def _serve(conn: Connection, run: Callable[[Any], Any]) -> None:
-    """The worker's loop: run each job until None or the caller's end of the pipe closes."""
+    def _died(self) -> RuntimeError:
+        self._process.join(timeout=5)  # for its exit code
+        return RuntimeError(f"the {self.name} process exited unexpectedly (exit code "
+                            f"{self._process.exitcode})")
+
+
+def _serve(conn: Connection, callers_end: Connection, run: Callable[[Any], Any]) -> None:
+    """The worker's loop: run each job until None or the caller's end of the pipe closes
+    (the caller exited or closed the worker)."""
+    callers_end.close()  # the fork's copy: the pipe must close when the caller's does
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the caller's to handle
     torch = sys.modules.get("torch")
     if torch is not None:
         torch.set_num_threads(1)

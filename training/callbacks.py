@@ -178,6 +178,7 @@ class SafetyEvalCallback(BaseCallback):
         self._submitted: list[tuple[int, bool]] = []  # (timesteps, final) of pending results
 
     def _on_training_start(self) -> None:
+        self.close()  # a worker left by an interrupted earlier learn
         if self.background:
             self._worker = BackgroundWorker(self._run_snapshot, "background evaluation")
 
@@ -191,13 +192,23 @@ class SafetyEvalCallback(BaseCallback):
         return True
 
     def _on_training_end(self) -> None:
-        self._start_evaluation(final=True)
+        if self._worker is None:
+            self.evaluate(final=True)
+            return
+        try:
+            self._start_evaluation(final=True)
+            self._log_results(self._worker.wait())
+            self._worker.close()  # idle now: it exits on the stop message
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        """Stop the background worker at once, if any (its unfinished evaluations are
+        dropped); for a ``learn`` that raised."""
         if self._worker is not None:
-            try:
-                self._log_results(self._worker.wait())
-            finally:
-                self._worker.close()
-                self._worker = None
+            self._worker.close(wait=False)
+            self._worker = None
+        self._submitted.clear()
 
     def evaluate(self, final: bool = False) -> dict[str, Any]:
         """Run one evaluation now, in this process, log it and append it to ``history``."""
@@ -235,11 +246,15 @@ class SafetyEvalCallback(BaseCallback):
         summary = {"timesteps": timesteps, "final": final, **summarize(episodes)}
         scalars = {f"eval/{key}": value for key, value in summary.items()
                    if key not in ("timesteps", "final", "episodes") and value is not None}
+        excluded: dict[str, tuple[str, ...]] = dict.fromkeys(scalars, ())
+        # The step as a column for the writers that ignore ``step`` (csv, json, stdout).
+        scalars["time/total_timesteps"] = timesteps
+        excluded["time/total_timesteps"] = ("tensorboard",)
         # Written straight to the logger's outputs at this evaluation's step, so the training
         # values SB3 has recorded but not yet dumped stay for its own dump.
         for output in self.logger.output_formats:
             if self.logger.level != DISABLED and isinstance(output, KVWriter):
-                output.write(scalars, dict.fromkeys(scalars, ()), timesteps)
+                output.write(scalars, excluded, timesteps)
         self.history.append(summary)
         if self.verbose:
             print(f"eval at {timesteps}: return {summary['mean_return']:.2f}, finished "

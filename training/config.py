@@ -74,8 +74,8 @@ class TrainConfig:
     eval_in_background : SB3 only: run the evaluations in a forked worker process, on another
         CPU core, while PPO goes on (the same records; see
         :class:`training.callbacks.SafetyEvalCallback`); None: where that pays (Linux, more
-        than one CPU core for this process, not a daemonic process), False: in the training
-        process. The RLlib backend evaluates in its driver.
+        than one CPU core for this process, not a daemonic process, the model on the CPU),
+        False: in the training process. The RLlib backend evaluates in its driver.
     checkpoint_freq : agent-steps between checkpoints in ``checkpoints/`` (0: none).
     ppo : keyword arguments of ``stable_baselines3.PPO`` over ``PPO_DEFAULTS``.
     torch_threads : ``torch.set_num_threads``; one thread is as fast as two for this MLP.
@@ -131,7 +131,7 @@ class TrainConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 raise ConfigError(f"{name} must be an integer >= 0, got {value!r}")
-        if self.eval_in_background not in (None, True, False):
+        if not (self.eval_in_background is None or isinstance(self.eval_in_background, bool)):
             raise ConfigError(f"eval_in_background must be true, false or null, got "
                               f"{self.eval_in_background!r}")
         if self.eval_in_background and self.backend != "sb3":

@@ -9,7 +9,9 @@ replaced: its env is :class:`RLlibFormationVectorEnv`, K formations of one
 where they are needed. Everything else (episodes, connectors, callbacks, metrics) is RLlib's.
 
 Copy c behaves as a :class:`ccbf_env.env.FormationEnv` of the same keywords seeded ``seed + c``
-at the first reset, under RLlib's ``"next_step"`` autoreset: the step after an episode's end
+at the first reset (``seed`` is the runner's: RLlib gives runner w ``config.seed + w``, so the
+copies of neighbouring runners share seeds when they hold several copies, as with RLlib's own
+vector env), under RLlib's ``"next_step"`` autoreset: the step after an episode's end
 restarts that copy (its actions are ignored; rewards 0, terminated and truncated False) and
 returns the new episode's first observations and infos, as ``SyncVectorMultiAgentEnv`` does.
 Tested to be bit for bit the same observations, rewards and episode ends as K single envs.
@@ -24,6 +26,7 @@ Per-formation states are the batched core's arrays (``env.core``: ``positions``,
 
 from __future__ import annotations
 
+import logging
 from typing import Any
 
 import gymnasium
@@ -41,6 +44,8 @@ from ccbf_env.errors import ActionError, ConfigError
 from ccbf_env.vector_envs import sub_env_seeds
 from policies.rllib import LEADER_AGENT
 from training.safety import SAFETY_KEY, EpisodeRecorder, batch_safety, safety_dicts
+
+logger = logging.getLogger(__name__)
 
 EPISODE_KEY = "episode_record"  # the leader's info at an episode's last step
 AUTORESET_MODE = "next_step"  # the only mode RLlib 2.61's multi-agent runner steps
@@ -79,6 +84,9 @@ class RLlibFormationVectorEnv(VectorMultiAgentEnv):
             raise ConfigError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         kwargs = dict(env_config)
         self.mask_correction = bool(kwargs.pop("mask_correction", False))
+        if kwargs.pop("render_mode", None) is not None:
+            raise ConfigError("render_mode: the RLlib env copies do not render (render a "
+                              "FormationEnv of the same keywords)")
         if kwargs.pop("info_format", "nested") not in ("nested", "flat"):
             raise ConfigError("info_format must be 'nested' or 'flat' (the RLlib env's infos "
                               "are its own either way)")
@@ -217,7 +225,10 @@ class FormationEnvRunner(MultiAgentEnvRunner):
         ``make_vec``, which steps separate envs one by one) and call the
         ``on_environment_created`` callbacks, as RLlib's runner does."""
         if self.env is not None:
-            self.env.close()
+            try:
+                self.env.close()
+            except Exception as exc:  # as RLlib's make_env: recreating matters more
+                logger.warning("closing the old env copies failed: %s", exc)
         env_context = EnvContext(dict(self.config.env_config), worker_index=self.worker_index,
                                  num_workers=self.config.num_env_runners,
                                  remote=self.config.remote_worker_envs)

@@ -84,6 +84,25 @@ def build_model(config: TrainConfig, env: VecEnv, tensorboard_log: str | None = 
         raise ConfigError(f"bad [ppo] settings {config.ppo}: {exc}") from exc
 
 
+def eval_in_background(config: TrainConfig, device: torch.device) -> bool:
+    """Whether the evaluations of a model on ``device`` run in the background worker:
+    ``config.eval_in_background``, or (None) where that pays and the model is on the CPU.
+
+    Raises
+    ------
+    ConfigError
+        For ``eval_in_background=True`` with a model on a GPU: CUDA cannot run in a forked
+        process.
+    """
+    on_cpu = torch.device(device).type == "cpu"
+    if config.eval_in_background is None:
+        return on_cpu and background_pays()
+    if config.eval_in_background and not on_cpu:
+        raise ConfigError(f"eval_in_background needs the model on the CPU (CUDA cannot run "
+                          f"in a forked process), got device {device}")
+    return config.eval_in_background
+
+
 def train(config: TrainConfig, out: str | Path,
           extra_callbacks: Sequence[BaseCallback] = ()) -> dict[str, Any]:
     """Train as ``config`` says and write the outputs listed in the module docstring.
@@ -108,9 +127,7 @@ def train(config: TrainConfig, out: str | Path,
     evaluator = SafetyEvalCallback(eval_env, eval_policy, config.eval_freq, config.eval_episodes,
                                    seed=config.seed + EVAL_SEED_OFFSET,
                                    masked=not config.correction_feedback,
-                                   background=background_pays()
-                                   if config.eval_in_background is None
-                                   else config.eval_in_background)
+                                   background=eval_in_background(config, model.device))
     callbacks: list[BaseCallback] = [recorder, evaluator, *extra_callbacks]
     if config.checkpoint_freq:
         callbacks.append(CheckpointCallback(max(config.checkpoint_freq // env.num_envs, 1),
@@ -122,7 +139,10 @@ def train(config: TrainConfig, out: str | Path,
         # Uncertified steps are counted (training_safety, eval/certified_fraction), not warned
         # once per episode, which would be hundreds of lines.
         warnings.simplefilter("ignore", ShieldWarning)
-        model.learn(config.timesteps, callback=CallbackList(callbacks), tb_log_name="ppo")
+        try:
+            model.learn(config.timesteps, callback=CallbackList(callbacks), tb_log_name="ppo")
+        finally:
+            evaluator.close()  # a learn that raised leaves no worker behind
     wall_s = time.perf_counter() - start
     model.save(out / "model.zip")
     env.close()

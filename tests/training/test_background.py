@@ -90,3 +90,27 @@ def test_not_available_in_a_daemonic_pool_worker() -> None:
 
     with multiprocessing.get_context("fork").Pool(1) as pool:
         assert pool.map(_available_in_a_pool_worker, [0]) == [False]
+
+
+def test_the_worker_exits_when_its_caller_dies(tmp_path: Any) -> None:
+    """A caller killed without closing the worker (SIGKILL, out of memory) leaves no orphan:
+    the worker sees its pipe close."""
+    import subprocess
+    import sys
+
+    script = ("import os, sys; from training.background import BackgroundWorker; "
+              "worker = BackgroundWorker(abs, 'orphan test'); "
+              "print(worker._process.pid, flush=True); os._exit(0)")
+    out = tmp_path / "pid.txt"  # a file, not a pipe: a surviving worker would hold a pipe open
+    with out.open("w") as stdout:
+        subprocess.run([sys.executable, "-c", script], stdout=stdout, timeout=60, check=True)
+    pid = int(out.read_text().split()[0])
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.05)
+    os.kill(pid, 9)
+    pytest.fail(f"the worker {pid} outlived its caller")

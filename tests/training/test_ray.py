@@ -104,6 +104,12 @@ def test_ray_eval_against_a_cluster_address(tmp_path: Path) -> None:
 
 
 # -- the RLlib env -------------------------------------------------------------------------------
+@pytest.fixture
+def rllib() -> Any:
+    """Skip without RLlib (the env tests need no Ray instance)."""
+    return pytest.importorskip("ray.rllib")
+
+
 def _actions(rng: np.random.Generator, n_agents: int, restarting: np.ndarray) -> list[dict]:
     """One action dict per copy, as RLlib's runner sends them (empty for a restarting copy)."""
     return [{} if restart else {f"agent_{i}": rng.uniform(-1, 1, 2).astype(np.float32)
@@ -111,7 +117,8 @@ def _actions(rng: np.random.Generator, n_agents: int, restarting: np.ndarray) ->
 
 
 @pytest.mark.parametrize("mode", SHIELD_MODES)
-def test_rllib_vector_env_copies_equal_single_envs_across_autoresets(mode: str) -> None:
+def test_rllib_vector_env_copies_equal_single_envs_across_autoresets(rllib: Any,
+                                                                    mode: str) -> None:
     """Copy c is a FormationEnv seeded seed + c under RLlib's next-step autoreset: the same
     observations, rewards, episode ends, safety dicts and episode records, bit for bit."""
     from training.rllib_env import EPISODE_KEY, RLlibFormationVectorEnv
@@ -166,7 +173,7 @@ def test_rllib_vector_env_copies_equal_single_envs_across_autoresets(mode: str) 
         assert corrected > 0, "the shield never acted: the comparison proves little"
 
 
-def test_rllib_vector_env_records_the_episode_as_the_evaluation_does() -> None:
+def test_rllib_vector_env_records_the_episode_as_the_evaluation_does(rllib: Any) -> None:
     from training.rllib_env import EPISODE_KEY, RLlibFormationVectorEnv
     from training.safety import SAFETY_KEY, policy_episodes
 
@@ -204,7 +211,8 @@ def test_rllib_vector_env_records_the_episode_as_the_evaluation_does() -> None:
     ([{"agent_0": [0, 0], "agent_1": [0, 0]}, {"agent_0": [0, 0], "agent_1": [np.nan, 0]}],
      "formation 1, agent_1: action contains NaN"),
 ])
-def test_rllib_vector_env_bad_actions_name_the_copy(actions: Any, message: str) -> None:
+def test_rllib_vector_env_bad_actions_name_the_copy(rllib: Any, actions: Any,
+                                                    message: str) -> None:
     from training.rllib_env import RLlibFormationVectorEnv
 
     envs = RLlibFormationVectorEnv({"scenario": "random", "n_agents": 2, "seed": 1}, 2)
@@ -215,16 +223,19 @@ def test_rllib_vector_env_bad_actions_name_the_copy(actions: Any, message: str) 
     np.testing.assert_array_equal(envs.core.positions, before)  # nothing moved
 
 
-@pytest.mark.parametrize(("num_envs", "seed", "message"), [
-    (0, None, "num_envs must be an integer >= 1"),
-    (True, None, "num_envs must be an integer >= 1"),
-    (2, [1, 2, 3], "a list of 2 seeds"),
+@pytest.mark.parametrize(("config", "num_envs", "seed", "message"), [
+    ({}, 0, None, "num_envs must be an integer >= 1"),
+    ({}, True, None, "num_envs must be an integer >= 1"),
+    ({}, 2, [1, 2, 3], "a list of 2 seeds"),
+    ({"render_mode": "rgb_array"}, 2, None, "render_mode: the RLlib env copies do not render"),
+    ({"info_format": "table"}, 2, None, "info_format must be 'nested' or 'flat'"),
 ])
-def test_rllib_vector_env_bad_settings(num_envs: Any, seed: Any, message: str) -> None:
+def test_rllib_vector_env_bad_settings(rllib: Any, config: dict[str, Any], num_envs: Any,
+                                       seed: Any, message: str) -> None:
     from training.rllib_env import RLlibFormationVectorEnv
 
     with pytest.raises(ConfigError, match=message):
-        RLlibFormationVectorEnv({"scenario": "paper"}, num_envs).reset(seed=seed)
+        RLlibFormationVectorEnv({"scenario": "paper", **config}, num_envs).reset(seed=seed)
 
 
 # -- ccbf train --backend rllib ------------------------------------------------------------------

@@ -65,6 +65,7 @@ def test_no_correction_feedback_zeroes_the_penalty() -> None:
     ({"shield": "magic"}, "shield"), ({"timesteps": 0}, "timesteps"),
     ({"reward": {"speed": 1.0}}, "speed"), ({"n_envs": 1.5}, "n_envs"),
     ({"eval_in_background": "yes"}, "eval_in_background must be true, false or null"),
+    ({"eval_in_background": 1}, "eval_in_background must be true, false or null"),
     ({"eval_in_background": True, "backend": "rllib"}, "eval_in_background needs backend"),
 ])
 def test_bad_config_names_the_setting(settings: dict[str, Any], word: str) -> None:
@@ -341,9 +342,12 @@ def test_background_evaluations_equal_the_in_process_ones(sb3: Any, tmp_path: Pa
 
 
 @pytest.mark.skipif(not background_available(), reason="needs fork (Linux)")
+@pytest.mark.parametrize("eval_freq", [0, 192])  # the final evaluation; a periodic one
 def test_a_failed_background_evaluation_stops_the_training(sb3: Any, tmp_path: Path,
                                                            monkeypatch: pytest.MonkeyPatch,
-                                                           ) -> None:
+                                                           eval_freq: int) -> None:
+    import multiprocessing
+
     import training.callbacks
     from training.train import train
 
@@ -351,12 +355,46 @@ def test_a_failed_background_evaluation_stops_the_training(sb3: Any, tmp_path: P
         raise ValueError("evaluation refused")
 
     monkeypatch.setattr(training.callbacks, "policy_episodes", refuse)  # the fork inherits it
-    config = TrainConfig(max_cycles=60, timesteps=384, n_envs=2, eval_freq=0,
+    config = TrainConfig(max_cycles=60, timesteps=384 * 8, n_envs=2, eval_freq=eval_freq,
                          checkpoint_freq=0, progress_bar=False, eval_in_background=True,
                          ppo={"n_steps": 64, "batch_size": 128, "n_epochs": 1})
     with pytest.raises(RuntimeError, match=r"(?s)background evaluation process failed.*"
                                            r"ValueError: evaluation refused"):
         train(config, tmp_path)
+    assert multiprocessing.active_children() == []  # no worker left behind
+
+
+@pytest.mark.skipif(not background_available(), reason="needs fork (Linux)")
+def test_a_background_callback_serves_successive_learn_calls(sb3: Any) -> None:
+    from training.callbacks import SafetyEvalCallback
+    from training.train import build_model, make_vec_env, model_policy
+
+    config = TrainConfig(max_cycles=60, n_envs=2, ppo={"n_steps": 64, "batch_size": 128,
+                                                       "n_epochs": 1})
+    model = build_model(config, make_vec_env(config, config.n_envs))
+    env, policy = model_policy(config, model)
+    callback = SafetyEvalCallback(env, policy, eval_freq=384, n_episodes=1, background=True)
+    model.learn(768, callback=callback)
+    model.learn(384, callback=callback, reset_num_timesteps=False)
+    assert [(h["timesteps"], h["final"]) for h in callback.history] == [
+        (384, False), (768, False), (768, True), (1152, False), (1152, True)]
+    assert callback._worker is None
+
+
+def test_where_the_evaluations_run() -> None:
+    import torch
+
+    from training.background import background_pays
+    from training.train import eval_in_background
+
+    cpu, gpu = torch.device("cpu"), torch.device("cuda")
+    assert eval_in_background(TrainConfig(), cpu) is background_pays()
+    assert eval_in_background(TrainConfig(), gpu) is False  # CUDA cannot run in a fork
+    assert eval_in_background(TrainConfig(eval_in_background=False), cpu) is False
+    if background_available():
+        assert eval_in_background(TrainConfig(eval_in_background=True), cpu) is True
+        with pytest.raises(ConfigError, match="needs the model on the CPU"):
+            eval_in_background(TrainConfig(eval_in_background=True), gpu)
 
 
 def test_cli_trains_a_gymnasium_view(sb3: Any, tmp_path: Path,
