@@ -27,6 +27,7 @@ Per-formation states are the batched core's arrays (``env.core``: ``positions``,
 from __future__ import annotations
 
 import logging
+import warnings
 from typing import Any
 
 import gymnasium
@@ -40,7 +41,7 @@ from ray.rllib.env.vector.vector_multi_agent_env import VectorMultiAgentEnv
 
 from ccbf_env.batch import ObservationLayout, observation_bounds
 from ccbf_env.env import make_core
-from ccbf_env.errors import ActionError, ConfigError
+from ccbf_env.errors import ActionError, ConfigError, ShieldWarning
 from ccbf_env.vector_envs import sub_env_seeds
 from policies.rllib import LEADER_AGENT
 from training.safety import SAFETY_KEY, EpisodeRecorder, batch_safety, safety_dicts
@@ -223,7 +224,11 @@ class FormationEnvRunner(MultiAgentEnvRunner):
     def make_env(self) -> None:
         """Build the ``num_envs_per_env_runner`` batched copies (in place of RLlib's
         ``make_vec``, which steps separate envs one by one) and call the
-        ``on_environment_created`` callbacks, as RLlib's runner does."""
+        ``on_environment_created`` callbacks, as RLlib's runner does; the runner's process
+        ignores :class:`ccbf_env.ShieldWarning` from then on."""
+        # Uncertified steps are counted (the safety record), not warned once per episode in
+        # every runner process, as in the driver and the SB3 backend.
+        warnings.filterwarnings("ignore", category=ShieldWarning)
         if self.env is not None:
             try:
                 self.env.close()

@@ -309,6 +309,16 @@ def test_rllib_per_role_policies(ray_local: Any, tmp_path: Path) -> None:
     assert any(not torch.equal(leader[k], follower[k]) for k in leader)  # two policies
 
 
+def _ignores_shield() -> bool:
+    """Whether this process has a filter ignoring ShieldWarning."""
+    import warnings
+
+    from ccbf_env import ShieldWarning
+
+    return any(action == "ignore" and category is ShieldWarning
+               for action, _, category, *_ in warnings.filters)
+
+
 def test_rllib_env_runners_step_the_batched_env(ray_local: Any) -> None:
     """Remote env runners hold the batched copies, and their creation callback sees them."""
     from ray.rllib.callbacks.callbacks import RLlibCallback
@@ -321,11 +331,11 @@ def test_rllib_env_runners_step_the_batched_env(ray_local: Any) -> None:
     algo = build_algorithm(config)
     try:
         envs = algo.env_runner_group.foreach_env_runner(
-            lambda runner: (type(runner.env).__name__, runner.env.num_envs),
+            lambda runner: (type(runner.env).__name__, runner.env.num_envs, _ignores_shield()),
             local_env_runner=False)
     finally:
         algo.stop()
-    assert envs == [("RLlibFormationVectorEnv", 3)]
+    assert envs == [("RLlibFormationVectorEnv", 3, True)]  # uncertified steps not warned
 
     created = []
 
