@@ -224,11 +224,12 @@ class FormationEnvRunner(MultiAgentEnvRunner):
     def make_env(self) -> None:
         """Build the ``num_envs_per_env_runner`` batched copies (in place of RLlib's
         ``make_vec``, which steps separate envs one by one) and call the
-        ``on_environment_created`` callbacks, as RLlib's runner does; the runner's process
-        ignores :class:`ccbf_env.ShieldWarning` from then on."""
-        # Uncertified steps are counted (the safety record), not warned once per episode in
-        # every runner process, as in the driver and the SB3 backend.
-        warnings.filterwarnings("ignore", category=ShieldWarning)
+        ``on_environment_created`` callbacks, as RLlib's runner does; a remote runner's
+        process ignores :class:`ccbf_env.ShieldWarning` from then on."""
+        if self.worker_index:  # a remote runner's own process (the driver's runner is 0)
+            # Uncertified steps are counted (the safety record), not warned once per episode
+            # in every runner process; the driver ignores them while it trains.
+            warnings.filterwarnings("ignore", category=ShieldWarning)
         if self.env is not None:
             try:
                 self.env.close()
