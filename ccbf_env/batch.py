@@ -416,13 +416,16 @@ class BatchStep:
     """What one :meth:`FormationBatch.step` gives, per formation.
 
     rewards (K,) float64; terminated, truncated (K,) bool; shield: the
-    :class:`~ccbf_env.shield.BatchShieldOutput` of the commands applied.
+    :class:`~ccbf_env.shield.BatchShieldOutput` of the commands applied; contact_events (K,)
+    int64: each formation's contacts that began in the step (robot-obstacle or robot-robot
+    pairs, each once).
     """
 
     rewards: FloatArray
     terminated: NDArray[np.bool_]
     truncated: NDArray[np.bool_]
     shield: BatchShieldOutput
+    contact_events: NDArray[np.int64]
 
 
 class FormationBatch:
@@ -569,7 +572,7 @@ class FormationBatch:
                  scen.rest_lengths, self.reward_weights.values(), scen.dt, contacts,
                  after is not None, no_goal if before is None else before,
                  no_goal if after is None else after, reached, rewards)
-        return BatchStep(rewards, reached, truncated, out)
+        return BatchStep(rewards, reached, truncated, out, contacts)
 
     def checked_actions(self, actions: Any, active: NDArray[np.bool_] | None = None,
                         ) -> FloatArray:

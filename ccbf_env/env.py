@@ -61,6 +61,21 @@ def make_core(n_formations: int, scenario: str | Scenario = "paper",
                           n_obs_neighbors, n_obs_obstacles, init_noise, weights)
 
 
+def diagnose_actions(actions: dict[str, Any], agents: list[str], where: str = "") -> None:
+    """Raise the ActionError naming the first of ``agents`` whose action in ``actions`` is not
+    a finite numeric (2,) array; ``where`` prefixes the message (``"env copy 3, "``)."""
+    for agent in agents:
+        try:
+            action = np.asarray(actions[agent], dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ActionError(f"{where}{agent}: action must be numeric, got "
+                              f"{actions[agent]!r}") from exc
+        if action.shape != (2,):
+            raise ActionError(f"{where}{agent}: action must have shape (2,), got {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise ActionError(f"{where}{agent}: action contains NaN or inf: {action}")
+
+
 def flat_info(info: dict[str, Any]) -> dict[str, Any]:
     """One agent's info in the form of ``info_format="flat"``, from its nested form.
 
@@ -375,7 +390,7 @@ class FormationEnv(ParallelEnv, EzPickle):
         try:
             result = self.core.step(commands[None])  # checks finiteness and clips
         except ActionError:
-            self._diagnose_actions(actions)  # the error naming the agent
+            diagnose_actions(actions, self.possible_agents)  # the error naming the agent
             raise
         except ConfigError:
             self.agents = []
@@ -440,23 +455,10 @@ class FormationEnv(ParallelEnv, EzPickle):
         except (TypeError, ValueError):
             commands = None
         if commands is None or commands.shape != (self.scenario.n_agents, 2):
-            self._diagnose_actions(actions)
+            diagnose_actions(actions, self.possible_agents)
             raise ActionError(f"actions must stack to ({self.scenario.n_agents}, 2) finite "
                               "values")
         return commands
-
-    def _diagnose_actions(self, actions: dict[str, Any]) -> None:
-        """Raise the ActionError naming the first agent whose action is invalid."""
-        for agent in self.possible_agents:
-            try:
-                action = np.asarray(actions[agent], dtype=np.float64)
-            except (TypeError, ValueError) as exc:
-                raise ActionError(f"{agent}: action must be numeric, got "
-                                  f"{actions[agent]!r}") from exc
-            if action.shape != (2,):
-                raise ActionError(f"{agent}: action must have shape (2,), got {action.shape}")
-            if not np.all(np.isfinite(action)):
-                raise ActionError(f"{agent}: action contains NaN or inf: {action}")
 
     def _observations(self) -> dict[str, NDArray[np.float32]]:
         obs = self.core.observations()[0]

@@ -350,7 +350,7 @@ def run_episodes(core: FormationBatch, policies: Sequence[AnyPolicy],
                           ("messages_lost", "messages_lost")):
             columns[name].append(certs.arrays[key].sum(axis=1))
         columns["termination"].append(certs.termination[:, 0].copy())
-        columns["contacts"].append([world.contact_events_this_step for world in core.worlds])
+        columns["contacts"].append(result.contact_events.tolist())
         columns["rewards"].append(result.rewards.copy())
         columns["shield_ms"].append(share * core.step_timings.get("shield_total", 0.0))
         columns["step_ms"].append(step_ms)

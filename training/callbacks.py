@@ -212,9 +212,7 @@ class SafetyEvalCallback(BaseCallback):
 
     def evaluate(self, final: bool = False) -> dict[str, Any]:
         """Run one evaluation now, in this process, log it and append it to ``history``."""
-        episodes = policy_episodes(self.eval_env, self.policy, self.n_episodes, self.seed,
-                                   masked=self.masked)
-        return self._log(episodes, self.num_timesteps, final)
+        return self._log(self._episodes(), self.num_timesteps, final)
 
     def _start_evaluation(self, final: bool = False) -> None:
         if self._worker is None:
@@ -232,6 +230,10 @@ class SafetyEvalCallback(BaseCallback):
 
         self.model.policy.load_state_dict({key: torch.as_tensor(value)
                                            for key, value in weights.items()})
+        return self._episodes()
+
+    def _episodes(self) -> list[dict[str, Any]]:
+        """One evaluation's episode records, with the policy's current weights."""
         return policy_episodes(self.eval_env, self.policy, self.n_episodes, self.seed,
                                masked=self.masked)
 

@@ -40,7 +40,7 @@ from ray.rllib.env.multi_agent_env_runner import MultiAgentEnvRunner
 from ray.rllib.env.vector.vector_multi_agent_env import VectorMultiAgentEnv
 
 from ccbf_env.batch import ObservationLayout, observation_bounds
-from ccbf_env.env import make_core
+from ccbf_env.env import diagnose_actions, make_core
 from ccbf_env.errors import ActionError, ConfigError, ShieldWarning
 from ccbf_env.vector_envs import sub_env_seeds
 from policies.rllib import LEADER_AGENT
@@ -133,8 +133,7 @@ class RLlibFormationVectorEnv(VectorMultiAgentEnv):
         result = core.step(commands, active=stepping)
         terminated = result.terminated & stepping
         truncated = result.truncated & stepping
-        contact_events = np.array([world.contact_events_this_step for world in core.worlds])
-        safety = safety_dicts(batch_safety(self.scenario, core.positions, contact_events,
+        safety = safety_dicts(batch_safety(self.scenario, core.positions, result.contact_events,
                                            result.shield.certificates.certified,
                                            result.shield.corrections))
         rewards_out, terminated_out, truncated_out, infos_out = [], [], [], []
@@ -196,24 +195,9 @@ class RLlibFormationVectorEnv(VectorMultiAgentEnv):
             except (TypeError, ValueError):
                 row = None
             if row is None or row.shape != zero.shape:
-                self._diagnose(c, action)
+                diagnose_actions(action, agents, f"env copy {c}, ")
             rows.append(row)
         return np.stack(rows)
-
-
-    @staticmethod
-    def _diagnose(copy: int, action: dict[str, Any]) -> None:
-        """Raise the ActionError naming the first agent of ``copy`` whose action is not a
-        numeric (2,) array."""
-        for agent, value in action.items():
-            try:
-                shape = np.asarray(value, dtype=np.float64).shape
-            except (TypeError, ValueError) as exc:
-                raise ActionError(f"env copy {copy}, {agent}: action must be numeric, got "
-                                  f"{value!r}") from exc
-            if shape != (2,):
-                raise ActionError(f"env copy {copy}, {agent}: action must have shape (2,), "
-                                  f"got {shape}")
 
 
 class FormationEnvRunner(MultiAgentEnvRunner):

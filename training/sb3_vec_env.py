@@ -177,8 +177,7 @@ class FormationVecEnv(VecEnv):
         self.last_step = result
         self.last_positions, self.last_velocities = positions.copy(), core.velocities.copy()
         certificates = result.shield.certificates
-        contact_events = np.array([w.contact_events_this_step for w in core.worlds])
-        self.last_safety = batch_safety(self.scenario, positions, contact_events,
+        self.last_safety = batch_safety(self.scenario, positions, result.contact_events,
                                         certificates.certified, result.shield.corrections)
         self._returns += result.rewards  # the reward is shared by a copy's agents
         self._lengths += 1
