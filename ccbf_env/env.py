@@ -28,7 +28,7 @@ from ccbf_env.batch import (  # noqa: F401  (re-exported: the env's public names
 )
 from ccbf_env.cbf.config import ShieldConfig
 from ccbf_env.errors import ActionError, ConfigError
-from ccbf_env.scenarios import Scenario, make_scenario
+from ccbf_env.scenarios import Scenario, make_scenario, real_array
 from ccbf_env.shield import (  # noqa: F401  (re-exported: the flat-info codes)
     FLAT_CODES,
     FLAT_DROPPED,
@@ -63,10 +63,11 @@ def make_core(n_formations: int, scenario: str | Scenario = "paper",
 
 def diagnose_actions(actions: dict[str, Any], agents: list[str], where: str = "") -> None:
     """Raise the ActionError naming the first of ``agents`` whose action in ``actions`` is not
-    a finite numeric (2,) array; ``where`` prefixes the message (``"env copy 3, "``)."""
+    a finite (2,) array of real numbers (:func:`~ccbf_env.scenarios.real_array`: no string
+    or complex number); ``where`` prefixes the message (``"env copy 3, "``)."""
     for agent in agents:
         try:
-            action = np.asarray(actions[agent], dtype=np.float64)
+            action = real_array(actions[agent])
         except (TypeError, ValueError) as exc:
             raise ActionError(f"{where}{agent}: action must be numeric, got "
                               f"{actions[agent]!r}") from exc
@@ -121,7 +122,8 @@ class FormationEnv(ParallelEnv, EzPickle):
 
     ``Box(-1, 1, (2,), float32)`` per agent. The action times ``scenario.u_max`` is the nominal
     command force u_nominal [N] (x, y), added on top of the formation force. Actions outside the
-    box are clipped to it; NaN or inf, a wrong shape, or an unknown or missing agent raise
+    box are clipped to it; NaN or inf, a wrong shape, anything but real numbers (a string,
+    even ``"1"``, or a complex number), or an unknown or missing agent raise
     :class:`ccbf_env.ActionError` naming the agent, before anything is simulated.
 
     ## Observation Space
@@ -450,8 +452,7 @@ class FormationEnv(ParallelEnv, EzPickle):
             missing = [agent for agent in self.agents if agent not in actions]
             raise ActionError(f"missing action(s) for {missing}")
         try:  # the common case in one array operation; diagnose per agent otherwise
-            commands = np.array([actions[agent] for agent in self.possible_agents],
-                                dtype=np.float64)
+            commands = real_array([actions[agent] for agent in self.possible_agents])
         except (TypeError, ValueError):
             commands = None
         if commands is None or commands.shape != (self.scenario.n_agents, 2):

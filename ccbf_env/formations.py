@@ -52,6 +52,11 @@ COMPLETE_UP_TO = 6  # robots; larger formations get a k-nearest graph by default
 DEFAULT_NEIGHBORS = 4  # k of the k-nearest spring graph
 FORMATION_KEYWORDS: tuple[str, ...] = ("n_agents", "shape", "spacing", "springs", "neighbors")
 """The keywords of every named scenario that build its formation (:func:`build_formation`)."""
+MAX_AGENTS = 5000
+"""The most robots a formation may have. A scenario keeps its per-edge fields as dense (N, N)
+matrices, about 50 N^2 bytes with those derived from them (49 MB measured at N = 1,000, so
+1.2 GB at this bound); a larger count is refused before anything is allocated
+(docs/robustness.md)."""
 
 
 def _alternating_ranks(n: int) -> FloatArray:
@@ -71,13 +76,12 @@ def shape_points(shape: str, n_agents: int, spacing: float) -> FloatArray:
     Raises
     ------
     ConfigError
-        If the shape is unknown, N < 1 or the spacing is not a positive number.
+        If the shape is unknown, N is not in [1, :data:`MAX_AGENTS`] or the spacing is not a
+        positive number.
     """
     if shape not in SHAPES:
         raise ConfigError(f"unknown formation shape {shape!r}; choose from {list(SHAPES)}")
-    if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)) \
-            or n_agents < 1:
-        raise ConfigError(f"n_agents must be an integer >= 1, got {n_agents!r}")
+    check_n_agents(n_agents)
     if isinstance(spacing, bool) or not isinstance(spacing, (int, float, np.floating)) \
             or not np.isfinite(spacing) or spacing <= 0:
         raise ConfigError(f"spacing must be a finite number > 0 [m], got {spacing!r}")
@@ -97,6 +101,15 @@ def shape_points(shape: str, n_agents: int, spacing: float) -> FloatArray:
     cols = int(np.ceil(np.sqrt(n_agents)))
     return np.array([(-(i // cols) * spacing, (i % cols - (cols - 1) / 2) * spacing)
                      for i in range(n_agents)], dtype=np.float64)
+
+
+def check_n_agents(n_agents: Any, minimum: int = 1) -> None:
+    """Raise :class:`ConfigError` unless ``n_agents`` is an integer in [``minimum``,
+    :data:`MAX_AGENTS`] (not a bool)."""
+    if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)) \
+            or not minimum <= n_agents <= MAX_AGENTS:
+        raise ConfigError(f"n_agents must be an integer in [{minimum}, {MAX_AGENTS}], got "
+                          f"{n_agents!r}")
 
 
 def formation_shape(shape: str, n_agents: int, spacing: float) -> FloatArray:

@@ -44,6 +44,7 @@ from numpy.typing import NDArray
 
 from ccbf_env.env import FormationEnv
 from ccbf_env.errors import ActionError
+from ccbf_env.scenarios import real_array
 
 ObsArray = NDArray[np.float32]
 
@@ -160,7 +161,7 @@ class CentralFormationEnv(_FormationGymEnv):
     def parallel_actions(self, action: Any) -> dict[str, Any]:
         agents = self.parallel.possible_agents
         try:
-            flat = np.asarray(action, dtype=np.float64)
+            flat = real_array(action)
         except (TypeError, ValueError) as exc:
             raise ActionError(f"action must be numeric, got {action!r}") from exc
         if flat.shape != (2 * len(agents),):

@@ -31,6 +31,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import math
+import numbers
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -45,8 +46,10 @@ from ccbf_env.errors import ConfigError
 from ccbf_env.formations import (
     DEFAULT_NEIGHBORS,
     FORMATION_KEYWORDS,
+    MAX_AGENTS,
     PER_ROBOT_FIELDS,
     build_formation,
+    check_n_agents,
     check_robot_count,
     default_springs,
     pairwise_distances,
@@ -101,6 +104,30 @@ def check_range(name: str, value: float | NDArray[np.float64]) -> None:
                           f"{arr[outside].flat[0]:g}")
 
 
+def real_array(value: Any) -> FloatArray:
+    """``value`` as a new float64 array, if every entry is a real number (numpy's bool, int or
+    float kinds, or Python objects such as ints beyond int64).
+
+    ``np.array(value, dtype=np.float64)`` alone would read the string ``"3"`` as 3.0 and drop a
+    complex number's imaginary part; neither is meant as a quantity, so both are refused.
+
+    Raises
+    ------
+    TypeError
+        If an entry is not a real number (a string, a complex number, None, ...).
+    ValueError
+        If ``value`` is ragged (numpy's own error).
+    """
+    raw = np.asarray(value)
+    if raw.dtype.kind == "O":
+        real = all(isinstance(x, numbers.Real) for x in raw.flat)
+    else:
+        real = raw.dtype.kind in "biuf"
+    if not real:
+        raise TypeError(f"not real numbers: {value!r}")
+    return np.array(raw, dtype=np.float64)
+
+
 def paper_obstacles(safety_distance: float = 1.0) -> FloatArray:
     """The 24 point obstacles of the paper's demo as an (24, 3) array of x, y, r_io."""
     rows = []
@@ -134,7 +161,8 @@ class Scenario:
 
     Attributes
     ----------
-    initial_positions : (N, 2) robot centres [m]; agent 0 is the leader.
+    initial_positions : (N, 2) robot centres [m], 1 <= N <=
+        :data:`~ccbf_env.formations.MAX_AGENTS`; agent 0 is the leader.
     initial_velocities : (N, 2) [m/s]; ``None`` means at rest.
     obstacles : (M, 3) static obstacles: x, y and the safety distance r_io [m] measured between
         robot centre and obstacle centre, as in the paper's h = ||p_i - p_o||^2 - r_io^2.
@@ -142,8 +170,8 @@ class Scenario:
     spring_constant, rest_length, damping : virtual spring k_ij [N/m], R_ij [m], b_ij [N s/m].
     damping_convention : ``"edge_sum"`` (authors' code: b_i = sum_j b_ij) or ``"single"``
         (b_i = mean_j b_ij), docs/math.md §4.1.
-    graph : (N, N) boolean adjacency of the formation (communication = spring graph);
-        ``None`` means fully connected.
+    graph : (N, N) adjacency of the formation (communication = spring graph), bools or 0/1,
+        symmetric, no self-loops; ``None`` means fully connected.
     u_max : bound on each component of a robot's additive command force [N].
     leader_command : the leader's constant nominal force [N] (the paper's pull).
     dt : control period [s]; commands are held over it (zero-order hold).
@@ -190,10 +218,9 @@ class Scenario:
     def __post_init__(self) -> None:
         set_ = object.__setattr__
         pos = self._finite_array("initial_positions", self.initial_positions)
-        if pos.ndim != 2 or pos.shape[1] != 2 or pos.shape[0] < 1:
-            raise ConfigError(
-                f"initial_positions must have shape (N, 2) with N >= 1, got {pos.shape}"
-            )
+        if pos.ndim != 2 or pos.shape[1] != 2 or not 1 <= pos.shape[0] <= MAX_AGENTS:
+            raise ConfigError(f"initial_positions must have shape (N, 2) with N robots in "
+                              f"[1, {MAX_AGENTS}], got {pos.shape}")
         n = pos.shape[0]
         set_(self, "initial_positions", pos)
         vel = np.zeros((n, 2)) if self.initial_velocities is None else self._finite_array(
@@ -216,13 +243,8 @@ class Scenario:
         for name in ("spring_constant", "rest_length", "damping"):
             set_(self, name, _as_edge_matrix(self._finite_array(name, getattr(self, name)), n,
                                              name))
-        graph = np.ones((n, n), dtype=bool) if self.graph is None else np.asarray(self.graph)
-        if graph.shape != (n, n):
-            raise ConfigError(f"graph must be an ({n}, {n}) adjacency matrix, got {graph.shape}")
-        graph = graph.astype(bool) & ~np.eye(n, dtype=bool)
-        if not np.array_equal(graph, graph.T):
-            raise ConfigError("graph must be symmetric (springs and links are two-way)")
-        set_(self, "graph", graph)
+        set_(self, "graph", ~np.eye(n, dtype=bool) if self.graph is None
+             else self._adjacency(self.graph, n))
         lead = self._finite_array("leader_command", self.leader_command)
         if lead.shape != (2,):
             raise ConfigError(f"leader_command must have shape (2,), got {lead.shape}")
@@ -249,12 +271,34 @@ class Scenario:
     @staticmethod
     def _finite_array(name: str, value: Any) -> FloatArray:
         try:
-            arr = np.array(value, dtype=np.float64)
+            arr = real_array(value)
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"{name} must be numeric, got {value!r}") from exc
         if not np.all(np.isfinite(arr)):
             raise ConfigError(f"{name} contains NaN or inf")
         return arr
+
+    @staticmethod
+    def _adjacency(value: Any, n: int) -> NDArray[np.bool_]:
+        """``graph`` as an (n, n) bool matrix; its entries must be bools or 0/1 (a spring is
+        there or not), symmetric, and no robot coupled to itself."""
+        arr = np.asarray(value)
+        if arr.shape != (n, n):
+            raise ConfigError(f"graph must be an ({n}, {n}) adjacency matrix, got {arr.shape}")
+        if arr.dtype != np.bool_:
+            binary = np.isin(arr, (0, 1)) if arr.dtype.kind in "iuf" else np.zeros(arr.shape, bool)
+            if not binary.all():
+                i, j = np.argwhere(~binary)[0]
+                raise ConfigError(f"graph entries must be True/False or 0/1, got graph[{i}, {j}] "
+                                  f"= {np.asarray(arr[i, j]).item()!r}")
+        graph = arr.astype(bool)
+        if not np.array_equal(graph, graph.T):
+            raise ConfigError("graph must be symmetric (springs and links are two-way)")
+        loops = np.flatnonzero(graph.diagonal())
+        if loops.size:
+            raise ConfigError(f"graph must have no self-loops (a robot has no spring to itself), "
+                              f"got graph[{loops[0]}, {loops[0]}] set (agent_{loops[0]})")
+        return graph
 
     def _check_scalars(self) -> None:
         """Every scalar field is a finite number (an integer where it counts); not a bool."""
@@ -531,9 +575,6 @@ def random_field(
     damping 0.2 N s/m: with the paper's 1 N s/m the leader alone tows five robots at under
     1 m/s and no formation reaches the goal within the episode.
     """
-    if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)) \
-            or n_agents < 1:
-        raise ConfigError(f"n_agents must be an integer >= 1, got {n_agents!r}")
     rng = np.random.default_rng(seed)
     grid = shape_points(shape or "grid", n_agents, spacing)
     starts = grid + rng.uniform(-0.2, 0.2, size=grid.shape) * spacing
@@ -627,9 +668,7 @@ def crossing(n_agents: int = 4, spacing: float = 2.4, shape: str | None = None,
     keep the robots apart. Light edge damping (0.2 N s/m) so that the leader alone can tow the
     group.
     """
-    if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)) \
-            or n_agents < 2:
-        raise ConfigError(f"crossing needs n_agents >= 2, got {n_agents!r}")
+    check_n_agents(n_agents, minimum=2)
     followers = n_agents - 1
     line = [(0.0, (k - (followers - 1) / 2) * spacing) for k in range(followers)]
     starts = np.array([(3.0, 0.0), *line])

@@ -189,6 +189,9 @@ def test_pickle_round_trip() -> None:
     ({"agent_2": np.array([np.inf, 0.0])}, "agent_2.*NaN or inf"),
     ({"agent_0": np.zeros(3)}, r"agent_0.*shape \(2,\)"),
     ({"agent_0": "left"}, "agent_0.*numeric"),
+    ({"agent_1": np.array(["1", "0"])}, "agent_1.*numeric"),  # not parsed as numbers
+    ({"agent_2": np.array([0.5 + 1j, 0.0])}, "agent_2.*numeric"),  # no imaginary part dropped
+    ({"agent_1": [0.5, "0"]}, "agent_1.*numeric"),
     ({"agent_9": np.zeros(2)}, "unknown agent.*agent_9"),
 ])
 def test_invalid_actions_raise_and_leave_state(change: dict, message: str) -> None:

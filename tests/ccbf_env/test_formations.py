@@ -3,12 +3,16 @@
 
 from __future__ import annotations
 
+import tracemalloc
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from ccbf_env import make_scenario
 from ccbf_env.errors import ConfigError
 from ccbf_env.formations import (
+    MAX_AGENTS,
     SHAPES,
     build_formation,
     formation_shape,
@@ -134,3 +138,27 @@ def test_unknown_keywords_list_the_valid_ones() -> None:
         make_scenario("paper", colour="red")
     with pytest.raises(ConfigError, match="build the formation of a named scenario"):
         make_scenario(make_scenario("paper"), n_agents=5)
+
+
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+def test_a_robot_count_beyond_the_maximum_is_refused_before_allocating(name: str) -> None:
+    """10**6 robots would need terabytes of (N, N) matrices; the error comes first."""
+    tracemalloc.start()
+    try:
+        with pytest.raises(ConfigError, match=rf"n_agents must be an integer in \[\d, "
+                                              rf"{MAX_AGENTS}\], got 1000000"):
+            make_scenario(name, n_agents=10**6)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 10_000_000, peak
+    make_scenario("paper", n_agents=20)  # well inside the range
+
+
+def test_the_robot_count_maximum_holds_for_given_positions_and_is_documented() -> None:
+    too_many = np.stack([np.arange(MAX_AGENTS + 1) * 2.0, np.full(MAX_AGENTS + 1, -100.0)],
+                        axis=1)  # 2 m apart, far from the obstacles: valid but for the count
+    with pytest.raises(ConfigError, match=rf"initial_positions .* N robots in \[1, {MAX_AGENTS}\]"):
+        make_scenario("paper", initial_positions=too_many, graph=None, rest_length=3.0)
+    docs = Path(__file__).resolve().parents[2] / "docs" / "robustness.md"
+    assert f"| `n_agents` (robots N) | 1 | {MAX_AGENTS} | robots |" in docs.read_text()

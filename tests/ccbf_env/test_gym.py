@@ -84,6 +84,9 @@ def test_central_commands_every_robot() -> None:
         env.step(np.zeros(6))
     with pytest.raises(ActionError, match="agent_1"):
         env.step(np.array([0, 0, np.nan, 0, 0, 0, 0, 0]))
+    for text_or_complex in (np.array(["0.5"] * 8), np.zeros(8, dtype=complex)):
+        with pytest.raises(ActionError, match="numeric"):
+            env.step(text_or_complex)
 
 
 def test_episode_ends_like_the_parallel_env() -> None:

@@ -125,3 +125,37 @@ def test_paper_obstacle_grid() -> None:
     grid = paper_obstacles(1.5)
     assert grid.shape == (24, 3) and np.all(grid[:, 2] == 1.5)
     assert set(np.round(grid[:, 0], 6)) == {-6.0, -2.0, 2.0, 6.0}
+
+
+@pytest.mark.parametrize(("changes", "field"), [
+    ({"spring_constant": "3"}, "spring_constant"),  # np.float64("3") would read it as 3.0
+    ({"mass": np.array(["0.5", "0.5", "0.5"])}, "mass"),
+    ({"damping": 1 + 2j}, "damping"),  # numpy would drop the imaginary part
+    ({"leader_command": [14.0, "1"]}, "leader_command"),
+    ({"goal": np.array([20.0, 1.0], dtype=complex)}, "goal"),
+])
+def test_numbers_given_as_strings_or_complex_are_refused(changes: dict, field: str) -> None:
+    with pytest.raises(ConfigError, match=f"{field} must be numeric"):
+        make_scenario("paper", **changes)
+
+
+@pytest.mark.parametrize(("graph", "message"), [
+    (np.ones((3, 3), dtype=bool), r"no self-loops .* graph\[0, 0\] set \(agent_0\)"),
+    (np.ones((3, 3)), r"no self-loops"),  # 0/1 numbers, the diagonal set
+    (np.full((3, 3), 0.5) * (1 - np.eye(3)), r"True/False or 0/1, got graph\[0, 1\] = 0.5"),
+    (2 * (1 - np.eye(3)), r"0/1, got graph\[0, 1\] = 2"),
+    (np.array([["", "x", "x"], ["x", "", "x"], ["x", "x", ""]]), r"True/False or 0/1"),
+])
+def test_spring_graphs_with_self_loops_or_non_binary_entries_are_refused(
+        graph: np.ndarray, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        make_scenario("paper").replace(graph=graph)
+
+
+def test_spring_graphs_of_bools_or_0_1_numbers_are_the_same() -> None:
+    links = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]])
+    scen = make_scenario("paper").replace(graph=links)
+    assert scen.graph.dtype == bool
+    np.testing.assert_array_equal(scen.graph, links.astype(bool))
+    np.testing.assert_array_equal(make_scenario("paper").replace(graph=links.astype(float)).graph,
+                                  scen.graph)
