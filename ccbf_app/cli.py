@@ -13,7 +13,8 @@ command     module                 what it does
 Each module has ``add_arguments(parser)`` and ``command(args) -> int``. Only the subcommand
 being run is imported (``ccbf --help`` loads none of them, so it answers at once).
 
-Exit codes: 0 success, 2 usage or configuration error (one line on stderr).
+Exit codes: 0 success, 2 usage or configuration error: one line on stderr naming the flag or
+the field, ``ccbf SUBCOMMAND: error: ...`` (no help text, no traceback).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, NoReturn
 
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -36,11 +37,27 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 class _Parser(argparse.ArgumentParser):
-    """Prints the full help with the error, then exits with code 2."""
+    """A usage error is one line (argparse's message names the flag) and exit code 2; the
+    help is one ``--help`` away instead of printed above it."""
 
     def error(self, message: str) -> NoReturn:
-        self.print_help(sys.stderr)
-        self.exit(2, f"{self.prog}: error: {message}\n")
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def integer(minimum: int) -> Callable[[str], int]:
+    """An argparse ``type``: an integer >= ``minimum``, else a usage error naming the flag
+    (``argument --seed: must be an integer >= 0, got -1``)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < minimum:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {text!r}")
+        return value
+
+    return parse
 
 
 class _Version(argparse.Action):
@@ -85,7 +102,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(importlib.import_module(COMMANDS[args.command][0]).command(args))
     except (ConfigError, DependencyNotInstalled) as exc:
-        print(f"ccbf: error: {exc}", file=sys.stderr)
+        print(f"ccbf {args.command}: error: {exc}", file=sys.stderr)
         return 2
 
 

@@ -4,8 +4,10 @@ policy x seed); see that module for the specifications, the seeds and the backen
 from __future__ import annotations
 
 import argparse
+from collections.abc import Sequence
 from typing import Any
 
+from ccbf_app.cli import integer
 from ccbf_env.cbf.config import PRESETS
 from ccbf_env.errors import ConfigError
 from ccbf_env.provenance import display_path
@@ -15,6 +17,7 @@ from evaluation.evaluate import (
     EVAL_BACKENDS,
     EVAL_OUT,
     Job,
+    Spec,
     evaluate,
     expand,
     parse_list,
@@ -30,6 +33,23 @@ DEFAULTS = {"scenarios": "paper", "shields": ",".join(SHIELD_MODES), "policies":
 """The spec lists of ``--scenarios``, ``--shields`` and ``--policies`` when none is given."""
 
 
+SPEC_NAMES: dict[str, list[str]] = {"scenario": sorted(SCENARIOS), "shield": list(SHIELD_MODES),
+                                    "policy": sorted(POLICIES)}
+"""What a spec names -> the names it may take."""
+SPEC_OPTIONS = (("--scenarios", "scenario"), ("--shields", "shield"), ("--policies", "policy"))
+"""The spec-list options of ``ccbf eval`` and what their specs name, in block order."""
+
+
+def check_names(specs: Sequence[Spec], option: str, what: str) -> None:
+    """Raise the ConfigError naming ``option`` and the choices for the first spec whose name is
+    not a ``what`` (a key of :data:`SPEC_NAMES`): before any job is built, so the message is
+    about the option, not about one scenario x shield x policy combination."""
+    for spec in specs:
+        if spec.name not in SPEC_NAMES[what]:
+            raise ConfigError(f"{option}: unknown {what} {spec.name!r}; choose from "
+                              f"{SPEC_NAMES[what]}")
+
+
 def parse_scenario_option(text: str) -> tuple[str, dict[str, Any]]:
     """A ``--scenario`` option of ``ccbf rollout`` or ``ccbf train``: one scenario spec as
     ``ccbf eval`` reads them (``random:N=5``), as (name, overrides).
@@ -40,9 +60,7 @@ def parse_scenario_option(text: str) -> tuple[str, dict[str, Any]]:
         If the spec is malformed or the name unknown.
     """
     spec = parse_spec(text)
-    if spec.name not in SCENARIOS:
-        raise ConfigError(f"--scenario: unknown scenario {spec.name!r}; choose from "
-                          f"{sorted(SCENARIOS)}")
+    check_names([spec], "--scenario", "scenario")
     return spec.name, dict(spec.params)
 
 
@@ -51,7 +69,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.description = ("Run every scenario x shield x policy x seed and write results.json, "
                           "results.md and plots. Specs are NAME[:KEY=VALUE...], comma-separated "
                           "(e.g. random:N=5, collaborative:tau=0.05, consensus:shape=wedge).")
-    parser.add_argument("--suite", choices=sorted(SUITES), default=None,
+    parser.add_argument("--suite", choices=sorted(SUITES), default=None, metavar="NAME",
                         help="a predefined set of runs: " + "; ".join(
                             f"{name}: {suite.summary}" for name, suite in SUITES.items())
                         + " (not combined with --scenarios, --shields, --policies)")
@@ -62,11 +80,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--policies", default=None, metavar="LIST",
                         help=f"policy specs, among {', '.join(POLICIES)} "
                              f"(default: {DEFAULTS['policies']})")
-    parser.add_argument("--seeds", type=int, default=None, metavar="K",
+    parser.add_argument("--seeds", type=integer(1), default=None, metavar="K",
                         help="seeds 0..K-1 per combination (default: 3, or the suite's)")
     parser.add_argument("--out", default=EVAL_OUT, metavar="DIR",
                         help=f"output folder (default: ./{EVAL_OUT})")
-    parser.add_argument("--workers", type=int, default=1, metavar="W",
+    parser.add_argument("--workers", type=integer(1), default=1, metavar="W",
                         help="worker processes of the local backend (default: 1)")
     parser.add_argument("--backend", choices=EVAL_BACKENDS, default="local",
                         help="local: this machine's processes; ray: one Ray task per episode "
@@ -93,7 +111,7 @@ def jobs_from_args(args: argparse.Namespace) -> tuple[list[Job], dict[str, Any]]
     ------
     ConfigError
         If ``--suite`` is combined with ``--scenarios``, ``--shields`` or ``--policies``, or a
-        spec is malformed.
+        spec is malformed or names an unknown scenario, shield or policy.
     """
     given = [name for name in DEFAULTS if getattr(args, name) is not None]
     suite: Suite | None = None
@@ -110,6 +128,9 @@ def jobs_from_args(args: argparse.Namespace) -> tuple[list[Job], dict[str, Any]]
         seeds = 3 if args.seeds is None else args.seeds
     blocks = [(parse_list(s, "scenarios"), parse_list(h, "shields"), parse_list(p, "policies"))
               for s, h, p in texts]
+    for block in blocks:
+        for specs, (option, what) in zip(block, SPEC_OPTIONS, strict=True):
+            check_names(specs, option, what)
     if args.shield_config is not None:
         blocks = [(s, [with_preset(h, args.shield_config) for h in shields], p)
                   for s, shields, p in blocks]

@@ -15,6 +15,7 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
+from ccbf_app.cli import integer
 from ccbf_app.evaluate import parse_scenario_option
 from ccbf_env import PETTINGZOO_ID
 from ccbf_env.env import FormationEnv
@@ -46,37 +47,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="sb3: stable-baselines3 in this process; rllib: Ray RLlib, the "
                              "shield inside every env runner (needs the ray extra: "
                              + INSTALL_COMMANDS["ray"] + ") (default: sb3)")
-    parser.add_argument("--env", choices=ENV_IDS, default=None,
-                        help=f"environment (default: {PETTINGZOO_ID}, parameter-shared)")
+    parser.add_argument("--env", choices=ENV_IDS, default=None, metavar="ID",
+                        help=f"environment, among {', '.join(ENV_IDS)} (default: "
+                             f"{PETTINGZOO_ID}, parameter-shared)")
     parser.add_argument("--scenario", default=None, metavar="SPEC",
                         help="a named scenario with overrides, NAME[:KEY=VALUE...] as in ccbf "
                              "eval (paper, random:N=5, tow_help:shape=line; default: paper)")
-    parser.add_argument("--shield", choices=SHIELD_MODES, default=None,
-                        help="shield mode during training (default: collaborative)")
-    parser.add_argument("--timesteps", type=int, default=None, metavar="N",
+    parser.add_argument("--shield", choices=SHIELD_MODES, default=None, metavar="MODE",
+                        help="shield mode during training, among " + ", ".join(SHIELD_MODES)
+                        + " (default: collaborative)")
+    parser.add_argument("--timesteps", type=integer(1), default=None, metavar="N",
                         help="agent-steps to train for, rounded up to whole PPO rollouts of "
                              "n_steps control periods x env copies x robots agent-steps "
                              f"({PPO_DEFAULTS['n_steps']} x {N_ENVS} x 3 = "
                              f"{PPO_DEFAULTS['n_steps'] * N_ENVS * 3:,} with the defaults on the "
                              "paper's 3 robots; with --backend rllib times the env runners); "
                              "the run says how many it will train (default: 100000)")
-    parser.add_argument("--n-envs", type=int, default=None, metavar="K",
+    parser.add_argument("--n-envs", type=integer(1), default=None, metavar="K",
                         help=f"env copies (default: {N_ENVS})")
-    parser.add_argument("--seed", type=int, default=None, metavar="S", help="seed (default: 0)")
-    parser.add_argument("--max-cycles", type=int, default=None, metavar="N",
+    parser.add_argument("--seed", type=integer(0), default=None, metavar="S",
+                        help="seed (default: 0)")
+    parser.add_argument("--max-cycles", type=integer(1), default=None, metavar="N",
                         help="episode length in control periods (default: the scenario's)")
     parser.add_argument("--correction-feedback", action=argparse.BooleanOptionalAction,
                         default=None, help="observe the shield's last correction and penalise "
                         "it (default: on)")
-    parser.add_argument("--eval-freq", type=int, default=None, metavar="N",
+    parser.add_argument("--eval-freq", type=integer(0), default=None, metavar="N",
                         help="agent-steps between safety evaluations (default: 20000)")
-    parser.add_argument("--eval-episodes", type=int, default=None, metavar="N",
+    parser.add_argument("--eval-episodes", type=integer(1), default=None, metavar="N",
                         help="episodes per evaluation (default: 2)")
     parser.add_argument("--eval-in-background", action=argparse.BooleanOptionalAction,
                         default=None, help="sb3: run the evaluations in a forked worker "
                         "process, on another CPU core, while PPO goes on (the same records; "
                         "default: on Linux with more than one core)")
-    parser.add_argument("--checkpoint-freq", type=int, default=None, metavar="N",
+    parser.add_argument("--checkpoint-freq", type=integer(0), default=None, metavar="N",
                         help="agent-steps between checkpoints, 0 for none (default: 50000)")
     parser.add_argument("--config", default=None, metavar="FILE",
                         help="TOML or JSON settings, overridden by the flags given")
@@ -84,7 +88,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="output folder (default: runs/train/<shield>-seed<S>, with "
                              "-rllib appended for --backend rllib)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--env-runners", type=int, default=None, metavar="R",
+    parser.add_argument("--env-runners", type=integer(0), default=None, metavar="R",
                         help="rllib: env runner processes (one CPU each), each with --n-envs "
                              "env copies; 0 samples in the driver (default: 2, at most the "
                              "cluster's CPUs)")

@@ -45,6 +45,7 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+from ccbf_app.cli import integer
 from ccbf_app.demo.figures import plot_barriers, plot_control, plot_trajectories
 from ccbf_app.demo.gif import write_gif
 from ccbf_app.demo.runs import (
@@ -165,7 +166,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar="MODE", help="runs to make, among " + ", ".join(DEMO_RUNS)
                         + " (default: all)")
     parser.add_argument("--no-gif", action="store_true", help="skip rendering demo.gif")
-    parser.add_argument("--steps", type=int, default=None, metavar="N",
+    parser.add_argument("--steps", type=integer(1), default=None, metavar="N",
                         help=f"steps per run (default: the paper's {DEMO_STEPS})")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import argparse
+import importlib
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -11,7 +14,7 @@ import numpy as np
 import pytest
 
 from ccbf_app import cli, rollout
-from ccbf_env import make_scenario
+from ccbf_env import ConfigError, make_scenario
 from policies import ConstantLeaderPolicy
 
 
@@ -68,18 +71,108 @@ def test_rollout_scenario_errors_are_one_line(capsys: pytest.CaptureFixture[str]
     assert "unknown keyword(s) ['colour']" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("argv", [[], ["fly"], ["rollout", "--shield", "magic"],
-                                  ["rollout", "--steps", "many"]])
-def test_usage_errors_exit_2_with_help(argv: list[str],
-                                       capsys: pytest.CaptureFixture[str]) -> None:
+@pytest.mark.parametrize(("argv", "flag"), [
+    (["fly"], "COMMAND"),
+    (["rollout", "--shield", "magic"], "--shield"),
+    (["rollout", "--steps", "many"], "--steps"),
+    (["rollout", "--steps", "0"], "--steps"),
+    (["rollout", "--seed", "-1"], "--seed"),  # was gymnasium's traceback
+    (["rollout", "--shield-config", "nope"], "--shield-config"),
+    (["demo", "--shield", "magic"], "--shield"),
+    (["demo", "--steps", "-1"], "--steps"),
+    (["train", "--shield", "magic"], "--shield"),
+    (["train", "--seed", "-1"], "--seed"),
+    (["train", "--n-envs", "0"], "--n-envs"),
+    (["train", "--timesteps", "lots"], "--timesteps"),
+    (["eval", "--seeds", "0"], "--seeds"),
+    (["eval", "--workers", "x"], "--workers"),
+    (["eval", "--suite", "nope"], "--suite"),
+    (["bench", "--batch", "0"], "--batch"),
+    (["bench", "--shield", "magic"], "--shield"),
+])
+def test_usage_errors_are_one_line_naming_the_flag(argv: list[str], flag: str,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """Exit 2 and one line on stderr, no help dump, for every subcommand."""
     assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    command = "ccbf" if argv == ["fly"] else f"ccbf {argv[0]}"
+    assert err.count("\n") == 1 and err.startswith(f"{command}: error: argument {flag}: ")
+    assert err.rstrip().endswith(f"(see {command} --help)") and "usage:" not in err
+
+
+@pytest.mark.parametrize(("argv", "start"), [
+    (["rollout", "--scenario", "moon"], "--scenario: unknown scenario 'moon'"),
+    (["train", "--scenario", "moon"], "--scenario: unknown scenario 'moon'"),
+    (["eval", "--scenarios", "paper,nosuch"], "--scenarios: unknown scenario 'nosuch'"),
+    (["eval", "--shields", "collab"], "--shields: unknown shield 'collab'"),
+    (["eval", "--policies", "magic"], "--policies: unknown policy 'magic'"),
+    (["rollout", "--shield", "collaborative_input_aware", "--shield-config", "paper_literal"],
+     "--shield collaborative_input_aware is the collaborative shield with the input_aware"),
+])
+def test_configuration_errors_are_one_line_naming_the_option(
+        argv: list[str], start: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"ccbf {argv[0]}: error: {start}")
+
+
+def test_no_command_prints_the_help(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main([]) == 2
     assert "usage: ccbf" in capsys.readouterr().err
 
 
-def test_config_error_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
-    assert cli.main(["rollout", "--steps", "0"]) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and err.startswith("ccbf: error: --steps")
+def test_the_rollout_call_refuses_steps_below_one() -> None:
+    with pytest.raises(ConfigError, match="--steps must be >= 1"):
+        rollout.rollout(steps=0)  # the library call; the command line refuses it when parsing
+
+
+def test_rollout_takes_the_demo_run_names_and_a_preset(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """``--shield collaborative_input_aware`` (as ``ccbf demo``) is the collaborative shield
+    started from the input_aware preset, as ``--shield-config input_aware`` makes it."""
+    assert cli.main(["rollout", "--shield", "collaborative_input_aware", "--steps", "5"]) == 0
+    assert cli.main(["rollout", "--shield", "centralized", "--shield-config", "input_aware",
+                     "--steps", "5"]) == 0
+    assert "shield centralized (input_aware preset): 5 steps" in capsys.readouterr().out
+    by_run = rollout.rollout(shield="collaborative_input_aware", steps=250)
+    by_preset = rollout.rollout(shield="collaborative", shield_config="input_aware", steps=250)
+    default = rollout.rollout(shield="collaborative", steps=250)
+    assert by_run["config"]["shield_config"] == by_preset["config"]["shield_config"] \
+        == "input_aware"
+    numbers = ("min_obstacle_margin_m", "min_robot_distance_m", "return")
+    assert [by_run[k] for k in numbers] == [by_preset[k] for k in numbers]
+    assert [by_run[k] for k in numbers] != [default[k] for k in numbers]  # the preset is used
+    assert "shield collaborative (input_aware preset):" in rollout.format_summary(by_preset)
+    assert "shield collaborative_input_aware:" in rollout.format_summary(by_run)
+
+
+def test_the_readme_synopses_use_the_help_s_metavars() -> None:
+    """``ccbf demo [--shield MODE ...]`` in the README is what ``ccbf demo --help`` says."""
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    synopses = re.findall(r"`ccbf (\w+) (\[[^`]*\])`", readme)
+    assert {name for name, _ in synopses} >= {"demo", "rollout"}
+    for name, synopsis in synopses:
+        parser = argparse.ArgumentParser()
+        importlib.import_module(cli.COMMANDS[name][0]).add_arguments(parser)
+        metavars = {option: action.metavar for action in parser._actions
+                    for option in action.option_strings}
+        for option, metavar in re.findall(r"(--[\w-]+) ([A-Z]+)\b", synopsis):
+            assert metavars[option] == metavar, (name, option)
+
+
+def test_shared_options_have_one_metavar() -> None:
+    """An option of several subcommands reads the same in each one's help (``--shield MODE``,
+    ``--steps N``, ``--seed S``, ``--out DIR``). ``bench`` (ccbf_env.bench) is not checked."""
+    metavars: dict[str, set[object]] = {}
+    for name in ("rollout", "demo", "train", "eval"):
+        parser = argparse.ArgumentParser()
+        importlib.import_module(cli.COMMANDS[name][0]).add_arguments(parser)
+        for action in parser._actions:
+            for option in action.option_strings:
+                metavars.setdefault(option, set()).add(action.metavar)
+    assert {option: found for option, found in metavars.items() if len(found) > 1} == {}
+    assert metavars["--shield"] == {"MODE"} and metavars["--steps"] == {"N"}
+    assert metavars["--seed"] == {"S"} and metavars["--out"] == {"DIR"}
 
 
 def test_help_and_version(capsys: pytest.CaptureFixture[str]) -> None:

@@ -127,12 +127,14 @@ def test_cli_demo(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert "`ccbf demo --out " in (out / "summary.md").read_text()
 
 
-@pytest.mark.parametrize("argv", [["demo", "--shield", "cooperative"], ["demo", "--steps", "0"],
-                                  ["demo", "--steps", "many"]])
-def test_cli_demo_usage_errors_exit_2(argv: list[str], tmp_path: Path,
-                                      capsys: pytest.CaptureFixture[str]) -> None:
-    assert main([*argv, "--out", str(tmp_path), "--no-progress"]) == 2
-    assert "error" in capsys.readouterr().err
+@pytest.mark.parametrize("argv", [["--shield", "cooperative"], ["--steps", "0"],
+                                  ["--steps", "-1"], ["--steps", "many"]])
+def test_cli_demo_usage_errors_are_one_line_naming_the_flag(
+        argv: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["demo", *argv, "--out", str(tmp_path), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"ccbf demo: error: argument {argv[0]}: ")
+    assert "max_cycles" not in err  # the flag's name, not the library's
     assert not (tmp_path / "metrics.json").exists()
 
 
