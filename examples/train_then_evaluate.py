@@ -15,9 +15,15 @@ import sys
 import tempfile
 from pathlib import Path
 
+from ccbf_env.errors import missing_dependency
 from evaluation.evaluate import evaluate, expand, parse_list
 from training.config import TrainConfig
-from training.train import train
+
+try:
+    from training.train import train
+except ImportError as exc:  # name the install command, as the library does
+    raise missing_dependency(f"examples/train_then_evaluate.py needs torch and "
+                             f"stable-baselines3 ({exc.name} is missing)", "train") from exc
 
 
 def main(out: Path) -> None:

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import importlib.util
+import sys
 from pathlib import Path
 from types import ModuleType
 
 import pytest
+
+from ccbf_env.errors import DependencyNotInstalled
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
@@ -47,3 +50,13 @@ def test_train_then_evaluate(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     assert "goal_seeking under collaborative: safe 100%, finished 100%" in out
     assert (tmp_path / "train" / "learning_curve.png").is_file()
     assert (tmp_path / "eval" / "results.json").is_file()
+
+
+def test_train_then_evaluate_without_the_train_extra_names_its_install_command(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "stable_baselines3", None)  # import fails as if missing
+    for module in ("training.train", "training.sb3_vec_env", "training.callbacks"):
+        monkeypatch.delitem(sys.modules, module, raising=False)
+    with pytest.raises(DependencyNotInstalled, match=r"stable_baselines3 is missing\): "
+                                                     r"pip install .*\.\[train\]"):
+        _load("train_then_evaluate")
