@@ -216,9 +216,15 @@ _RUN_STYLES: dict[str, dict[str, Any]] = {
 
 
 def plot_barriers(records: dict[str, RunRecord], scenario: Scenario, path: Path) -> None:
-    """Closest robot-obstacle distance (full range and near r) and robot-robot distance."""
+    """Write :func:`barriers_figure` to ``path``."""
+    barriers_figure(records, scenario).savefig(path, dpi=110)
+
+
+def barriers_figure(records: dict[str, RunRecord], scenario: Scenario) -> Any:
+    """Closest robot-obstacle distance (full range and near r) and robot-robot distance over
+    time, one line per run; the legend below the panels, where it hides no curve."""
     r_io = float(scenario.obstacles[:, 2].min())
-    fig = new_figure(figsize=(11, 9))
+    fig = new_figure(figsize=(11, 10), layout="constrained")
     axes = fig.subplots(3, 1, sharex=True)
     for name, record in records.items():
         times = scenario.dt * np.arange(record.episode.positions.shape[0])
@@ -239,13 +245,14 @@ def plot_barriers(records: dict[str, RunRecord], scenario: Scenario, path: Path)
     axes[0].set_ylabel("min robot-obstacle\ndistance [m]")
     axes[1].set_ylim(r_io - 0.04, r_io + 0.08)
     axes[1].set_ylabel("same, near r [m]")
-    axes[2].axhline(scenario.agent_safety_distance, color="k", lw=1.0, ls="--",
-                    label=f"robot safety distance {scenario.agent_safety_distance:g} m")
+    robot_line = axes[2].axhline(scenario.agent_safety_distance, color="k", lw=1.0, ls="-.",
+                                 label=f"robot safety distance "
+                                       f"{scenario.agent_safety_distance:g} m")
     axes[2].set_ylabel("min robot-robot\ndistance [m]")
     axes[2].set_xlabel("t [s]")
     axes[2].grid(alpha=0.3)
-    axes[0].legend(fontsize=8, ncol=2, loc="upper right")
-    axes[2].legend(fontsize=8, ncol=2, loc="lower right")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend([*handles, robot_line], [*labels, robot_line.get_label()], fontsize=8, ncol=4,
+               loc="outside lower center")
     fig.suptitle("Centre-to-centre distances over time, one line per run")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    return fig

@@ -12,7 +12,7 @@ import pytest
 
 from ccbf_app.cli import main
 from ccbf_app.demo import run_demo
-from ccbf_app.demo.figures import closest_approach, contact_points
+from ccbf_app.demo.figures import barriers_figure, closest_approach, contact_points
 from ccbf_app.demo.gif import GIF_LEGEND_HEIGHT, SCALE_BAR, legend_strip
 from ccbf_app.demo.runs import DEMO_RUNS, run_metrics, run_one
 from ccbf_app.demo.summary import metrics_table
@@ -247,3 +247,17 @@ def test_gif_legend_strip_is_at_the_frames_scale() -> None:
     assert ink.max() > 800 - 8 - bar  # the scale bar reaches the right-hand side
     nominal = np.all(strip == NOMINAL_ARROW, axis=2).any(axis=0)
     assert np.flatnonzero(nominal).size > 0.9 * ARROW_LENGTH * 800 / (x_max - x_min) - 10
+
+
+def test_the_barriers_legend_lies_below_the_panels() -> None:
+    """One legend for the figure, outside every panel: it covers no curve (it covered the
+    top panel's curves after t = 12 s)."""
+    records = {name: run_one(name, max_cycles=40) for name in ("none", "collaborative")}
+    fig = barriers_figure(records, make_scenario("paper"))
+    fig.draw_without_rendering()
+    assert len(fig.legends) == 1 and all(ax.get_legend() is None for ax in fig.axes)
+    legend = fig.legends[0].get_window_extent()
+    assert not any(legend.overlaps(ax.get_window_extent()) for ax in fig.axes)
+    labels = [text.get_text() for text in fig.legends[0].get_texts()]
+    assert labels[0].startswith("none") and labels[1].startswith("collaborative")
+    assert "robot safety distance 1 m" in labels
