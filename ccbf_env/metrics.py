@@ -27,11 +27,14 @@ from numpy.typing import NDArray
 
 from ccbf_env.runner import EpisodeRecord
 from ccbf_env.scenarios import Scenario
+from ccbf_env.shield import FLAT_CODES
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
 SAFETY_TOLERANCE = 1e-3  # m: a distance below the safety distance minus this is a violation
+#: The fallback stages counted one by one (``fallback_<kind>``), in their certificate codes' order.
+FALLBACK_KINDS: tuple[str, ...] = tuple(FLAT_CODES["fallback"][1:])
 
 
 def obstacle_distances(positions: FloatArray, obstacles: FloatArray) -> FloatArray:
@@ -153,7 +156,9 @@ def episode_metrics(record: EpisodeRecord) -> dict[str, Any]:
     rounds), ``ms_per_step`` (mean shield wall time per step [ms]), ``env_ms_per_step`` (mean
     wall time of ``env.step``, physics and observations included [ms]), ``steps``,
     ``violation_steps`` (after the start), ``fallback_steps`` (steps with any robot in a
-    fallback stage), ``requests``, ``compromises``, ``capped_steps``, ``stalled_steps`` and
+    fallback stage), ``fallback_share`` (robot-steps in a fallback stage, of all robot-steps),
+    ``fallback_<kind>`` (robot-steps in each fallback stage of :data:`FALLBACK_KINDS`),
+    ``requests``, ``compromises``, ``capped_steps``, ``stalled_steps`` and
     ``final_goal_distance`` (centroid to goal at the end [m], None without a goal).
     """
     scen = record.scenario
@@ -179,6 +184,9 @@ def episode_metrics(record: EpisodeRecord) -> dict[str, Any]:
         "steps": record.steps,
         "violation_steps": violation_steps(margins[1:]),
         "fallback_steps": int(np.count_nonzero(record.fallback.any(axis=1))),
+        "fallback_share": float(record.fallback.mean()) if record.fallback.size else 0.0,
+        **{f"fallback_{kind}": int(np.count_nonzero(record.fallback_kind == code))
+           for code, kind in enumerate(FALLBACK_KINDS, start=1)},
         "requests": int(record.requests.sum()),
         "compromises": int(record.compromises.sum()),
         "capped_steps": capped_steps(record.termination),

@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 from ccbf_env.batch import FormationBatch
 from ccbf_env.errors import ActionError
 from ccbf_env.scenarios import Scenario
-from ccbf_env.shield import FLAT_CODES
+from ccbf_env.shield import FLAT_CODES, flat_code
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -161,6 +161,8 @@ class EpisodeRecord:
     u_nominal, u_applied, corrections : (T, N, 2) commands [N]; applied = nominal - correction.
     certified, converged, fallback : (T, N) bool, per robot and step: the certificate holds,
         the negotiation ended before the round cap, a fallback stage was used.
+    fallback_kind : (T, N) int, which fallback stage: its code in ``FLAT_CODES["fallback"]``
+        (0 for none).
     rounds, rounds_checked : (T,) int, the largest certificate ``rounds`` and
         ``rounds_checked`` over the robots.
     requests, compromises : (T,) int, requests sent and compromises made, summed over robots.
@@ -187,6 +189,7 @@ class EpisodeRecord:
     certified: BoolArray
     converged: BoolArray
     fallback: BoolArray
+    fallback_kind: IntArray
     rounds: IntArray
     rounds_checked: IntArray
     requests: IntArray
@@ -252,6 +255,8 @@ def run_episode(env: Any, policy: AnyPolicy, seed: int | None = None,
         certified=per_robot("certified"), converged=per_robot("converged"),
         fallback=np.asarray([[c["fallback"] is not None for c in cs] for cs in certificates],
                             dtype=bool).reshape(-1, n),
+        fallback_kind=np.asarray([[flat_code("fallback", c["fallback"]) for c in cs]
+                                  for cs in certificates], dtype=np.int64).reshape(-1, n),
         rounds=largest("rounds"), rounds_checked=largest("rounds_checked"),
         requests=summed("requests_sent"), compromises=summed("compromises"),
         messages_sent=summed("messages_sent"), messages_lost=summed("messages_lost"),
@@ -343,6 +348,7 @@ def run_episodes(core: FormationBatch, policies: Sequence[AnyPolicy],
         columns["certified"].append(certs.certified.copy())
         columns["converged"].append(certs.converged.copy())
         columns["fallback"].append(certs.fallback > 0)  # code 0: None; UNKNOWN_CODE reads None
+        columns["fallback_kind"].append(certs.fallback.copy())
         for name in ("rounds", "rounds_checked"):
             columns[name].append(certs.arrays[name].max(axis=1))
         for name, key in (("requests", "requests_sent"), ("compromises", "compromises"),
@@ -375,7 +381,7 @@ def run_episodes(core: FormationBatch, policies: Sequence[AnyPolicy],
             positions=np.array(stacked["positions"][:steps + 1, k], dtype=np.float64),
             u_nominal=u_nominal, u_applied=u_applied, corrections=u_nominal - u_applied,
             certified=take("certified", bool), converged=take("converged", bool),
-            fallback=take("fallback", bool),
+            fallback=take("fallback", bool), fallback_kind=take("fallback_kind", np.int64),
             rounds=take("rounds", np.int64), rounds_checked=take("rounds_checked", np.int64),
             requests=take("requests", np.int64), compromises=take("compromises", np.int64),
             messages_sent=take("messages_sent", np.int64),
@@ -394,6 +400,7 @@ def run_episodes(core: FormationBatch, policies: Sequence[AnyPolicy],
 
 
 _BATCH_COLUMNS = ("positions", "u_nominal", "u_applied", "certified", "converged", "fallback",
+                  "fallback_kind",
                   "rounds", "rounds_checked", "requests", "compromises", "messages_sent",
                   "messages_lost", "termination", "contacts", "rewards", "shield_ms", "step_ms")
 

@@ -52,7 +52,7 @@ from numpy.typing import NDArray
 
 from ccbf_env.cbf.centralized import centralized_commands
 from ccbf_env.cbf.config import PRESETS, ShieldConfig
-from ccbf_env.cbf.constraints import BatchRows, ConstraintBuilder, StepProblems
+from ccbf_env.cbf.constraints import STATE_FAILURES, BatchRows, ConstraintBuilder, StepProblems
 from ccbf_env.cbf.distributed import WarmStart, distributed_commands
 from ccbf_env.cbf.negotiation import FinalCommand, negotiate
 from ccbf_env.cbf.params import FormationSetting
@@ -73,11 +73,22 @@ class Certificate:
     Attributes
     ----------
     mode : the shield mode that produced it.
-    certified : converged, the final QP was feasible with every constraint (no fallback), and
-        every neighbour that committed to this agent kept its commitment. With the default
+    certified : the agent's state lies in the set its rows keep invariant, and its command
+        keeps every row (docs/math.md §11.3): it is outside every sensed safety distance, it
+        can stop short of every sensed obstacle and robot at its braking budget
+        (``ShieldConfig.braking_budget``; against a robot, at the two robots' summed budgets),
+        it is inside the first-order set (phi1 >= 0) of every sensed object, each within
+        1e-3 m; the iteration settled (converged, or an accepted distributed round), the final
+        QP was feasible with every constraint (no fallback), and every neighbour that
+        committed to this agent kept its commitment. With the default
         ``retain_share_row=False`` the second-order rows hold at the agent's capability point
         u_i*, not necessarily at the command applied (docs/math.md §3.3); the first-order rows and
         the box always hold at the applied command.
+    failure : why it is not certified (None when it is): ``"inside_safety_distance"``,
+        ``"cannot_stop"`` or ``"first_order_set"`` (the state test, reported first), else
+        ``"fallback"`` (no command kept every row), ``"unsettled"`` (the iteration did not
+        settle), ``"neighbor"`` (a neighbour could not keep its commitment, or nobody could
+        help), or ``"unfiltered"`` (mode ``"none"``). ``message`` names the object and value.
     converged : the negotiation ended with no deficit left (always True without one).
     termination : how the negotiation ended: ``"converged"``, ``"stalled"`` (a fixed point
         with a deficit left: no round could change anything) or ``"round_cap"``.
@@ -108,6 +119,7 @@ class Certificate:
 
     mode: str
     certified: bool = True
+    failure: str | None = None
     converged: bool = True
     termination: str = "converged"
     feasible: bool = True
@@ -132,7 +144,7 @@ class Certificate:
     def to_dict(self) -> dict[str, Any]:
         """Plain-Python form for infos and JSON (the correction as a float64 array)."""
         return {
-            "mode": self.mode, "certified": bool(self.certified),
+            "mode": self.mode, "certified": bool(self.certified), "failure": self.failure,
             "converged": bool(self.converged), "termination": self.termination,
             "feasible": bool(self.feasible),
             "rounds": int(self.rounds), "rounds_checked": int(self.rounds_checked),
@@ -228,6 +240,7 @@ FLAT_CODES: dict[str, tuple[str | None, ...]] = {
     "termination": ("converged", "stalled", "round_cap", "none"),
     "fallback": (None, "drop_neighbor_constraints", "drop_second_order", "box_only",
                  "least_violation"),
+    "failure": (None, "fallback", "unsettled", "neighbor", "unfiltered", *STATE_FAILURES),
 }
 UNKNOWN_CODE = -1
 #: Certificate numbers that may be None; flat infos give 0.0 there and say which in
@@ -239,10 +252,12 @@ _FLAGS = ("certified", "converged", "feasible")
 _COUNTS = ("rounds", "rounds_checked", "messages", "requests_sent", "requests_received",
            "compromises", "n_constraints", "messages_sent", "messages_lost", "iterations")
 _BOOL_FIELDS = (*_FLAGS, *(f"has_{name}" for name in FLAT_OPTIONAL))
-_INT_FIELDS = (*_COUNTS, "termination", "fallback")
+_INT_FIELDS = (*_COUNTS, "termination", "fallback", "failure")
 
 
-def _code(field_name: str, value: str | None) -> int:
+def flat_code(field_name: str, value: str | None) -> int:
+    """The :data:`FLAT_CODES` code of a certificate's string field value (UNKNOWN_CODE if it
+    has none)."""
     codes = FLAT_CODES[field_name]
     return codes.index(value) if value in codes else UNKNOWN_CODE
 
@@ -277,7 +292,8 @@ class CertificateArrays:
         out = cls("none", shape)
         bools, ints, _ = out._blocks
         bools[: len(_FLAGS)] = False
-        ints[_INT_FIELDS.index("termination")] = _code("termination", "none")
+        ints[_INT_FIELDS.index("termination")] = flat_code("termination", "none")
+        ints[_INT_FIELDS.index("failure")] = flat_code("failure", "unfiltered")
         return out
 
     def copy(self) -> CertificateArrays:
@@ -312,7 +328,7 @@ class CertificateArrays:
         a = self.arrays
         converged = outcome.termination == "converged"
         a["converged"][k] = converged
-        a["termination"][k] = _code("termination", outcome.termination)
+        a["termination"][k] = flat_code("termination", outcome.termination)
         a["rounds"][k], a["rounds_checked"][k] = outcome.rounds, outcome.rounds_checked
         for i, cmd in enumerate(outcome.commands):
             reason = outcome.uncertified.get(i, "")
@@ -330,10 +346,12 @@ class CertificateArrays:
         ``reason`` why it cannot be certified (empty: none); ``settled``: the mode's
         iteration ended in a way that lets a safe command certify."""
         a = self.arrays
-        safe = cmd.feasible and cmd.fallback is None and not reason
-        a["certified"][k, i] = safe and settled
+        failure = ("fallback" if not cmd.feasible or cmd.fallback is not None else
+                   "neighbor" if reason else None if settled else "unsettled")
+        a["certified"][k, i] = failure is None
+        a["failure"][k, i] = flat_code("failure", failure)
         a["feasible"][k, i] = cmd.feasible
-        a["fallback"][k, i] = _code("fallback", cmd.fallback)
+        a["fallback"][k, i] = flat_code("fallback", cmd.fallback)
         a["correction"][k, i] = mass * cmd.u
         text = cmd.solver_message or reason
         if text:
@@ -347,8 +365,8 @@ class CertificateArrays:
         for i, cert in enumerate(certificates):
             for name in (*_FLAGS, *_COUNTS):
                 a[name][0, i] = getattr(cert, name)
-            for name in ("termination", "fallback"):
-                code = a[name][0, i] = _code(name, getattr(cert, name))
+            for name in ("termination", "fallback", "failure"):
+                code = a[name][0, i] = flat_code(name, getattr(cert, name))
                 if code == UNKNOWN_CODE:  # a custom shield's own word: kept for dicts()
                     out.custom_text[(name, 0, i)] = getattr(cert, name)
             for name in FLAT_OPTIONAL:
@@ -388,17 +406,20 @@ class CertificateArrays:
         name them (``message`` left out; ``mode`` its code, one per robot)."""
         out = {f"certificate_{name}": value for name, value in self.arrays.items()}
         out["certificate_mode"] = np.full(self.arrays["certified"].shape,
-                                          _code("mode", self.mode), np.int64)
+                                          flat_code("mode", self.mode), np.int64)
         return out
 
 
 CERTIFICATE_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(Certificate))
 # CertificateArrays.arrays: every block's rows in order, then the correction.
 _ARRAY_FIELDS = (*_BOOL_FIELDS, *_INT_FIELDS, *FLAT_OPTIONAL, "correction")
-_CAPPED, _STALLED = (_code("termination", t) for t in ("round_cap", "stalled"))
+_CAPPED, _STALLED = (flat_code("termination", t) for t in ("round_cap", "stalled"))
+# BatchRows.state_failures' codes (1, 2, ...) -> the certificate's failure codes (0 unused).
+_STATE_CODE = np.array([0, *(flat_code("failure", name) for name in STATE_FAILURES)], np.int64)
 # CertificateArrays.dicts reads one robot's blocks as one row: these fields in this order.
 _ROW_FIELDS = ("mode", *_BOOL_FIELDS, *_INT_FIELDS, *FLAT_OPTIONAL, "correction", "message")
-_ROW_CODES = tuple((name, _ROW_FIELDS.index(name)) for name in ("termination", "fallback"))
+_ROW_CODES = tuple((name, _ROW_FIELDS.index(name))
+                   for name in ("termination", "fallback", "failure"))
 _ROW_OPTIONAL = tuple((_ROW_FIELDS.index(name), _ROW_FIELDS.index(f"has_{name}"))
                       for name in FLAT_OPTIONAL)
 _pick_fields = itemgetter(*(_ROW_FIELDS.index(name) for name in CERTIFICATE_FIELDS))
@@ -580,12 +601,33 @@ class ShieldBatch:
         certs.arrays["has_min_h"][:] = has_rows
         certs.arrays["min_h"][:] = np.where(has_rows, rows.min_h, 0.0)
         self._solve(rows, certs, active)
+        self._check_states(rows, certs, active)
         solved = time.perf_counter()
         self._count(certs, active, warn_skip + 2)
         corrections = certs.arrays["correction"]
         timings = {"rows": built - start, "solve": solved - built,
                    "total": time.perf_counter() - start}
         return BatchShieldOutput(W - corrections, corrections.copy(), certs, timings)
+
+    @staticmethod
+    def _check_states(rows: BatchRows, certs: CertificateArrays,
+                      active: NDArray[np.bool_] | None) -> None:
+        """Uncertify every robot whose state lies outside a set its rows keep invariant
+        (:meth:`BatchRows.state_failures`); that failure is the one reported."""
+        codes, messages = rows.state_failures()
+        if not messages:
+            return
+        a, n = certs.arrays, codes.shape[1]
+        if active is not None:
+            codes[~active] = 0
+            messages = {g: text for g, text in messages.items() if active[g // n]}
+        failing = codes > 0
+        a["certified"][failing] = False
+        a["failure"][failing] = _STATE_CODE[codes[failing]]
+        for g, text in messages.items():
+            key = (g // n, g % n)
+            earlier = certs.messages_text.get(key)
+            certs.messages_text[key] = text if earlier is None else f"{text}; {earlier}"
 
     def _solve(self, rows: BatchRows, certs: CertificateArrays,
                active: NDArray[np.bool_] | None) -> None:
@@ -681,8 +723,9 @@ class ShieldBatch:
                 stats["warnings"] = 1
                 i = int(np.argmin(a["certified"][k]))
                 c = certs.dicts(k)[i]
-                reason = (f"fallback {c['fallback']!r}" if c["fallback"] else
-                          f"negotiation ended: {c['termination']}")
+                reason = (f"fallback {c['fallback']!r}" if c["failure"] == "fallback" else
+                          f"negotiation ended: {c['termination']}"
+                          if c["failure"] == "unsettled" else c["failure"])
                 where = f"formation {k}: " if self.n_formations > 1 else ""
                 warnings.warn(ShieldWarning(
                     f"{where}{self.mode} shield could not certify agent_{i} at step "

@@ -20,13 +20,15 @@ from typing import Any
 import numpy as np
 
 from ccbf_env.errors import DependencyNotInstalled
+from ccbf_env.metrics import FALLBACK_KINDS
 from ccbf_env.plotting import new_figure, require_matplotlib
 from ccbf_env.shield import SHIELD_MODES
 
 RATES = {"safe_rate": "safe", "finish_rate": "finished", "success_rate": "success"}
 NUMERIC = ("contacts", "min_distance_margin", "formation_error", "intervention",
            "certified_fraction", "rounds_mean", "ms_per_step", "steps", "violation_steps",
-           "fallback_steps", "requests", "compromises", "capped_steps", "stalled_steps")
+           "fallback_steps", "fallback_share", *(f"fallback_{kind}" for kind in FALLBACK_KINDS),
+           "requests", "compromises", "capped_steps", "stalled_steps")
 GROUP_KEYS = ("scenario", "shield", "policy")
 SHIELD_COLOURS = {"none": "0.45", "independent": "tab:orange", "centralized": "tab:green",
                   "collaborative": "tab:red", "distributed": "tab:blue"}

@@ -38,6 +38,8 @@ def two_robot_record(**changes: object) -> EpisodeRecord:
         certified=np.array([[True, True], [True, False], [False, False]]),
         converged=np.array([[True, True], [False, True], [True, True]]),
         fallback=np.array([[False, False], [False, True], [True, True]]),
+        # least_violation twice, drop_second_order once (FLAT_CODES["fallback"])
+        fallback_kind=np.array([[0, 0], [0, 4], [2, 4]]),
         rounds=np.array([0, 3, 1]), rounds_checked=np.array([1, 4, 2]),
         requests=np.array([0, 2, 0]),
         compromises=np.array([0, 1, 0]), messages_sent=np.array([0, 4, 0]),

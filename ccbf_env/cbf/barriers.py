@@ -22,6 +22,10 @@ beta = alpha1 + alpha2 and A_ij = scale * a_ij (scale tau or 1/tau, §8.5).
 Braking rows (docs/math.md §10) are first-order CBF rows on a barrier that already holds the
 stopping distance under a braking budget a_b, so they see the force bound that the chain above
 ignores: h_b = dist - r - s(dist')^2 / (2 a_b), s = softplus(-dist'), row h_b' + alpha_b h_b >= 0.
+Pair braking rows (docs/math.md §11) do the same for two robots that both brake: the barrier of
+Wang, Ames & Egerstedt (IEEE T-RO 2017), h_p = sqrt(2 A (dist - r)) + e.w, its row split between
+the two robots in proportion to their budgets. :func:`stopping_margins` is the certificate's
+test that a robot can still stop short of what it senses (docs/math.md §11.3).
 """
 
 from __future__ import annotations
@@ -240,3 +244,61 @@ def braking_rows(d: FloatArray, v: FloatArray, a_bar: FloatArray, r: FloatArray,
     curvature = np.where(apart, (_dot(v, v) - c * c) / safe_dist, 0.0)
     rhs = c + gain * (curvature + _dot(n, a_bar)) + alpha_b * h_b
     return BrakingTerms(h_b, gain[:, None] * n, rhs)
+
+
+# Smallest gap dist - r [m] that the pair barrier's square root sees: below it (the pair is at or
+# inside its safety distance) the row is that of this gap, finite, and asks for separation.
+PAIR_MIN_GAP = 1e-6
+
+
+def pair_braking_rows(d: FloatArray, w: FloatArray, a_bar: FloatArray, r: FloatArray,
+                      a_own: FloatArray, a_other: FloatArray, alpha_b: float) -> BrakingTerms:
+    """Robot i's share of the pair braking row against robot k (docs/math.md §11).
+
+    Parameters
+    ----------
+    d : (R, 2) p_i - p_k.
+    w : (R, 2) v_i - v_k.
+    a_bar : (R, 2) robot i's own drift acceleration (formation + nominal; applied = a_bar - u).
+    r : (R,) the pair's safety distance (plus the shield's margin) [m].
+    a_own, a_other : (R,) the braking budgets a_i, a_k [m/s^2], > 0.
+    alpha_b : class-K gain of the row [1/s].
+
+    Notes
+    -----
+    With D = |d|, e = d / D, z = max(D - r, PAIR_MIN_GAP), A = a_i + a_k and c = e.w (c < 0
+    closing):
+
+        h_p   = sqrt(2 A z) + c
+        slack = A c / sqrt(2 A z) + (|w|^2 - c^2) / D + alpha_b h_p
+        pair  : e.(u_i - u_k) <= slack + e.(a_bar_i - a_bar_k)     (h_p' + alpha_b h_p >= 0)
+        share : e.u_i <= (a_i / A) slack + e.a_bar_i.
+
+    Robot k's share, built from its own side (d -> -d, w -> -w), has the same slack; the two
+    shares sum to the pair row, and each needs only its own drift. ``h`` is h_p [m/s].
+    """
+    dist = np.sqrt(_dot(d, d))
+    apart = dist > 1e-12
+    safe_dist = np.where(apart, dist, 1.0)
+    e = np.where(apart[:, None], d / safe_dist[:, None], 0.0)
+    c = _dot(e, w)
+    total = a_own + a_other
+    root = np.sqrt(2.0 * total * np.maximum(dist - r, PAIR_MIN_GAP))
+    h_p = root + c
+    tangential = np.where(apart, (_dot(w, w) - c * c) / safe_dist, 0.0)
+    slack = total * c / root + tangential + alpha_b * h_p
+    return BrakingTerms(h_p, e, a_own / total * slack + _dot(e, a_bar))
+
+
+def stopping_margins(d: FloatArray, w: FloatArray, r: FloatArray,
+                     budget: FloatArray) -> FloatArray:
+    """(R,) gap left when braking at ``budget`` [m/s^2] from now: D - r - c^2 / (2 budget), with
+    D = |d|, c = max(0, -d.w / D) the closing speed [m/s]; negative when the object is reached
+    before the speed along d is gone (docs/math.md §11.3).
+
+    ``d`` is p_i minus the sensed object's position, ``w`` the relative velocity, ``budget`` the
+    braking the pair can count on (a_i for a static obstacle, a_i + a_k for robots i and k).
+    """
+    dist = np.sqrt(_dot(d, d))
+    closing = np.maximum(0.0, -_dot(d, w) / np.where(dist > 1e-12, dist, 1.0))
+    return dist - r - closing * closing / (2.0 * budget)

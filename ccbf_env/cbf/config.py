@@ -15,6 +15,11 @@ from typing import Any, Literal
 from ccbf_env.errors import ConfigError
 
 SOLVERS = ("daqp", "qpsolvers-daqp", "quadprog", "piqp")
+#: Largest ``safety_margin`` [m]: beyond it every row is violated from the start, and the shield
+#: would reduce to clipping without saying so.
+MAX_SAFETY_MARGIN = 100.0
+#: Largest round cap of the negotiation and of ADMM: each round stores every robot's messages.
+MAX_ROUNDS = 10_000
 
 
 def _is_number(value: Any) -> bool:
@@ -73,9 +78,18 @@ class ShieldConfig:
         mode keeps hard (docs/math.md §10): the robot keeps its stopping distance under the
         budget ``braking_budget * u_max / m_i``, so the force bound is seen before the
         high-order rows become infeasible. Needs no communication. Default off.
-    braking_alpha : class-K gain alpha_b of the braking and formation stop rows [1/s], > 0.
+    pair_braking_rows : add one pair braking row per (robot, sensed robot) to the rows every
+        mode keeps hard (docs/math.md §11): both robots keep their relative stopping distance
+        under their summed budgets. The independent, collaborative and distributed modes split
+        each pair's row between its two robots in proportion to their budgets (each share
+        needs only the robot's own drift); the centralized mode keeps the pair's row whole,
+        with both corrections as variables. Default off.
+    braking_alpha : class-K gain alpha_b of the braking, pair braking and formation stop rows
+        [1/s], > 0.
     braking_budget : share of the authority u_max / m_i that the barrier may spend on braking,
-        in (0, 1]; the rest is left to the springs' pull.
+        in (0, 1]; the rest is left to the springs' pull. The certificate also tests, in every
+        mode, that each robot can stop short of what it senses at this budget (docs/math.md
+        §11.3).
     formation_stop_row : add a joint row per (robot, sensed static obstacle) that brakes the
         formation's centre of mass before the robot reaches the obstacle (docs/math.md §10).
         Meant for geometry the formation cannot pass (it stops the formation there, and can stop
@@ -106,6 +120,7 @@ class ShieldConfig:
     admm_tightening: float = 1e-5
     admm_tolerance: float = 1e-4
     braking_rows: bool = False
+    pair_braking_rows: bool = False
     braking_alpha: float = 2.0
     braking_budget: float = 0.5
     formation_stop_row: bool = False
@@ -130,22 +145,25 @@ class ShieldConfig:
             if backend not in qpsolvers.available_solvers:
                 raise ConfigError(f"solver {self.solver!r} is not installed (pip install "
                                   f"{backend}); installed: {qpsolvers.available_solvers}")
-        if not (self.safety_margin >= 0):
-            raise ConfigError(f"safety_margin must be >= 0, got {self.safety_margin!r}")
+        if not (_is_number(self.safety_margin) and 0 <= self.safety_margin <= MAX_SAFETY_MARGIN):
+            raise ConfigError(f"safety_margin must be a number in [0, {MAX_SAFETY_MARGIN:g}] m, "
+                              f"got {self.safety_margin!r}")
         if not (0.0 <= self.message_loss < 1.0):
             raise ConfigError(f"message_loss must be in [0, 1), got {self.message_loss!r}")
         if not isinstance(self.message_delay, int) or self.message_delay < 0:
             raise ConfigError(f"message_delay must be an integer >= 0, got {self.message_delay!r}")
         for name, low in (("max_rounds", 1), ("admm_max_rounds", 1), ("admm_extra_rounds", 0)):
             value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
-                raise ConfigError(f"{name} must be an integer >= {low}, got {value!r}")
+            if (not isinstance(value, int) or isinstance(value, bool)
+                    or not low <= value <= MAX_ROUNDS):
+                raise ConfigError(f"{name} must be an integer in [{low}, {MAX_ROUNDS}], got "
+                                  f"{value!r}")
         for name, low, high in (("admm_rho", 1e-6, 1e6), ("admm_tightening", 0.0, 1e-2),
                                 ("admm_tolerance", 1e-12, 1.0)):
             value = getattr(self, name)
             if not (_is_number(value) and low <= value <= high):
                 raise ConfigError(f"{name} must be a number in [{low:g}, {high:g}], got {value!r}")
-        for name in ("braking_rows", "formation_stop_row"):
+        for name in ("braking_rows", "pair_braking_rows", "formation_stop_row"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if not (_is_number(self.braking_alpha) and 0 < self.braking_alpha < inf):

@@ -18,7 +18,14 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from ccbf_env.cbf.barriers import Gains, agent_rows, braking_rows, neighbor_effect
+from ccbf_env.cbf.barriers import (
+    Gains,
+    agent_rows,
+    braking_rows,
+    neighbor_effect,
+    pair_braking_rows,
+    stopping_margins,
+)
 from ccbf_env.cbf.config import ShieldConfig
 from ccbf_env.cbf.model import (
     edge_formation_acceleration,
@@ -47,6 +54,9 @@ class LocalProblem:
     neighbors : (n,) formation neighbours (they exchange messages with i).
     Gb, hb : (Kb, 2), (Kb,) braking rows Gb u <= hb, one per sensed static obstacle, in the
         order of the obstacle rows of G1 (empty unless ``ShieldConfig.braking_rows``).
+    Gp, hp : (Kp, 2), (Kp,) this robot's shares of the pair braking rows Gp u <= hp, one per
+        sensed robot, in the order of the robot rows of G1 (empty unless
+        ``ShieldConfig.pair_braking_rows``; docs/math.md §11).
     stop_G, stop_h : (Ks, N, 2), (Ks,) formation stop rows sum_j stop_G[:, j] u_j <= stop_h
         over every robot's correction, one per sensed static obstacle (empty unless
         ``ShieldConfig.formation_stop_row``); only the joint modes can enforce them.
@@ -71,6 +81,8 @@ class LocalProblem:
     _exact: FloatArray = field(repr=False)
     Gb: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))
     hb: FloatArray = field(default_factory=lambda: np.zeros(0))
+    Gp: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))
+    hp: FloatArray = field(default_factory=lambda: np.zeros(0))
     stop_G: FloatArray = field(default_factory=lambda: np.zeros((0, 0, 2)))
     stop_h: FloatArray = field(default_factory=lambda: np.zeros(0))
     zero_admissible: bool = False
@@ -83,8 +95,8 @@ class LocalProblem:
 
     @property
     def own_G(self) -> FloatArray:
-        """Rows on u_i alone that every mode keeps hard: the first-order rows, then the
-        braking rows."""
+        """Rows on u_i alone that every mode keeps hard: the first-order rows, the braking
+        rows, then the shares of the pair braking rows."""
         return self._own_rows()[0]
 
     @property
@@ -94,8 +106,13 @@ class LocalProblem:
 
     def _own_rows(self) -> tuple[FloatArray, FloatArray]:
         if self._own is None:
-            self._own = own_rows(self.G1, self.h1, self.Gb, self.hb)
+            self._own = own_rows(self.G1, self.h1, self.Gb, self.hb, self.Gp, self.hp)
         return self._own
+
+    @property
+    def pair_others(self) -> NDArray[np.int64]:
+        """(Kp,) the robot of each row of :attr:`Gp` (its sensed robots, in row order)."""
+        return -self.labels[self.labels < 0] - 1 if self.hp.size else np.zeros(0, np.int64)
 
     @property
     def A(self) -> FloatArray:
@@ -124,12 +141,16 @@ class LocalProblem:
         return self.A[:, col, :]
 
 
-def own_rows(G1: FloatArray, h1: FloatArray, Gb: FloatArray,
-             hb: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """The rows every mode keeps hard on one robot: first-order rows, then braking rows."""
-    if hb.size == 0:
+def own_rows(G1: FloatArray, h1: FloatArray, Gb: FloatArray, hb: FloatArray,
+             Gp: FloatArray | None = None,
+             hp: FloatArray | None = None) -> tuple[FloatArray, FloatArray]:
+    """The rows every mode keeps hard on one robot: first-order rows, braking rows, then its
+    shares of the pair braking rows."""
+    extra = [(G, h) for G, h in ((Gb, hb), (Gp, hp)) if h is not None and h.size]
+    if not extra:
         return G1, h1
-    return np.vstack([G1, Gb]), np.concatenate([h1, hb])
+    return (np.vstack([G1, *(G for G, _ in extra)]),
+            np.concatenate([h1, *(h for _, h in extra)]))
 
 
 def correction_box(u_nominal: FloatArray, a_bar: FloatArray, model: FormationModel,
@@ -168,6 +189,8 @@ class StepProblems:
         self._builder = builder
         self._bounds = bounds
         self._obstacle_bounds = obstacle_bounds
+        # Each robot's rows are its obstacles, then its robots: the robot rows start here.
+        self._pair_bounds = bounds - obstacle_bounds
         self._arrays = arrays
         self._S_edges = S_edges
         self.lb, self.ub = lb, ub
@@ -188,6 +211,9 @@ class StepProblems:
             extra = {}
             if "hb" in a:
                 extra.update(Gb=a["Gb"][o], hb=a["hb"][o])
+            if "hp" in a:
+                pr = slice(self._pair_bounds[i], self._pair_bounds[i + 1])
+                extra.update(Gp=a["Gp"][pr], hp=a["hp"][pr])
             if "stop_h" in a:
                 # A row on the mass-weighted mean correction is a row on every u_j, by m_j / M.
                 extra.update(stop_G=a["stop_G"][o, None, :] * b.mass_share[None, :, None],
@@ -233,13 +259,15 @@ class BatchRows:
         n_rows = bounds[1:] - bounds[:-1]
         owner = pairs.rows  # each row's robot (the rows are sorted by robot)
         self._owner, self._obstacle_owner = owner, pairs.obstacle_owner
+        self._pair_owner, self._pair_bounds = pairs.pair_owner, bounds - pairs.obstacle_bounds
+        self._labels, self._alpha0 = pairs.labels, builder.gains.alpha0
         self._zero_within: dict[tuple[float, bool], NDArray[np.bool_]] = {}
         box_ok = (lb <= 0.0).all(axis=1) & (ub >= 0.0).all(axis=1)
         violated = np.bincount(owner, arrays["h1"] < 0.0, robots)
-        for key in ("hb", "stop_h"):
+        for key, key_owner in (("hb", pairs.obstacle_owner), ("stop_h", pairs.obstacle_owner),
+                               ("hp", pairs.pair_owner)):
             if key in arrays:
-                violated = violated + np.bincount(pairs.obstacle_owner, arrays[key] < 0.0,
-                                                  robots)
+                violated = violated + np.bincount(key_owner, arrays[key] < 0.0, robots)
         zero_admissible = box_ok & (violated == 0)
         q_nonnegative = np.bincount(owner, arrays["q"] < 0.0, robots) == 0
         # Segment minima; the appended inf closes the last segment and fills empty ones.
@@ -254,10 +282,11 @@ class BatchRows:
     def own_rows(self, g: int) -> tuple[FloatArray, FloatArray]:
         """Robot g's (global index ``k * N + i``) :attr:`LocalProblem.own_G` and ``own_h``."""
         a, s = self._arrays, slice(self._bounds[g], self._bounds[g + 1])
-        if "hb" not in a:
-            return a["G1"][s], a["h1"][s]
         o = slice(self._obstacle_bounds[g], self._obstacle_bounds[g + 1])
-        return own_rows(a["G1"][s], a["h1"][s], a["Gb"][o], a["hb"][o])
+        pr = slice(self._pair_bounds[g], self._pair_bounds[g + 1])
+        Gb, hb = (a["Gb"][o], a["hb"][o]) if "hb" in a else (_NO_G, _NO_H)
+        Gp, hp = (a["Gp"][pr], a["hp"][pr]) if "hp" in a else (_NO_G, _NO_H)
+        return own_rows(a["G1"][s], a["h1"][s], Gb, hb, Gp, hp)
 
     def capability_rows(self, g: int) -> tuple[FloatArray, FloatArray]:
         """Robot g's second-order rows (B, q) of :class:`LocalProblem`."""
@@ -282,13 +311,41 @@ class BatchRows:
             return self._zero_within[key]
         ok = ((0.0 >= self.lb - tol).all(axis=1) & (0.0 <= self.ub + tol).all(axis=1))
         if with_own_rows:
-            for rhs, owner in (("h1", self._owner), ("hb", self._obstacle_owner)):
+            for rhs, owner in (("h1", self._owner), ("hb", self._obstacle_owner),
+                               ("hp", self._pair_owner)):
                 if rhs in self._arrays:
                     h = self._arrays[rhs]
                     broken = ~(0.0 <= h + tol * (1.0 + np.abs(h)))
                     ok &= np.bincount(owner, broken, ok.size) == 0
         self._zero_within[key] = ok = ok.reshape(self.zero_admissible.shape)
         return ok
+
+    def state_failures(self) -> tuple[NDArray[np.int64], dict[int, str]]:
+        """Which robots' states lie outside the set their rows keep invariant (docs/math.md
+        §11.3), within :data:`SET_TOLERANCE`.
+
+        Returns (K, N) codes, 0 for a robot inside every set, else the first condition it
+        breaks in :data:`STATE_FAILURES` order (index + 1), and a message per failing robot
+        (global index ``k * N + i``) that names the sensed object and the value.
+        """
+        a, tol = self._arrays, SET_TOLERANCE
+        first_order = a["phi1"] / (2.0 * np.maximum(a["gap"] + a["r"], 1e-12))
+        broken = np.stack([a["gap"] < -tol, a["margin"] < -tol,
+                           first_order < -self._alpha0 * tol])
+        row_code = np.where(broken.any(axis=0), np.argmax(broken, axis=0) + 1, _NO_FAILURE)
+        # Per robot the first condition in priority order: segment minima (inf closes).
+        minima = np.minimum.reduceat(np.concatenate([row_code, [_NO_FAILURE]]),
+                                     self._bounds[:-1])
+        codes = np.where((self.n_rows.ravel() > 0) & (minima < _NO_FAILURE), minima, 0)
+        messages = {}
+        for g in np.flatnonzero(codes).tolist():
+            s = slice(self._bounds[g], self._bounds[g + 1])
+            at = s.start + int(np.argmax(row_code[s] == codes[g]))
+            label = int(self._labels[at])
+            thing = f"obstacle {label}" if label >= 0 else f"agent_{-label - 1}"
+            value = (a["gap"], a["margin"], first_order)[codes[g] - 1][at]
+            messages[g] = STATE_MESSAGES[codes[g] - 1].format(thing=thing, value=value)
+        return codes.reshape(self.n_rows.shape), messages
 
     def formation(self, k: int) -> StepProblems:
         """Formation k's :class:`StepProblems` (views into the batch's arrays)."""
@@ -297,7 +354,9 @@ class BatchRows:
         first, last = k * n, (k + 1) * n
         rows = slice(self._bounds[first], self._bounds[last])
         obstacle_rows = slice(self._obstacle_bounds[first], self._obstacle_bounds[last])
-        arrays = {key: value[obstacle_rows if key in OBSTACLE_ROW_KEYS else rows]
+        pair_rows = slice(self._pair_bounds[first], self._pair_bounds[last])
+        arrays = {key: value[obstacle_rows if key in OBSTACLE_ROW_KEYS else
+                             pair_rows if key in PAIR_ROW_KEYS else rows]
                   for key, value in self._arrays.items()}
         return StepProblems(
             b, self._bounds[first:last + 1] - rows.start, arrays, self.lb[first:last],
@@ -308,7 +367,24 @@ class BatchRows:
 
 #: Row arrays with one entry per sensed static obstacle (the others have one per sensed object).
 OBSTACLE_ROW_KEYS = frozenset({"Gb", "hb", "stop_G", "stop_h"})
+#: Row arrays with one entry per sensed robot.
+PAIR_ROW_KEYS = frozenset({"Gp", "hp"})
 _INF = np.array([np.inf])
+_NO_G, _NO_H = np.zeros((0, 2)), np.zeros(0)
+#: Distance [m] by which a state may sit outside a set and still count as inside it: the
+#: semi-implicit Euler physics overshoots a boundary the rows hold in continuous time by far
+#: less; the shield's ``safety_margin`` (5 mm by default) lies beyond it.
+SET_TOLERANCE = 1e-3
+#: The state conditions a certificate checks, in the order a failure is reported:
+#: inside the safety distance (gap < 0), unable to stop in time at the braking budget
+#: (stopping margin < 0), outside the first-order set (phi1 < 0, scaled to a speed).
+STATE_FAILURES = ("inside_safety_distance", "cannot_stop", "first_order_set")
+STATE_MESSAGES = (
+    "{thing} is {value:.4g} m inside the safety distance",
+    "cannot stop short of {thing} at the braking budget (stopping margin {value:.4g} m)",
+    "outside the first-order set of {thing} (phi1 / 2|d| = {value:.4g} m/s)",
+)
+_NO_FAILURE = len(STATE_FAILURES) + 1
 
 
 class _PairIndex:
@@ -328,6 +404,8 @@ class _PairIndex:
         self.obstacle = np.nonzero(~self.robot)[0]
         self.obstacle_owner = rows[self.obstacle]
         self.obstacle_bounds = np.searchsorted(self.obstacle_owner, np.arange(bounds.size))
+        self.pair = np.nonzero(self.robot)[0]
+        self.pair_owner, self.pair_other = rows[self.pair], self.other[self.pair]
         self.b_over_m, self.inv_m = st.b_over_m[rows], st.inv_m[rows]
         self.object_r, self.labels = builder.object_r[cols], builder.labels[cols]
 
@@ -483,8 +561,22 @@ class ConstraintBuilder:
         terms, exact = agent_rows(d, Vf.take(rows, axis=0), v_k, a_bar.take(rows, axis=0),
                                   a_bar_k, SV.take(rows, axis=0), pairs.b_over_m, pairs.inv_m,
                                   pairs.object_r, self.gains)
+        # The certificate's state test (docs/math.md §11.3): the gap, and the gap left after
+        # braking at the budget (the pair's summed budgets against a robot).
+        v_i = Vf.take(rows, axis=0)
+        budget = st.braking_budget.take(rows) + np.where(
+            robot, st.braking_budget.take(other), 0.0)
+        gap = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) - pairs.object_r
         arrays = {"h": terms.h, "G1": terms.G1, "h1": terms.h1, "B": terms.B, "q": terms.q,
-                  "d": d, "labels": pairs.labels, "exact": exact}
+                  "d": d, "labels": pairs.labels, "exact": exact, "phi1": terms.phi1,
+                  "r": pairs.object_r, "gap": gap,
+                  "margin": stopping_margins(d, v_i - v_k, pairs.object_r, budget)}
+        if self.config.pair_braking_rows:
+            at, owners, others = pairs.pair, pairs.pair_owner, pairs.pair_other
+            share = pair_braking_rows(d[at], Vf[owners] - Vf[others], a_bar[owners],
+                                      pairs.object_r[at], st.braking_budget[owners],
+                                      st.braking_budget[others], self.config.braking_alpha)
+            arrays.update(Gp=share.G, hp=share.rhs)
         # Braking and stop rows: static obstacles only (robots keep their reciprocal rows).
         # Pairs are sorted by robot, so the obstacle pairs stay grouped by robot too.
         obstacle = pairs.obstacle

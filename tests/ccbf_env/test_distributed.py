@@ -169,7 +169,7 @@ def test_stays_safe_under_message_loss_where_the_reliable_run_is():
 
 
 def test_a_robot_missing_a_request_does_not_confirm_the_round():
-    scen, u_nom, _ = needs_help_states(1, seed=4)[0]
+    scen, u_nom, _ = needs_help_states(1, seed=10)[0]
     step = ConstraintBuilder.from_setting(scen, ShieldConfig()).build(
         scen.initial_positions, scen.initial_velocities, u_nom)
     p = step.problem(0)

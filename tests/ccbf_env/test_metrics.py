@@ -66,6 +66,9 @@ def test_episode_metrics_on_a_known_contact_and_margin() -> None:
     assert row["certified_fraction"] == pytest.approx(3.0 / 6.0)
     assert row["rounds_mean"] == pytest.approx(4.0 / 3.0)
     assert (row["fallback_steps"], row["requests"], row["compromises"]) == (2, 2, 1)
+    assert row["fallback_share"] == 0.5
+    assert (row["fallback_least_violation"], row["fallback_drop_second_order"],
+            row["fallback_box_only"], row["fallback_drop_neighbor_constraints"]) == (2, 1, 0, 0)
     assert row["capped_steps"] == 1 and row["stalled_steps"] == 0
     assert row["ms_per_step"] == pytest.approx(2.0)
     assert row["env_ms_per_step"] == pytest.approx(3.0)

@@ -380,12 +380,14 @@ def test_a_bad_shield_setting_names_the_problem(change, match):
 
 def test_a_deficit_with_no_neighbour_to_ask_is_not_certified():
     # One robot rushing at an obstacle: its first-order rows hold, its capability does not
-    # (gamma* < 0), and it has nobody to ask for help.
+    # (gamma* < 0), and it has nobody to ask for help. At its whole authority it can still stop
+    # (at the default half it could not, and that failure would be reported first).
     scen = Scenario(name="alone", initial_positions=np.array([[-2.8, 0.0]]),
                     initial_velocities=np.array([[9.0, 0.0]]),
                     obstacles=np.array([[0.0, 0.0, 1.0]]), goal=None)
     with pytest.warns(ShieldWarning, match="no formation neighbour"):
-        cert = SafetyShield(scen, "collaborative").filter(
+        cert = SafetyShield(scen, "collaborative", ShieldConfig(braking_budget=1.0)).filter(
             scen.initial_positions, scen.initial_velocities, np.zeros((1, 2))).certificates[0]
     assert cert.feasible and cert.fallback is None and cert.gamma < 0
-    assert not cert.certified and cert.message == "a deficit and no formation neighbour to ask"
+    assert not cert.certified and cert.failure == "neighbor"
+    assert cert.message == "a deficit and no formation neighbour to ask"
