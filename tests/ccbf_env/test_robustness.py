@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import re
 import time
 import tracemalloc
@@ -113,6 +114,37 @@ def test_documented_ranges_are_the_validated_ones():
         assert f"| `{name}` | {low:g} | {high:g} | {unit} |" in text, name
         with pytest.raises(ConfigError, match=re.escape(f"{name} must be in [{low:g}, {high:g}]")):
             make_scenario("paper").replace(**{name: _beyond(name, high)})
+
+
+def _table_rows(text):
+    """(where, bad input) -> what it got, from the markdown table of bad inputs in ``text``,
+    with what varies between runs or machines blanked: object addresses and the diverged
+    state's digits."""
+    header = "| where | bad input | what it got |\n|---|---|---|\n"
+    table = text[text.index(header) + len(header):text.index("\nTried: ")]
+    rows = {}
+    for line in table.strip().splitlines():
+        where, name, got = line.strip("| ").split(" | ")
+        got = re.sub(r"0x[0-9a-f]+", "0x...", got)
+        rows[where, name] = re.sub(r"\(position .*", "(position ...", got)
+    return rows
+
+
+def test_the_bad_input_table_in_the_docs_is_what_the_script_gets():
+    """docs/robustness.md's table is the output of scripts/bad_input_table.py as the code
+    stands: a message that changes (the unknown-shield error listing 4 modes, then 5) must be
+    regenerated."""
+    root = Path(__file__).resolve().parents[2]
+    spec = importlib.util.spec_from_file_location("bad_input_table",
+                                                  root / "scripts" / "bad_input_table.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    got = _table_rows(script.table())
+    documented = _table_rows((root / "docs" / "robustness.md").read_text())
+    assert list(documented) == list(got)
+    machine = {("SafetyShield / ShieldConfig", "solver not installed (piqp)")}  # installed?
+    assert {key: documented[key] for key in got if key not in machine} == \
+        {key: got[key] for key in got if key not in machine}
 
 
 def _beyond(name, high):
