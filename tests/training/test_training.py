@@ -277,6 +277,20 @@ def test_seed_reproduces_the_first_rollout(sb3: Any) -> None:
     assert not np.array_equal(obs_a, obs_c)
 
 
+def test_sb3_refuses_make_vec_and_takes_its_own_make_vec_env(sb3: Any) -> None:
+    """What the README and docs/ecosystem.md tell SB3 users: gymnasium.make_vec's env is refused
+    (with a message about OpenAI Gym), SB3's make_vec_env over the same id works."""
+    import gymnasium
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+
+    kwargs = {"shield": "collaborative", "max_cycles": 50}
+    with pytest.raises(ValueError, match="not a Gymnasium environment.*OpenAI Gym"):
+        PPO("MlpPolicy", gymnasium.make_vec("ccbf_env/LeaderFormation-v0", num_envs=2, **kwargs))
+    venv = make_vec_env("ccbf_env/LeaderFormation-v0", n_envs=2, env_kwargs=kwargs)
+    assert PPO("MlpPolicy", venv, n_steps=16, batch_size=32).n_envs == 2
+
+
 # -- training runs -------------------------------------------------------------------------------
 def test_train_saves_reloads_and_evaluates(sb3: Any, tmp_path: Path) -> None:
     from training.train import evaluate_model, load_model, train
