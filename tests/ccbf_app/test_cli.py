@@ -15,6 +15,7 @@ import pytest
 
 from ccbf_app import cli, rollout
 from ccbf_env import ConfigError, make_scenario
+from ccbf_env.formation_v0 import parallel_env
 from policies import ConstantLeaderPolicy
 
 
@@ -127,23 +128,27 @@ def test_the_rollout_call_refuses_steps_below_one() -> None:
 
 
 def test_rollout_takes_the_demo_run_names_and_a_preset(
-        capsys: pytest.CaptureFixture[str]) -> None:
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
     """``--shield collaborative_input_aware`` (as ``ccbf demo``) is the collaborative shield
     started from the input_aware preset, as ``--shield-config input_aware`` makes it."""
+    shields: list[tuple[str, str | None]] = []
+
+    def env_spy(**kwargs: object) -> object:
+        shields.append((kwargs["shield"], kwargs["shield_config"]))
+        return parallel_env(**kwargs)
+
+    monkeypatch.setattr(rollout, "parallel_env", env_spy)
     assert cli.main(["rollout", "--shield", "collaborative_input_aware", "--steps", "5"]) == 0
+    assert cli.main(["rollout", "--shield", "collaborative", "--shield-config", "input_aware",
+                     "--steps", "5"]) == 0
     assert cli.main(["rollout", "--shield", "centralized", "--shield-config", "input_aware",
                      "--steps", "5"]) == 0
-    assert "shield centralized (input_aware preset): 5 steps" in capsys.readouterr().out
-    by_run = rollout.rollout(shield="collaborative_input_aware", steps=250)
-    by_preset = rollout.rollout(shield="collaborative", shield_config="input_aware", steps=250)
-    default = rollout.rollout(shield="collaborative", steps=250)
-    assert by_run["config"]["shield_config"] == by_preset["config"]["shield_config"] \
-        == "input_aware"
-    numbers = ("min_obstacle_margin_m", "min_robot_distance_m", "return")
-    assert [by_run[k] for k in numbers] == [by_preset[k] for k in numbers]
-    assert [by_run[k] for k in numbers] != [default[k] for k in numbers]  # the preset is used
-    assert "shield collaborative (input_aware preset):" in rollout.format_summary(by_preset)
-    assert "shield collaborative_input_aware:" in rollout.format_summary(by_run)
+    assert cli.main(["rollout", "--steps", "5"]) == 0
+    assert shields == [("collaborative", "input_aware"), ("collaborative", "input_aware"),
+                       ("centralized", "input_aware"), ("collaborative", None)]
+    out = capsys.readouterr().out
+    assert "shield collaborative_input_aware: 5 steps" in out
+    assert "shield centralized (input_aware preset): 5 steps" in out
 
 
 def test_the_readme_synopses_use_the_help_s_metavars() -> None:
