@@ -49,12 +49,13 @@ def integer(minimum: int) -> Callable[[str], int]:
     (``argument --seed: must be an integer >= 0, got -1``)."""
 
     def parse(text: str) -> int:
+        refusal = argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {text!r}")
         try:
             value = int(text)
         except ValueError:
-            value = None
-        if value is None or value < minimum:
-            raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {text!r}")
+            raise refusal from None
+        if value < minimum:
+            raise refusal
         return value
 
     return parse
