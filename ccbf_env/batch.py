@@ -16,6 +16,7 @@ docstring states them.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import Any, ClassVar
 
@@ -26,7 +27,7 @@ from numpy.typing import NDArray
 from ccbf_env.cbf.compiled import compiled
 from ccbf_env.cbf.sensing import DENSE_MAX_PAIRS, nearest_within
 from ccbf_env.errors import ActionError, ConfigError
-from ccbf_env.scenarios import Scenario
+from ccbf_env.scenarios import Scenario, real_array
 from ccbf_env.shield import BatchShieldOutput, ShieldBatch
 from ccbf_env.sim import FormationWorld, WorldBatch
 
@@ -399,16 +400,73 @@ def goal_distance(positions: FloatArray, scenario: Scenario) -> float | None:
     return None if distances is None else float(distances[0])
 
 
-def action_array(actions: Any, shape: tuple[int, ...], axes: str) -> FloatArray:
-    """``actions`` as a float64 array of ``shape``; an ActionError says what was wrong
-    (``axes`` names the dimensions in the message)."""
+RowNames = Callable[[int], tuple[str, list[str]]]
+"""Row k of an action array -> the prefix naming its formation or env copy (``"formation 3, "``)
+and the agents whose (2,) actions fill that row, in order."""
+
+
+def diagnose_actions(actions: dict[str, Any], agents: list[str], where: str = "") -> None:
+    """Raise the ActionError naming the first of ``agents`` whose action in ``actions`` is not
+    a finite (2,) array of real numbers (:func:`~ccbf_env.scenarios.real_array`: no string
+    or complex number); ``where`` prefixes the message (``"env copy 3, "``)."""
+    for agent in agents:
+        try:
+            action = real_array(actions[agent])
+        except (TypeError, ValueError) as exc:
+            raise ActionError(f"{where}{agent}: action must be numeric, got "
+                              f"{actions[agent]!r}") from exc
+        if action.shape != (2,):
+            raise ActionError(f"{where}{agent}: action must have shape (2,), got {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise ActionError(f"{where}{agent}: action contains NaN or inf: {action}")
+
+
+def stacked_actions(actions: dict[str, Any], agents: list[str], where: str = "") -> FloatArray:
+    """The (len(agents), 2) float64 actions of ``agents`` (each a key of ``actions``); the
+    ActionError of :func:`diagnose_actions` if one is not a (2,) array of real numbers.
+    Finiteness is left to :meth:`FormationBatch.checked_actions`."""
+    try:  # the common case in one array operation; diagnose per agent otherwise
+        stacked = real_array([actions[agent] for agent in agents])
+    except (TypeError, ValueError):
+        stacked = None
+    if stacked is None or stacked.shape != (len(agents), 2):
+        diagnose_actions(actions, agents, where)
+        raise ActionError(f"{where}actions must stack to ({len(agents)}, 2) values")
+    return stacked
+
+
+def action_array(actions: Any, shape: tuple[int, ...], axes: str, names: RowNames,
+                 ) -> FloatArray:
+    """``actions`` as a new float64 array of ``shape``; an ActionError says what was wrong: the
+    formation (or copy) and agent of an entry that is not a real number (``names``), else the
+    shape (``axes`` names the dimensions in the message). Finiteness is left to
+    :meth:`FormationBatch.checked_actions`, which knows the formations being reset."""
     try:
-        array = np.asarray(actions, dtype=np.float64)
+        array = real_array(actions)
     except (TypeError, ValueError) as exc:
+        _diagnose_rows(actions, shape, names)
         raise ActionError(f"actions must be numeric, got {actions!r}") from exc
     if array.shape != shape:
         raise ActionError(f"actions must have shape {shape} ({axes}), got {array.shape}")
     return array
+
+
+def _diagnose_rows(actions: Any, shape: tuple[int, ...], names: RowNames) -> None:
+    """Raise :func:`diagnose_actions`'s ActionError for the first row of ``actions`` holding an
+    entry that is not a real number; nothing if ``actions`` is ragged or not of ``shape``
+    (no row to name)."""
+    try:
+        rows = np.asarray(actions, dtype=object)  # each entry as given: "1" stays a string
+    except ValueError:
+        return
+    if rows.shape != shape:
+        return
+    for k, row in enumerate(rows.reshape(shape[0], -1, 2).tolist()):
+        try:
+            real_array(row)
+        except (TypeError, ValueError):  # this row alone: a NaN elsewhere may be ignored (reset)
+            where, agents = names(k)
+            diagnose_actions(dict(zip(agents, row, strict=True)), agents, where)
 
 
 @dataclass
@@ -577,16 +635,21 @@ class FormationBatch:
     def checked_actions(self, actions: Any, active: NDArray[np.bool_] | None = None,
                         ) -> FloatArray:
         """``actions`` as (K, N, 2) float64 clipped to [-1, 1], an inactive formation's
-        ignored (0); an ActionError names the formation and agent of a NaN or inf."""
+        ignored (0); an ActionError names the formation and agent of a NaN, an inf or an entry
+        that is not a real number."""
         array = action_array(actions, (self.n_formations, self.n_agents, 2),
-                             "formations, robots, xy")
+                             "formations, robots, xy", self.row_names)
         if active is not None:
             array = np.where(active[:, None, None], array, 0.0)
         if not np.isfinite(array).all():
-            k, i = (int(x) for x in np.argwhere(~np.isfinite(array).all(axis=2))[0])
-            raise ActionError(f"formation {k}, agent_{i}: action contains NaN or inf: "
-                              f"{array[k, i]}")
+            k = int(np.argmin(np.isfinite(array).all(axis=(1, 2))))
+            where, agents = self.row_names(k)
+            diagnose_actions(dict(zip(agents, array[k], strict=True)), agents, where)
         return array.clip(-1.0, 1.0)
+
+    def row_names(self, k: int) -> tuple[str, list[str]]:
+        """Formation k's prefix and agents in an ActionError (:data:`RowNames`)."""
+        return f"formation {k}, ", [f"agent_{i}" for i in range(self.n_agents)]
 
     def observations(self) -> NDArray[np.float32]:
         """(K, N, D) float32 observations of the current states."""

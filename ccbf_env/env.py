@@ -21,14 +21,16 @@ from ccbf_env.batch import (  # noqa: F401  (re-exported: the env's public names
     RewardWeights,
     agent_observations,
     batch_observations,
+    diagnose_actions,
     goal_distance,
     observation_bounds,
     observation_size,
     rest_length_error,
+    stacked_actions,
 )
 from ccbf_env.cbf.config import ShieldConfig
 from ccbf_env.errors import ActionError, ConfigError
-from ccbf_env.scenarios import Scenario, make_scenario, real_array
+from ccbf_env.scenarios import Scenario, make_scenario
 from ccbf_env.shield import (  # noqa: F401  (re-exported: the flat-info codes)
     FLAT_CODES,
     FLAT_DROPPED,
@@ -59,22 +61,6 @@ def make_core(n_formations: int, scenario: str | Scenario = "paper",
     scen = make_scenario(scenario, **kwargs)
     return FormationBatch(scen, ShieldBatch(scen, shield, shield_config, n_formations),
                           n_obs_neighbors, n_obs_obstacles, init_noise, weights)
-
-
-def diagnose_actions(actions: dict[str, Any], agents: list[str], where: str = "") -> None:
-    """Raise the ActionError naming the first of ``agents`` whose action in ``actions`` is not
-    a finite (2,) array of real numbers (:func:`~ccbf_env.scenarios.real_array`: no string
-    or complex number); ``where`` prefixes the message (``"env copy 3, "``)."""
-    for agent in agents:
-        try:
-            action = real_array(actions[agent])
-        except (TypeError, ValueError) as exc:
-            raise ActionError(f"{where}{agent}: action must be numeric, got "
-                              f"{actions[agent]!r}") from exc
-        if action.shape != (2,):
-            raise ActionError(f"{where}{agent}: action must have shape (2,), got {action.shape}")
-        if not np.all(np.isfinite(action)):
-            raise ActionError(f"{where}{agent}: action contains NaN or inf: {action}")
 
 
 def flat_info(info: dict[str, Any]) -> dict[str, Any]:
@@ -451,15 +437,7 @@ class FormationEnv(ParallelEnv, EzPickle):
                 raise ActionError(f"unknown agent(s) {unknown}; live agents: {self.agents}")
             missing = [agent for agent in self.agents if agent not in actions]
             raise ActionError(f"missing action(s) for {missing}")
-        try:  # the common case in one array operation; diagnose per agent otherwise
-            commands = real_array([actions[agent] for agent in self.possible_agents])
-        except (TypeError, ValueError):
-            commands = None
-        if commands is None or commands.shape != (self.scenario.n_agents, 2):
-            diagnose_actions(actions, self.possible_agents)
-            raise ActionError(f"actions must stack to ({self.scenario.n_agents}, 2) finite "
-                              "values")
-        return commands
+        return stacked_actions(actions, self.possible_agents)
 
     def _observations(self) -> dict[str, NDArray[np.float32]]:
         obs = self.core.observations()[0]

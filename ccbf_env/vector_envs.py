@@ -258,8 +258,13 @@ class LeaderFormationVectorEnv(_FormationVectorEnv):
         return observations[:, 0].copy()
 
     def _commands(self, actions: Any) -> NDArray[np.float64]:
-        self._leader_commands[:, 0] = action_array(actions, (self.num_envs, 2), "num_envs, xy")
+        self._leader_commands[:, 0] = action_array(actions, (self.num_envs, 2), "num_envs, xy",
+                                                   self._row_names)
         return self._leader_commands.copy()
+
+    def _row_names(self, k: int) -> tuple[str, list[str]]:
+        """Sub-env k's prefix and its one commanded agent, the leader, in an ActionError."""
+        return self.core.row_names(k)[0], ["agent_0"]
 
 
 class CentralFormationVectorEnv(_FormationVectorEnv):
@@ -277,7 +282,7 @@ class CentralFormationVectorEnv(_FormationVectorEnv):
         return observations.reshape(observations.shape[0], -1)
 
     def _commands(self, actions: Any) -> NDArray[np.float64]:
-        checked = action_array(actions, (self.num_envs, 2 * self.n_agents),
-                               "num_envs, 2 N")
+        checked = action_array(actions, (self.num_envs, 2 * self.n_agents), "num_envs, 2 N",
+                               self.core.row_names)
         return checked.reshape(self.num_envs, self.n_agents, 2)
 

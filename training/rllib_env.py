@@ -39,8 +39,8 @@ from ray.rllib.env.multi_agent_env import MultiAgentEnv
 from ray.rllib.env.multi_agent_env_runner import MultiAgentEnvRunner
 from ray.rllib.env.vector.vector_multi_agent_env import VectorMultiAgentEnv
 
-from ccbf_env.batch import ObservationLayout, observation_bounds
-from ccbf_env.env import diagnose_actions, make_core
+from ccbf_env.batch import ObservationLayout, observation_bounds, stacked_actions
+from ccbf_env.env import make_core
 from ccbf_env.errors import ActionError, ConfigError, ShieldWarning
 from ccbf_env.vector_envs import sub_env_seeds
 from policies.rllib import LEADER_AGENT
@@ -190,13 +190,7 @@ class RLlibFormationVectorEnv(VectorMultiAgentEnv):
                 keys = sorted(action, key=str) if isinstance(action, dict) else action
                 raise ActionError(f"env copy {c}: actions must be a dict with one (2,) action "
                                   f"for each of {agents}, got {keys!r}")
-            try:  # the common case in one array operation; diagnose per agent otherwise
-                row = np.array([action[agent] for agent in agents], dtype=np.float64)
-            except (TypeError, ValueError):
-                row = None
-            if row is None or row.shape != zero.shape:
-                diagnose_actions(action, agents, f"env copy {c}, ")
-            rows.append(row)
+            rows.append(stacked_actions(action, agents, f"env copy {c}, "))
         return np.stack(rows)
 
 

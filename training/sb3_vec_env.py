@@ -60,10 +60,11 @@ from ccbf_env.batch import (
     ObservationLayout,
     action_array,
     batch_observations,
+    diagnose_actions,
     observation_bounds,
 )
 from ccbf_env.env import make_core
-from ccbf_env.errors import ActionError, ConfigError
+from ccbf_env.errors import ConfigError
 from training.safety import SAFETY_KEY, batch_safety, safety_dicts
 
 RENDER_MODES = ("rgb_array",)
@@ -278,15 +279,21 @@ class FormationVecEnv(VecEnv):
 
     def _commands(self) -> NDArray[np.float64]:
         """The stored actions as (K, N, 2) float64 (``core.step`` clips them to [-1, 1], as
-        ``FormationEnv`` does); an ActionError names the first slot with a NaN or inf."""
-        actions = action_array(self._actions, (self.num_envs, 2), "one per slot")
+        ``FormationEnv`` does); an ActionError names the first slot with a NaN, an inf or an
+        entry that is not a real number."""
+        actions = action_array(self._actions, (self.num_envs, 2), "one per slot",
+                               self._slot_names)
         finite = np.isfinite(actions).all(axis=1)
         if not finite.all():
             slot = int(np.argmin(finite))
-            copy, agent = self.slot_pair(slot)
-            raise ActionError(f"slot {slot} (copy {copy}, {agent}): action contains NaN or "
-                              f"inf: {actions[slot]}")
+            where, agents = self._slot_names(slot)
+            diagnose_actions({agents[0]: actions[slot]}, agents, where)
         return actions.reshape(self.n_copies, self.n_agents, 2)
+
+    def _slot_names(self, slot: int) -> tuple[str, list[str]]:
+        """The slot's prefix and agent in an ActionError (``ccbf_env.batch.RowNames``)."""
+        copy, agent = self.slot_pair(slot)
+        return f"slot {slot} (copy {copy}), ", [agent]
 
     def _write_observations(self, observations: NDArray[np.float32],
                             copies: list[int] | None = None) -> None:

@@ -177,6 +177,34 @@ def test_bad_actions_and_arguments_name_the_problem():
         CentralFormationVectorEnv(num_envs=1, autoreset_mode="Sometimes")
 
 
+@pytest.mark.parametrize("bad", ["1", 0.5 + 1j, None])  # "1" not parsed, no imaginary part dropped
+def test_vector_envs_refuse_actions_that_are_not_real_numbers_naming_formation_and_agent(bad):
+    zeros = [0.0] * 8
+    cases = [(CentralFormationVectorEnv(num_envs=2, **KW),
+              [zeros, [0.0, 0.0, 0.0, bad, *zeros[4:]]], "formation 1, agent_1"),
+             (LeaderFormationVectorEnv(num_envs=2, **KW), [[0.0, 0.0], [bad, 0.0]],
+              "formation 1, agent_0")]
+    for envs, actions, where in cases:
+        envs.reset(seed=0)
+        before = envs.core.positions.copy()
+        for given in (actions, np.array(actions, dtype=object)):
+            with pytest.raises(ActionError, match=f"{where}: action must be numeric"):
+                envs.step(given)
+        np.testing.assert_array_equal(envs.core.positions, before)
+    core_actions = np.zeros((2, 4, 2), dtype=object)
+    core_actions[1, 2, 0] = bad
+    with pytest.raises(ActionError, match="formation 1, agent_2: action must be numeric"):
+        make_core(2, **KW).checked_actions(core_actions)
+
+
+@pytest.mark.parametrize("actions", [np.full((2, 8), "0"), np.zeros((2, 8), dtype=complex)])
+def test_vector_envs_refuse_arrays_of_strings_or_complex_numbers(actions):
+    envs = CentralFormationVectorEnv(num_envs=2, **KW)
+    envs.reset(seed=0)
+    with pytest.raises(ActionError, match="formation 0, agent_0: action must be numeric"):
+        envs.step(actions)
+
+
 @pytest.mark.parametrize("config", [ShieldConfig(), ShieldConfig(braking_rows=True),
                                     ShieldConfig(formation_stop_row=True, braking_rows=True)])
 @pytest.mark.parametrize("name", ["paper", "random"])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pickle
+from typing import Any
 
 import numpy as np
 import pettingzoo
@@ -18,6 +19,7 @@ from pettingzoo.test import (
 
 import ccbf_env
 from ccbf_env import formation_v0
+from ccbf_env.batch import stacked_actions
 from ccbf_env.env import FormationEnv, agent_observations, observation_size, rest_length_error
 from ccbf_env.errors import ActionError, ConfigError
 from ccbf_env.scenarios import Scenario, make_scenario
@@ -104,7 +106,7 @@ def test_seeds_differ_with_init_noise_only() -> None:
 
 def test_message_faults_follow_the_reset_seed_and_continue_without_one() -> None:
     env = FormationEnv(scenario="tow_help", shield="collaborative", max_cycles=220,
-                       shield_config=ccbf_env.ShieldConfig(message_loss=0.5))
+                       shield_config=ccbf_env.ShieldConfig.authors(message_loss=0.5))
     pull = {a: (env.scenario.leader_command / env.scenario.u_max if a == "agent_0"
                 else np.zeros(2)) for a in env.possible_agents}
 
@@ -203,6 +205,17 @@ def test_invalid_actions_raise_and_leave_state(change: dict, message: str) -> No
         env.step({**_zeros(env), **change})
     np.testing.assert_array_equal(env.state(), before)
     env.step(_zeros(env))  # still usable
+
+
+@pytest.mark.parametrize("bad", ["1", np.array(["1", "0"]), np.array([0.5 + 1j, 0.0]), None])
+def test_stacked_actions_name_where_and_the_agent(bad: Any) -> None:
+    # The RLlib env copies' path (training/rllib_env.py), checked here without Ray.
+    with pytest.raises(ActionError, match="env copy 3, agent_1: action must be numeric"):
+        stacked_actions({"agent_0": [0.0, 0.0], "agent_1": bad}, ["agent_0", "agent_1"],
+                        "env copy 3, ")
+    stacked = stacked_actions({"agent_0": [1, 2], "agent_1": np.zeros(2, np.float32)},
+                              ["agent_0", "agent_1"])
+    assert stacked.dtype == np.float64 and stacked.tolist() == [[1, 2], [0, 0]]
 
 
 def test_missing_agent_raises() -> None:
@@ -331,7 +344,8 @@ def test_reward_components() -> None:
     expected = -scen.dt * 2.0 * rest_length_error(env.sim.positions, scen)
     assert rewards["agent_0"] == pytest.approx(expected)
     assert len(set(rewards.values())) == 1  # shared
-    env = FormationEnv(scenario=scen, **{**zero_weights, "effort_weight": 1.0})
+    # No shield: the total box would trim a full command on top of the springs' pull.
+    env = FormationEnv(scenario=scen, shield="none", **{**zero_weights, "effort_weight": 1.0})
     env.reset()
     _, rewards, *_ = env.step({a: np.array([1.0, 0.0]) for a in env.agents})
     assert rewards["agent_0"] == pytest.approx(-scen.dt * 1.0)
@@ -380,7 +394,7 @@ class _HalvingShield:
 
 
 def test_env_applies_what_the_shield_returns() -> None:
-    env, reference = FormationEnv(), FormationEnv()
+    env, reference = FormationEnv(), FormationEnv(shield="none")
     env.shield = _HalvingShield(3)
     env.reset(seed=0)
     reference.reset(seed=0)

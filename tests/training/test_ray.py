@@ -208,6 +208,10 @@ def test_rllib_vector_env_records_the_episode_as_the_evaluation_does(rllib: Any)
      r"env copy 0, agent_1: .*shape \(2,\), got \(3,\)"),
     ([{"agent_0": "up", "agent_1": [0, 0]}] * 2,
      "env copy 0, agent_0: action must be numeric, got 'up'"),
+    ([{"agent_0": [0, 0], "agent_1": ["1", 0]}] * 2,  # not parsed as a number
+     "env copy 0, agent_1: action must be numeric"),
+    ([{"agent_0": [0, 0], "agent_1": [0, 0]}, {"agent_0": [0.5 + 1j, 0], "agent_1": [0, 0]}],
+     "env copy 1, agent_0: action must be numeric"),  # no imaginary part dropped
     ([{"agent_0": [0, 0], "agent_1": [0, 0]}, {"agent_0": [0, 0], "agent_1": [np.nan, 0]}],
      "formation 1, agent_1: action contains NaN"),
 ])

@@ -499,8 +499,15 @@ def test_adapter_names_the_slot_of_a_bad_action_and_clips_the_rest(sb3: Any) -> 
     venv.reset()
     actions = np.zeros((6, 2))
     actions[4, 1] = np.nan
-    with pytest.raises(ActionError, match=r"slot 4 \(copy 1, agent_1\)"):
+    with pytest.raises(ActionError, match=r"slot 4 \(copy 1\), agent_1: .*NaN"):
         venv.step(actions)
+    for bad in ("1", 0.5 + 1j):  # not parsed, no imaginary part dropped
+        strange = np.zeros((6, 2), dtype=object)
+        strange[4, 1] = bad
+        with pytest.raises(ActionError, match=r"slot 4 \(copy 1\), agent_1: .*numeric"):
+            venv.step(strange)
+    with pytest.raises(ActionError, match=r"slot 0 \(copy 0\), agent_0: .*numeric"):
+        venv.step(np.full((6, 2), "0"))
     with pytest.raises(ActionError, match="one per slot"):
         venv.step(np.zeros((5, 2)))
     venv.step(np.full((6, 2), 7.0))
