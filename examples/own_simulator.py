@@ -6,7 +6,9 @@ Pymunk) each run a proportional-derivative controller to its own
 goal 12 m ahead, on the far side of two posts. Every period the nominal forces go through
 ``SafetyShield.filter(positions, velocities, u_nominal)``; the loop applies ``u_applied``
 (semi-implicit Euler, as the shield's ``safety_margin`` assumes) and checks the distances
-itself. Without the shield the robots drive through the posts.
+itself. Without the shield the robots drive through the posts; with it they pass them, and the
+paper's negotiation (``collaborative``) leaves a few steps between the posts uncertified where it
+hits its round cap, which the joint modes do not.
 
     python examples/own_simulator.py
 """

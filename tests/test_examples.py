@@ -35,11 +35,14 @@ def test_own_simulator_loop() -> None:
     world = example.setting()
     unfiltered = example.simulate(world, None)
     assert unfiltered["closest_obstacle"] < 0.5  # drives through the post
-    for mode in ("collaborative", "distributed"):
+    for mode in ("collaborative", "centralized", "distributed"):
         shielded = example.simulate(world, example.SafetyShield(world, mode=mode))
-        assert shielded["closest_obstacle"] >= 1.0 - 1e-3 and shielded["uncertified_steps"] == 0
+        assert shielded["closest_obstacle"] >= 1.0 - 1e-3
         assert shielded["closest_robot"] >= world.barrier.agent_safety_distance - 1e-3
         assert shielded["final_error"] < 0.5  # and still gets there
+        # The joint modes certify every step; the paper's negotiation hits its round cap on a
+        # few steps between the posts, and says so.
+        assert (shielded["uncertified_steps"] == 0) == (mode != "collaborative")
 
 
 def test_train_then_evaluate(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

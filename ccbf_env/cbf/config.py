@@ -1,7 +1,10 @@
 """Shield configuration: every paper-versus-code discrepancy is a documented switch.
 
-Defaults follow docs/math.md §8 (what was measured to work end to end); the paper-literal preset
-reproduces the paper's printed choices where they are executable (literal LP, 1/tau scaling).
+Defaults follow docs/math.md §8 and §11 (what was measured to work end to end, at 3 to 50
+robots: the paper's total box, braking rows against obstacles and robots, the least-violation
+fallback); the ``authors`` preset is the algorithm without this project's additions, and the
+paper-literal preset reproduces the paper's printed choices where they are executable (literal
+LP, 1/tau scaling).
 """
 
 from __future__ import annotations
@@ -42,8 +45,9 @@ class ShieldConfig:
         per neighbour, w_ij = mean_o ||A_ij,o||_1, the authors' code, default) or ``"per_row"``
         (each row's deficit split by that row's influence ||A_ij,o||_1, so a neighbour is never
         asked for a row it cannot change).
-    box : ``"additive"`` (|additive command| <= u_max, authors' code, default) or ``"total"``
-        (|formation + command| <= u_max, the paper's U_i^s).
+    box : ``"total"`` (|formation + command| <= u_max, the paper's U_i^s, default: the robot's
+        motors bound the springs' pull and the command together) or ``"additive"`` (|additive
+        command| <= u_max, the authors' code).
     inter_agent_rows : robots within the sensing radius are obstacles too (§4.4), default on.
     own_rows_in_base_set : U_i^s = box ∩ own first-order rows for the capability LP, the
         acceptance test and the compromise (§8.3 P2), default on.
@@ -56,9 +60,9 @@ class ShieldConfig:
         semi-implicit Euler physics stays above r - 1e-3.
     max_rounds : negotiation round cap R_max (authors' code: 12).
     final_fallback : last stage of the fallback chain when even the box and own rows are
-        infeasible: ``"box_only"`` (§6: min ||u^s|| over the box, i.e. the clipped nominal) or
-        ``"least_violation"`` (the point in the box that violates the own first-order rows
-        least; safer, not in the paper).
+        infeasible: ``"least_violation"`` (the point in the box that violates the own rows
+        least, default; not in the paper) or ``"box_only"`` (§6: min ||u^s|| over the box, i.e.
+        the clipped nominal, which lets the margin go).
     message_loss : probability that a negotiation message is lost (fault injection; 0 = the
         paper's reliable links).
     message_delay : rounds a delivered message takes to arrive (0 = within the round).
@@ -77,13 +81,13 @@ class ShieldConfig:
     braking_rows : add one braking row per (robot, sensed static obstacle) to the rows every
         mode keeps hard (docs/math.md §10): the robot keeps its stopping distance under the
         budget ``braking_budget * u_max / m_i``, so the force bound is seen before the
-        high-order rows become infeasible. Needs no communication. Default off.
+        high-order rows become infeasible. Needs no communication. Default on.
     pair_braking_rows : add one pair braking row per (robot, sensed robot) to the rows every
         mode keeps hard (docs/math.md §11): both robots keep their relative stopping distance
         under their summed budgets. The independent, collaborative and distributed modes split
         each pair's row between its two robots in proportion to their budgets (each share
         needs only the robot's own drift); the centralized mode keeps the pair's row whole,
-        with both corrections as variables. Default off.
+        with both corrections as variables. Default on.
     braking_alpha : class-K gain alpha_b of the braking, pair braking and formation stop rows
         [1/s], > 0.
     braking_budget : share of the authority u_max / m_i that the barrier may spend on braking,
@@ -102,14 +106,14 @@ class ShieldConfig:
     capability_lp: Literal["recommended", "paper_literal"] = "recommended"
     deficit: Literal["whole", "negative_part"] = "whole"
     deficit_split: Literal["mean", "per_row"] = "mean"
-    box: Literal["additive", "total"] = "additive"
+    box: Literal["additive", "total"] = "total"
     inter_agent_rows: bool = True
     own_rows_in_base_set: bool = True
     retain_share_row: bool = False
     protect_own_capability: bool = False
     safety_margin: float = 0.005
     max_rounds: int = 12
-    final_fallback: Literal["box_only", "least_violation"] = "box_only"
+    final_fallback: Literal["box_only", "least_violation"] = "least_violation"
     message_loss: float = 0.0
     message_delay: int = 0
     comm_seed: int = 0
@@ -119,8 +123,8 @@ class ShieldConfig:
     admm_rho: float = 1.0
     admm_tightening: float = 1e-5
     admm_tolerance: float = 1e-4
-    braking_rows: bool = False
-    pair_braking_rows: bool = False
+    braking_rows: bool = True
+    pair_braking_rows: bool = True
     braking_alpha: float = 2.0
     braking_budget: float = 0.5
     formation_stop_row: bool = False
@@ -174,10 +178,20 @@ class ShieldConfig:
                               f"{self.braking_budget!r}")
 
     @classmethod
+    def authors(cls, **changes: Any) -> ShieldConfig:
+        """The algorithm as the paper and its authors' code run it, with this project's fixes
+        to the negotiation (docs/math.md §8.3) but none of its additions: the additive box, no
+        braking or pair braking rows, the box-only final fallback. The default before the
+        braking rows (docs/evaluation.md)."""
+        return cls(**{"box": "additive", "braking_rows": False, "pair_braking_rows": False,
+                      "final_fallback": "box_only", **changes})
+
+    @classmethod
     def paper_literal(cls, **changes: Any) -> ShieldConfig:
-        """The paper's printed choices: literal capability LP and the 1/tau neighbour scaling."""
-        return cls(capability_lp="paper_literal", neighbor_accel_scaling="paper_inverse_tau",
-                   **changes)
+        """The paper's exact algorithm where it is executable: :meth:`authors` with the
+        literal capability LP and the 1/tau neighbour scaling as printed."""
+        return cls.authors(**{"capability_lp": "paper_literal",
+                              "neighbor_accel_scaling": "paper_inverse_tau", **changes})
 
     @classmethod
     def negotiation_plus(cls, **changes: Any) -> ShieldConfig:
@@ -188,11 +202,11 @@ class ShieldConfig:
 
     @classmethod
     def input_aware(cls, **changes: Any) -> ShieldConfig:
-        """Defaults plus braking rows and the least-violation final fallback (not in the
-        paper): the shield sees the force bound before its rows become infeasible, and where
-        they still do, the command violates the own rows least. Chosen by measurement in
-        docs/evaluation.md."""
-        return cls(**{"braking_rows": True, "final_fallback": "least_violation", **changes})
+        """:meth:`authors` plus braking rows against obstacles and the least-violation final
+        fallback, on the additive box (not in the paper): the first step towards today's
+        default, measured in docs/evaluation.md."""
+        return cls.authors(**{"braking_rows": True, "final_fallback": "least_violation",
+                              **changes})
 
     def replace(self, **changes: Any) -> ShieldConfig:
         """A validated copy with ``changes`` applied."""
@@ -203,6 +217,7 @@ class ShieldConfig:
         return dataclasses.replace(self, **changes)
 
 
-PRESETS = {"default": ShieldConfig, "paper_literal": ShieldConfig.paper_literal,
+PRESETS = {"default": ShieldConfig, "authors": ShieldConfig.authors,
+           "paper_literal": ShieldConfig.paper_literal,
            "negotiation_plus": ShieldConfig.negotiation_plus,
            "input_aware": ShieldConfig.input_aware}

@@ -261,6 +261,9 @@ class BatchRows:
         self._owner, self._obstacle_owner = owner, pairs.obstacle_owner
         self._pair_owner, self._pair_bounds = pairs.pair_owner, bounds - pairs.obstacle_bounds
         self._labels, self._alpha0 = pairs.labels, builder.gains.alpha0
+        # The sets are judged at the true safety distances: the shield's own margin, then
+        # SET_TOLERANCE, may be spent.
+        self._set_tolerance = builder.config.safety_margin + SET_TOLERANCE
         self._zero_within: dict[tuple[float, bool], NDArray[np.bool_]] = {}
         box_ok = (lb <= 0.0).all(axis=1) & (ub >= 0.0).all(axis=1)
         violated = np.bincount(owner, arrays["h1"] < 0.0, robots)
@@ -322,13 +325,14 @@ class BatchRows:
 
     def state_failures(self) -> tuple[NDArray[np.int64], dict[int, str]]:
         """Which robots' states lie outside the set their rows keep invariant (docs/math.md
-        §11.3), within :data:`SET_TOLERANCE`.
+        §11.3), within :data:`SET_TOLERANCE` of the sets at the true safety distances (the
+        shield's ``safety_margin`` taken off).
 
         Returns (K, N) codes, 0 for a robot inside every set, else the first condition it
         breaks in :data:`STATE_FAILURES` order (index + 1), and a message per failing robot
         (global index ``k * N + i``) that names the sensed object and the value.
         """
-        a, tol = self._arrays, SET_TOLERANCE
+        a, tol = self._arrays, self._set_tolerance
         first_order = a["phi1"] / (2.0 * np.maximum(a["gap"] + a["r"], 1e-12))
         broken = np.stack([a["gap"] < -tol, a["margin"] < -tol,
                            first_order < -self._alpha0 * tol])
@@ -371,9 +375,11 @@ OBSTACLE_ROW_KEYS = frozenset({"Gb", "hb", "stop_G", "stop_h"})
 PAIR_ROW_KEYS = frozenset({"Gp", "hp"})
 _INF = np.array([np.inf])
 _NO_G, _NO_H = np.zeros((0, 2)), np.zeros(0)
-#: Distance [m] by which a state may sit outside a set and still count as inside it: the
-#: semi-implicit Euler physics overshoots a boundary the rows hold in continuous time by far
-#: less; the shield's ``safety_margin`` (5 mm by default) lies beyond it.
+#: Distance [m] by which a state may sit outside a set drawn at the true safety distance (the
+#: shield's ``safety_margin`` left out) and still count as inside it: the tolerance of every
+#: safety metric (``metrics.SAFETY_TOLERANCE``). The rows keep the margin, 5 mm by default,
+#: against the semi-implicit Euler physics' overshoot of a boundary they hold in continuous
+#: time; a certificate may spend it.
 SET_TOLERANCE = 1e-3
 #: The state conditions a certificate checks, in the order a failure is reported:
 #: inside the safety distance (gap < 0), unable to stop in time at the braking budget

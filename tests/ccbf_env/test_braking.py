@@ -148,8 +148,9 @@ def test_braking_rows_join_the_own_rows_and_the_zero_test():
     scen = Scenario(initial_positions=[[0.0, 0.0]], initial_velocities=[[3.0, 0.0]],
                     obstacles=[[4.0, 0.0, 1.0]], mass=0.5, u_max=2.0, goal=None)
     P, V, u = scen.initial_positions, scen.initial_velocities, np.zeros((1, 2))
-    plain = ConstraintBuilder.from_setting(scen, ShieldConfig()).build(P, V, u)
-    braked = ConstraintBuilder.from_setting(scen, ShieldConfig(braking_rows=True)).build(P, V, u)
+    plain = ConstraintBuilder.from_setting(scen, ShieldConfig.authors()).build(P, V, u)
+    braked = ConstraintBuilder.from_setting(scen, ShieldConfig.authors(braking_rows=True)).build(
+        P, V, u)
     assert plain.problem(0).h1[0] > 0 and plain.zero_admissible[0]
     p = braked.problem(0)
     assert p.hb[0] < 0 and not braked.zero_admissible[0]
@@ -158,8 +159,8 @@ def test_braking_rows_join_the_own_rows_and_the_zero_test():
     assert p.n_rows == 1 and p.B.shape == (1, 2)  # the K capability rows stay aligned
     np.testing.assert_array_equal(plain.problem(0).own_G, plain.problem(0).G1)
     for mode in ("independent", "centralized", "collaborative"):
-        before = SafetyShield(scen, mode).filter(P, V, u)
-        out = SafetyShield(scen, mode, ShieldConfig(braking_rows=True)).filter(P, V, u)
+        before = SafetyShield(scen, mode, "authors").filter(P, V, u)
+        out = SafetyShield(scen, mode, ShieldConfig.authors(braking_rows=True)).filter(P, V, u)
         assert before.u_applied[0, 0] == 0.0 and out.u_applied[0, 0] < -0.4, mode
         assert out.certified and np.all(np.abs(out.u_applied) <= scen.u_max + 1e-9)
 
@@ -170,10 +171,11 @@ def test_centralized_joint_rows_hold_braking_and_stop_rows():
     G, h, _, _ = joint_rows(problems)
     G_plain, _, _, _ = joint_rows(problems, second_order=False)
     K = sum(p.n_rows for p in problems)
-    M = SCEN.n_obstacles
-    assert G.shape[0] == 2 * K + 2 * N * M and G_plain.shape[0] == K + 2 * N * M
-    own = [p.own_h for p in problems]
-    assert all(o.size == p.n_rows + M for o, p in zip(own, problems, strict=True))
+    M, pairs = SCEN.n_obstacles, N * (N - 1) // 2  # each pair's braking row once, whole
+    assert G.shape[0] == 2 * K + 2 * N * M + pairs
+    assert G_plain.shape[0] == K + 2 * N * M + pairs
+    own = [p.own_h for p in problems]  # first-order, braking, then the pair shares
+    assert all(o.size == p.n_rows + M + N - 1 for o, p in zip(own, problems, strict=True))
     out = SafetyShield(SCEN, "centralized", CFG).filter(P0, V0, W)
     x = (out.corrections / MASS[:, None]).ravel()
     if out.certified:
@@ -216,21 +218,21 @@ def test_gate_centralized_input_aware_stays_above_r():
     m, final = rollout("gate", "centralized", "input_aware")
     assert m["min_distance_margin"] >= -SAFETY_TOLERANCE and m["contacts"] == 0
     assert not m["finished"] and np.all(final[1:, 0] < 6.0)  # the followers stop at the posts
-    default, _ = rollout("gate", "centralized")
-    assert default["min_distance_margin"] < -SAFETY_TOLERANCE  # what the preset fixes
+    authors, _ = rollout("gate", "centralized", "authors")
+    assert authors["min_distance_margin"] < -SAFETY_TOLERANCE  # what the preset fixes
 
 
 def test_tow_limit_independent_input_aware_needs_no_fallback():
     m, _ = rollout("tow_limit", "independent", "input_aware")
     assert m["fallback_steps"] == 0 and m["min_distance_margin"] >= -SAFETY_TOLERANCE
     assert m["contacts"] == 0 and m["finished"]
-    default, _ = rollout("tow_limit", "independent")
-    assert default["fallback_steps"] > 0 and default["min_distance_margin"] < -SAFETY_TOLERANCE
+    authors, _ = rollout("tow_limit", "independent", "authors")
+    assert authors["fallback_steps"] > 0 and authors["min_distance_margin"] < -SAFETY_TOLERANCE
 
 
 def test_paper_demo_collaborative_input_aware_keeps_its_progress():
     m, final = rollout("paper", "collaborative", "input_aware")
-    today, today_final = rollout("paper", "collaborative")
+    today, today_final = rollout("paper", "collaborative", "authors")
     assert m["contacts"] == 0 and m["violation_steps"] == 0 and m["fallback_steps"] == 0
     assert abs(final[0, 0] - today_final[0, 0]) < 1.0
 

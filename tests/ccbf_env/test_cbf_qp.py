@@ -203,13 +203,14 @@ def shield_lps(preset, sampler, n_states, seed, monkeypatch, per_state=8):
     return lps
 
 
-@pytest.mark.parametrize("preset", ["default", "paper_literal"])
+@pytest.mark.parametrize("preset", ["default", "authors", "paper_literal"])
 def test_every_shield_lp_matches_highs(preset, monkeypatch):
-    """Both presets, on scattered states and on the paper field: status and optimum agree."""
+    """Three presets, on scattered states and on the paper field: status and optimum agree
+    (the default's braking rows leave fewer robots a capability deficit to negotiate)."""
     lps = (shield_lps(preset, scattered_state, 25, 0, monkeypatch)
            + shield_lps(preset, paper_field_state, 25, 1, monkeypatch))
     kinds = [kind for kind, *_ in lps]
-    assert kinds.count("capability") >= 300 and kinds.count("compromise") >= 200
+    assert kinds.count("capability") >= 250 and kinds.count("compromise") >= 100
     mismatches = []
     for kind, form, fn, args in lps:
         status, t_ref = highs_epigraph(*form)

@@ -109,7 +109,7 @@ def built(config: ShieldConfig, convention: str, tau: float = TAU):
 
 @pytest.mark.parametrize("convention", ["edge_sum", "single"])
 def test_builder_rows_match_the_independent_model(convention: str) -> None:
-    config = ShieldConfig()
+    config = ShieldConfig.authors()  # the additive box, checked below
     step = built(config, convention)
     margin = config.safety_margin
     # The exact coefficient of a neighbour's correction comes from a second build whose
@@ -138,7 +138,7 @@ def test_neighbour_blocks_are_the_look_ahead_of_the_velocity_effect(preset: str,
     second, so over the look-ahead it moves Phi_i by -scale dPhi_i/dv_j u_j. Checked on every
     row whose sensed object is not robot j itself (there Phi_i also depends on v_j through the
     relative velocity, which the spring channel does not carry)."""
-    config = ShieldConfig() if preset == "default" else ShieldConfig.paper_literal()
+    config = ShieldConfig.authors() if preset == "default" else ShieldConfig.paper_literal()
     step = built(config, "edge_sum")
     margin = config.safety_margin
     zero = np.zeros((3, 2))

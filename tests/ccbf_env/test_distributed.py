@@ -18,6 +18,10 @@ from ccbf_env.random_states import scattered_state
 from tests.problems import rollout
 
 ROW_TOL = 1e-7
+# The distributed shield reaches the centralized optimum exactly where both solve one problem:
+# with pair braking rows the centralized QP keeps each pair's row whole, while robots that only
+# sense each other cannot agree on it and keep their shares (docs/math.md §11.1).
+REFERENCE = ShieldConfig(pair_braking_rows=False, box="additive")
 
 
 def needs_help_states(count: int, seed: int, n_agents: int | None = None):
@@ -26,7 +30,7 @@ def needs_help_states(count: int, seed: int, n_agents: int | None = None):
     out = []
     while len(out) < count:
         scen, u_nom = scattered_state(rng, n_agents)
-        central = SafetyShield(scen, "centralized").filter(
+        central = SafetyShield(scen, "centralized", REFERENCE).filter(
             scen.initial_positions, scen.initial_velocities, u_nom)
         if central.certified and np.abs(central.corrections).max() > 0:
             out.append((scen, u_nom, central))
@@ -45,7 +49,7 @@ def coupled_slack(scen, config, u_nom, corrections) -> list[np.ndarray]:
 def test_cold_start_reaches_the_centralized_command():
     """>= 95% of 300 random needs-help states within 1e-3 N of the centralized command."""
     states = needs_help_states(300, seed=11, n_agents=3)
-    config = ShieldConfig(admm_max_rounds=200)
+    config = REFERENCE.replace(admm_max_rounds=200)
     errors = []
     for scen, u_nom, central in states:
         out = SafetyShield(scen, "distributed", config).filter(
@@ -56,7 +60,7 @@ def test_cold_start_reaches_the_centralized_command():
 
 @pytest.mark.parametrize("cap", [2, 3, 5, 10, 30])
 def test_a_truncated_run_keeps_every_certified_row(cap):
-    config = ShieldConfig(admm_max_rounds=cap, admm_extra_rounds=0)
+    config = REFERENCE.replace(admm_max_rounds=cap, admm_extra_rounds=0)
     certified = 0
     for scen, u_nom, _ in needs_help_states(25, seed=cap):
         out = SafetyShield(scen, "distributed", config).filter(
@@ -66,29 +70,41 @@ def test_a_truncated_run_keeps_every_certified_row(cap):
             if cert.certified:
                 certified += 1
                 assert slack[i].min(initial=0.0) >= -ROW_TOL * (1 + np.abs(slack[i]).max())
-            # The box holds whatever happened.
+            # The box (here additive: on the command alone) holds whatever happened.
             assert np.all(np.abs(out.u_applied[i]) <= scen.u_max + 1e-9)
     assert certified > 0  # the claim was exercised
 
 
+def test_a_truncated_run_keeps_the_total_box():
+    # The default box bounds the springs' pull and the command together (docs/math.md §4.7).
+    config = ShieldConfig(admm_max_rounds=2, admm_extra_rounds=0)
+    for scen, u_nom, _ in needs_help_states(10, seed=2):
+        out = SafetyShield(scen, "distributed", config).filter(
+            scen.initial_positions, scen.initial_velocities, u_nom)
+        step = ConstraintBuilder.from_setting(scen, config).build(
+            scen.initial_positions, scen.initial_velocities, u_nom)
+        u = out.corrections / scen.mass[:, None]
+        assert np.all(u >= step.lb - 1e-9) and np.all(u <= step.ub + 1e-9)
+
+
 def test_certificate_reports_the_iteration():
     scen, u_nom, _ = needs_help_states(1, seed=3)[0]
-    out = SafetyShield(scen, "distributed", ShieldConfig(admm_max_rounds=200)).filter(
+    out = SafetyShield(scen, "distributed", REFERENCE.replace(admm_max_rounds=200)).filter(
         scen.initial_positions, scen.initial_velocities, u_nom)
     cert = out.certificates[0]
     assert cert.mode == "distributed" and cert.iterations >= 1 and cert.termination == "converged"
     assert cert.primal_residual is not None and cert.primal_residual <= 1e-4
     assert cert.dual_residual is not None and cert.dual_residual <= 1e-4
     assert cert.messages_sent > 0 and cert.to_dict()["iterations"] == cert.iterations
-    capped = SafetyShield(scen, "distributed", ShieldConfig(admm_max_rounds=1,
+    capped = SafetyShield(scen, "distributed", REFERENCE.replace(admm_max_rounds=1,
                                                             admm_extra_rounds=0)).filter(
         scen.initial_positions, scen.initial_velocities, u_nom).certificates[0]
     assert capped.termination == "round_cap" and not capped.converged
 
 
 def test_extra_rounds_run_only_while_no_round_was_accepted():
-    short = ShieldConfig(admm_max_rounds=2, admm_extra_rounds=0)
-    rescued = ShieldConfig(admm_max_rounds=2, admm_extra_rounds=80)
+    short = REFERENCE.replace(admm_max_rounds=2, admm_extra_rounds=0)
+    rescued = REFERENCE.replace(admm_max_rounds=2, admm_extra_rounds=80)
     fallbacks = rescued_ones = 0
     for scen, u_nom, _ in needs_help_states(20, seed=13):
         args = (scen.initial_positions, scen.initial_velocities, u_nom)
@@ -105,7 +121,7 @@ def test_extra_rounds_run_only_while_no_round_was_accepted():
 
 def test_warm_start_needs_fewer_rounds_and_reset_clears_it():
     scen, u_nom, _ = needs_help_states(1, seed=5)[0]
-    shield = SafetyShield(scen, "distributed", ShieldConfig(admm_max_rounds=200))
+    shield = SafetyShield(scen, "distributed", REFERENCE.replace(admm_max_rounds=200))
     args = (scen.initial_positions, scen.initial_velocities, u_nom)
     cold = shield.filter(*args).certificates[0].iterations
     warm = shield.filter(*args).certificates[0].iterations
@@ -115,7 +131,7 @@ def test_warm_start_needs_fewer_rounds_and_reset_clears_it():
 
 def test_lost_messages_are_never_assumed_delivered():
     """Under 50% loss nothing is certified that a neighbour may not have matched."""
-    config = ShieldConfig(message_loss=0.5)
+    config = REFERENCE.replace(message_loss=0.5)
     uncertified = 0
     for scen, u_nom, _ in needs_help_states(10, seed=7):
         shield = SafetyShield(scen, "distributed", config)
@@ -132,8 +148,8 @@ def test_lost_messages_are_never_assumed_delivered():
 def test_a_delay_is_waited_for():
     scen, u_nom, _ = needs_help_states(1, seed=9)[0]
     args = (scen.initial_positions, scen.initial_velocities, u_nom)
-    reliable = SafetyShield(scen, "distributed").filter(*args)
-    late = SafetyShield(scen, "distributed", ShieldConfig(message_delay=2)).filter(*args)
+    reliable = SafetyShield(scen, "distributed", REFERENCE).filter(*args)
+    late = SafetyShield(scen, "distributed", REFERENCE.replace(message_delay=2)).filter(*args)
     np.testing.assert_allclose(late.u_applied, reliable.u_applied, atol=1e-12)
     assert late.certified
 
@@ -170,13 +186,13 @@ def test_stays_safe_under_message_loss_where_the_reliable_run_is():
 
 def test_a_robot_missing_a_request_does_not_confirm_the_round():
     scen, u_nom, _ = needs_help_states(1, seed=10)[0]
-    step = ConstraintBuilder.from_setting(scen, ShieldConfig()).build(
+    step = ConstraintBuilder.from_setting(scen, REFERENCE).build(
         scen.initial_positions, scen.initial_velocities, u_nom)
     p = step.problem(0)
-    agent = DistributedAgent(p, ShieldConfig(), scen.n_agents, 5, WarmStart.zeros(
+    agent = DistributedAgent(p, REFERENCE, scen.n_agents, 5, WarmStart.zeros(
         p.neighbors.size))
     agent.local_step()
-    requests = [DistributedAgent(step.problem(int(j)), ShieldConfig(), scen.n_agents, 5,
+    requests = [DistributedAgent(step.problem(int(j)), REFERENCE, scen.n_agents, 5,
                                  WarmStart.zeros(step.problem(int(j)).neighbors.size))
                 for j in p.neighbors]
     for other in requests:

@@ -34,7 +34,9 @@ FLAT_KEYS = (NESTED_KEYS - {"certificate"}) | {
     f"certificate_{f.name}" for f in dataclasses.fields(Certificate)
     if f.name not in FLAT_DROPPED} | {f"certificate_has_{name}" for name in FLAT_OPTIONAL}
 # The gate under the collaborative shield: LPs from step 133, rounds from 181, fallbacks from 190.
-BUSY = {"scenario": "gate", "shield": "collaborative", "max_cycles": 200}
+# The authors' choices negotiate and fall back at the gate (the default's braking rows do not).
+BUSY = {"scenario": "gate", "shield": "collaborative", "shield_config": "authors",
+        "max_cycles": 200}
 
 
 def _decoded(flat: dict[str, Any]) -> dict[str, Any]:
@@ -102,7 +104,7 @@ def test_flat_infos_carry_the_nested_ones_in_numbers() -> None:
         nested = nested_env.step(_leader_pull(nested_env))[-1]
         flat = flat_env.step(_leader_pull(flat_env))[-1]
     # The rollout exercised the codes, the NaNs and the counters, not just their defaults.
-    assert {"rounds", "gamma", "fallback", "termination", "compromises"} <= seen, seen
+    assert {"rounds", "gamma", "fallback", "failure", "termination", "compromises"} <= seen, seen
 
 
 def test_string_and_optional_fields_are_all_handled() -> None:

@@ -133,10 +133,11 @@ def lost_messages(env: gymnasium.Env, seed: int | None) -> list[int]:
 
 
 def test_reset_seed_drives_the_message_faults() -> None:
-    # S-TOW-HELP negotiates from step 150 on: 70 steps of lossy negotiation per episode.
+    # S-TOW-HELP negotiates from step 150 on under the authors' choices: 70 steps of lossy
+    # negotiation per episode.
     env = gymnasium.make("ccbf_env/LeaderFormation-v0", scenario="tow_help",
                          shield="collaborative", max_cycles=220,
-                         shield_config=ccbf_env.ShieldConfig(message_loss=0.5))
+                         shield_config=ccbf_env.ShieldConfig.authors(message_loss=0.5))
     one, unseeded, unseeded_again, two = (lost_messages(env, seed) for seed in (1, None, None, 2))
     assert sum(one) > 0 and sum(unseeded) > 0 and sum(unseeded_again) > 0
     assert one != two  # the reset seed reaches the shield

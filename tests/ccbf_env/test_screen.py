@@ -24,9 +24,10 @@ K = 6
 
 
 def _states(scenario: str, steps: int = 420, **kw):
-    """(P, V, W) of K formations along a rollout under noisy pushes, the shield acting."""
+    """(P, V, W) of K formations along a rollout under noisy pushes, the authors' independent
+    shield acting (it lets robots closer to the posts than the default, where they negotiate)."""
     scen = make_scenario(scenario, **kw)
-    core = make_core(K, scenario=scenario, shield="independent", goal=None,
+    core = make_core(K, scenario=scenario, shield="independent", shield_config="authors", goal=None,
                      max_cycles=10**9, init_noise=0.05, **kw)
     for k in range(K):
         core.reset(k, seed=k)
@@ -72,11 +73,12 @@ def _assert_same(a: CertificateArrays, b: CertificateArrays):
 
 
 CONFIGS = {
-    "default": None,
+    "default": None,  # braking and pair braking rows among the own rows, the total box
+    "authors": "authors",
     "paper_literal": "paper_literal",
     "input_aware": "input_aware",  # braking rows among the own rows
-    "base_without_own_rows": ShieldConfig(own_rows_in_base_set=False),
-    "message_loss": ShieldConfig(message_loss=0.3, comm_seed=5),
+    "base_without_own_rows": ShieldConfig.authors(own_rows_in_base_set=False),
+    "message_loss": ShieldConfig.authors(message_loss=0.3, comm_seed=5),
 }
 
 
@@ -97,8 +99,10 @@ def test_screened_shield_equals_per_formation_modes(mode, config, scenario):
     assert corrected > 0  # the rows bind: the screen solved QPs
     if mode == "collaborative" and config != "paper_literal":
         assert skipped > 0  # and answered LPs with the robots' own points
-    if mode == "collaborative" and scenario == "tow_limit":
-        assert negotiated > 0  # and some formations went through the full negotiation
+    if mode == "collaborative" and scenario == "tow_limit" and config != "default":
+        # and some formations went through the full negotiation (the default's rows brake
+        # before any robot has a deficit there)
+        assert negotiated > 0
 
 
 def test_screen_functions_equal_local_problem_calls():

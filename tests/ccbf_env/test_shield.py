@@ -120,9 +120,15 @@ def test_robot_heading_into_obstacle_is_braked_and_certified():
     assert cert.correction[0] > 0 and cert.min_h == pytest.approx(2.0**2 - 1.005**2)
 
 
+# The additive box bounds the command alone, so a spring can pull harder than the robot can
+# resist (the total box, the default, bounds the two together).
+ADDITIVE = ShieldConfig(box="additive")
+
+
 def dragged_into_obstacle() -> Scenario:
     """A resting robot 0.1 m outside an obstacle's safety circle, its stiff spring to robot 1
-    pulling it in at ~29 m/s^2 while it has 1 m/s^2 of authority: no safe command exists."""
+    pulling it in at ~29 m/s^2 while it has 1 m/s^2 of authority: under the additive box
+    (:data:`ADDITIVE`) no safe command exists."""
     return Scenario(initial_positions=[[0.0, 0.0], [5.0, 0.0]], obstacles=[[1.1, 0.0, 1.0]],
                     rest_length=0.2, u_max=0.5, goal=None)
 
@@ -131,7 +137,7 @@ def test_boxed_in_robot_gets_fallback_not_exception():
     scen = dragged_into_obstacle()
     for mode in MODES:
         for final in ("box_only", "least_violation"):
-            shield = SafetyShield(scen, mode=mode, config=ShieldConfig(final_fallback=final))
+            shield = SafetyShield(scen, mode=mode, config=ADDITIVE.replace(final_fallback=final))
             out = shield.filter(scen.initial_positions, scen.initial_velocities, np.zeros((2, 2)))
             cert = out.certificates[0]
             assert not cert.certified and not cert.feasible and cert.fallback == final
@@ -142,7 +148,7 @@ def test_boxed_in_robot_gets_fallback_not_exception():
 def test_least_violation_fallback_brakes_harder_than_box_only():
     scen = dragged_into_obstacle()
     apply = {
-        final: SafetyShield(scen, "independent", ShieldConfig(final_fallback=final)).filter(
+        final: SafetyShield(scen, "independent", ADDITIVE.replace(final_fallback=final)).filter(
             scen.initial_positions, scen.initial_velocities, np.zeros((2, 2))).u_applied[0, 0]
         for final in ("box_only", "least_violation")
     }
@@ -196,7 +202,7 @@ def test_uncertified_steps_warn_once_per_episode_and_are_counted():
     from ccbf_env import ShieldWarning
 
     scen = dragged_into_obstacle()
-    shield = SafetyShield(scen, mode="independent")
+    shield = SafetyShield(scen, mode="independent", config=ShieldConfig.authors())
     with pytest.warns(ShieldWarning, match="agent_0 at step 1") as record:
         for _ in range(5):
             shield.filter(scen.initial_positions, scen.initial_velocities, np.zeros((2, 2)))
@@ -210,10 +216,13 @@ def test_uncertified_steps_warn_once_per_episode_and_are_counted():
 
 
 def first_negotiating_state(scenario, steps=500):
-    """Roll S-TOW-HELP forward under the reliable collaborative shield until robots negotiate."""
+    """Roll S-TOW-HELP forward under the reliable collaborative shield of the authors' choices
+    (the default's braking rows and total box avoid the negotiation there) until robots
+    negotiate."""
     from ccbf_env.sim import FormationWorld
 
-    world, shield = FormationWorld(scenario), SafetyShield(scenario, "collaborative")
+    world = FormationWorld(scenario)
+    shield = SafetyShield(scenario, "collaborative", ShieldConfig.authors())
     u_nom = np.zeros((scenario.n_agents, 2))
     u_nom[0] = scenario.leader_command
     for _ in range(steps):
@@ -230,7 +239,7 @@ def test_lossy_links_keep_every_certified_command_safe():
     P, V, u_nom = first_negotiating_state(scen)
     lost = 0
     for seed in range(10):
-        cfg = ShieldConfig(message_loss=0.5, comm_seed=seed)
+        cfg = ShieldConfig.authors(message_loss=0.5, comm_seed=seed)
         out = SafetyShield(scen, "collaborative", cfg).filter(P, V, u_nom)
         lost += sum(c.messages_lost for c in out.certificates)
         for p, cert in zip(build_local_problems(P, V, u_nom, scen, cfg), out.certificates,
@@ -245,7 +254,7 @@ def test_lossy_links_keep_every_certified_command_safe():
 def test_reset_seed_reseeds_the_fault_generator_and_no_seed_continues_it():
     scen = make_scenario("tow_help")
     P, V, u_nom = first_negotiating_state(scen)
-    shield = SafetyShield(scen, "collaborative", ShieldConfig(message_loss=0.5))
+    shield = SafetyShield(scen, "collaborative", ShieldConfig.authors(message_loss=0.5))
 
     def losses(seed):
         shield.reset(seed)
@@ -302,7 +311,7 @@ def test_switch_own_rows_in_base_set():
 
     with_rows = NegotiatingAgent(problems[0], ShieldConfig()).base_rows()
     without = NegotiatingAgent(problems[0], ShieldConfig(own_rows_in_base_set=False)).base_rows()
-    assert with_rows[0].shape[0] == problems[0].n_rows and without[0].shape[0] == 0
+    assert with_rows[0].shape[0] == problems[0].own_G.shape[0] and without[0].shape[0] == 0
     # Either way the final command keeps the own first-order rows (P1): checked where a robot
     # needs a correction (u = 0 breaks one of its rows) and is certified, on the paper field.
     cfg = ShieldConfig(own_rows_in_base_set=False)
@@ -341,7 +350,7 @@ def test_requesters_lose_their_certificate_when_a_responder_falls_back(monkeypat
         return real(agent)
 
     monkeypatch.setattr(negotiation.NegotiatingAgent, "final_command", responder_fails)
-    out = SafetyShield(scen, "collaborative").filter(P, V, u_nom)
+    out = SafetyShield(scen, "collaborative", ShieldConfig.authors()).filter(P, V, u_nom)
     requesters = [c for c in out.certificates if c.requests_sent and c.fallback is None]
     assert requesters, "the state should have a requester that did not fall back itself"
     for cert in requesters:

@@ -22,7 +22,7 @@ from evaluation.evaluate import (
     run_jobs,
     validate,
 )
-from evaluation.report import aggregate, shield_summary, shield_table
+from evaluation.report import NUMERIC, aggregate, shield_summary, shield_table
 
 ROW_KEYS = {"scenario", "shield", "policy", "seed", "success", "safe", "finished", "contacts",
             "min_distance_margin", "formation_error", "intervention", "certified_fraction",
@@ -163,10 +163,7 @@ def test_batches_cap_and_split_for_the_workers() -> None:
 
 def test_aggregate_rates_and_spread() -> None:
     base = {"scenario": "s", "shield": "none", "policy": "p", "success": False, "finished": True,
-            **{k: 0 for k in ("contacts", "formation_error", "intervention",
-                              "certified_fraction", "rounds_mean", "ms_per_step", "steps",
-                              "violation_steps", "fallback_steps", "requests", "compromises",
-                              "capped_steps", "stalled_steps")}}
+            **{k: 0 for k in NUMERIC}}
     rows = [{**base, "safe": True, "min_distance_margin": 0.5, "contacts": 0},
             {**base, "safe": False, "min_distance_margin": -0.1, "contacts": 2},
             {**base, "safe": True, "min_distance_margin": None, "contacts": 1}]
@@ -209,10 +206,7 @@ def test_a_scenario_without_a_goal_reports_no_finish_rate(tmp_path: Path) -> Non
 def test_pooled_rates_without_any_goal_are_none() -> None:
     row = {"scenario": "gate", "shield": "none", "policy": "p", "safe": True, "success": None,
            "finished": None, "min_distance_margin": 0.1,
-           **{k: 0 for k in ("contacts", "formation_error", "intervention",
-                             "certified_fraction", "rounds_mean", "ms_per_step", "steps",
-                             "violation_steps", "fallback_steps", "requests", "compromises",
-                             "capped_steps", "stalled_steps")}}
+           **{k: 0 for k in NUMERIC}}
     (group,) = aggregate([row, row])
     assert group["finish_rate"] is None and group["finished"] is None
     (pooled,) = shield_summary([row])
