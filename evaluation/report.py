@@ -297,6 +297,50 @@ def plot_rates(rows: Sequence[dict[str, Any]], path: Path) -> None:
     fig.savefig(path, dpi=72)
 
 
+def plot_scale(rows: Sequence[dict[str, Any]], path: Path) -> bool:
+    """Safe and finish rate against the robot count N, one line per bare shield mode and
+    scenario family (``random``, ``dense_field``, ...), pooled over policies and seeds, for the
+    families run at two or more N. Returns False (and writes nothing) when there are none."""
+    mine = [r for r in rows if r["shield"] in SHIELD_MODES]
+
+    def family(row: dict[str, Any]) -> str:
+        return row["scenario"].partition(":")[0]
+
+    families = [f for f in dict.fromkeys(map(family, mine))
+                if len({r["n_agents"] for r in mine if family(r) == f}) > 1]
+    if not families:
+        return False
+    modes = [m for m in SHIELD_MODES if any(r["shield"] == m for r in mine)]
+    fig = new_figure(figsize=(9.0, 6.4))
+    axes = fig.subplots(2, 1, sharex=True)
+    styles = ("o-", "s--", "^:", "d-.")
+    for ax, flag in zip(axes, ("safe", "finished"), strict=True):
+        for mode in modes:
+            for f, style in zip(families, styles, strict=False):
+                members = [r for r in mine if family(r) == f and r["shield"] == mode]
+                points = sorted({r["n_agents"] for r in members})
+                shares = [_rate_of([r for r in members if r["n_agents"] == n], flag)[1]
+                          for n in points]
+                ax.plot(points, [np.nan if v is None else 100 * v for v in shares], style,
+                        color=SHIELD_COLOURS[mode], label=f"{mode}, {f}")
+        ax.set_ylabel(f"{'safe' if flag == 'safe' else 'finish'} rate [%]")
+        ax.set_ylim(-5, 105)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xscale("log")
+    points = sorted({r["n_agents"] for r in mine if family(r) in families})
+    axes[-1].set_xticks(points, [str(n) for n in points])
+    axes[-1].minorticks_off()
+    axes[-1].set_xlabel("robots N")
+    fig.suptitle("Safe and finish rates against the number of robots (pooled over policies "
+                 "and seeds)")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="upper center", ncol=min(len(labels), 4), fontsize=7,
+               bbox_to_anchor=(0.5, 0.955), frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 0.93 - 0.03 * ((len(handles) - 1) // 4)))
+    fig.savefig(path, dpi=72)
+    return True
+
+
 def plot_tau_sweep(rows: Sequence[dict[str, Any]], path: Path) -> bool:
     """Worst margin and mean fallback steps against tau, per scenario and mode, for shield
     labels that set ``tau`` or ``neighbor_accel_scaling``; the paper's 1/tau at the right.
@@ -351,10 +395,12 @@ def plot_tau_sweep(rows: Sequence[dict[str, Any]], path: Path) -> bool:
 
 def write_plots(rows: Sequence[dict[str, Any]], out: Path) -> list[Path]:
     """Write ``safety_vs_intervention.png``, ``rates.png`` and, if the run swept tau,
-    ``tau_sweep.png``; returns the paths written."""
+    ``tau_sweep.png``, if it ran a scenario family at several robot counts, ``scale.png``;
+    returns the paths written."""
     written = [out / "safety_vs_intervention.png", out / "rates.png"]
     plot_safety_vs_intervention(rows, written[0])
     plot_rates(rows, written[1])
-    if plot_tau_sweep(rows, out / "tau_sweep.png"):
-        written.append(out / "tau_sweep.png")
+    for name, plot in (("tau_sweep.png", plot_tau_sweep), ("scale.png", plot_scale)):
+        if plot(rows, out / name):
+            written.append(out / name)
     return written

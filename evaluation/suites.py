@@ -55,6 +55,23 @@ MAIN_BLOCKS: tuple[tuple[str, str, str], ...] = (
     ("tow_help,tow_limit", MODES, "constant_leader,goal_seeking,consensus"),
     ("gate", MODES, "constant_leader"),  # no goal: the goal-directed policies refuse it
 )
+#: Robot counts of the scale suite, and the largest the distributed shield runs at: its rounds
+#: cost about 0.2 s per step at N = 20 (docs/performance.md), so N = 50 would take hours.
+SCALE_N = (10, 20, 50, 100)
+SCALE_DISTRIBUTED_MAX_N = 20
+SCALE_POLICIES = "consensus,goal_seeking,random"
+
+
+def _scale_blocks() -> tuple[tuple[str, str, str], ...]:
+    blocks = []
+    for n in SCALE_N:
+        modes = MODES if n <= SCALE_DISTRIBUTED_MAX_N else MODES.replace(",distributed", "")
+        blocks.append((f"random:N={n}:{FIELD},dense_field:N={n}:{FIELD}", modes,
+                       SCALE_POLICIES))
+    return tuple(blocks)
+
+
+SCALE_BLOCKS = _scale_blocks()
 TAU_BLOCKS: tuple[tuple[str, str, str], ...] = (
     ("tow_help,tow_limit,gate", f"{_tau_shields('collaborative')},{_tau_shields('centralized')}",
      "constant_leader"),
@@ -81,6 +98,15 @@ SUITES: dict[str, Suite] = {
                     "S-GATE with the paper's constant-leader policy (docs/math.md §8.5, §8.9).",
         blocks=TAU_BLOCKS),
 }
+SUITES["scale"] = Suite(
+    summary=f"random and dense fields of {', '.join(map(str, SCALE_N))} robots x every shield "
+            f"x {SCALE_POLICIES.replace(',', ', ')} (hours)",
+    description="Random and dense fields of "
+                f"{', '.join(map(str, SCALE_N))} robots with the consensus, goal-seeking and "
+                "random policies under every shield, the distributed one up to "
+                f"N = {SCALE_DISTRIBUTED_MAX_N} (its rounds cost about 0.2 s per step there): "
+                "safe and finish rates against N (scale.png).",
+    blocks=SCALE_BLOCKS)
 SUITES["full"] = Suite(
     summary="main + tau-sweep (about 5 min on 2 idle cores with --workers 2)",
     description=SUITES["main"].description + " Then: " + SUITES["tau-sweep"].description,

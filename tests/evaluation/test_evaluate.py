@@ -212,3 +212,28 @@ def test_pooled_rates_without_any_goal_are_none() -> None:
     (pooled,) = shield_summary([row])
     assert pooled["finish_rate"] is None and pooled["success_rate"] is None
     assert "| 100% | - | - |" in shield_table([pooled])
+
+
+def test_scale_suite_runs_the_distributed_shield_up_to_its_largest_n() -> None:
+    from evaluation.suites import SCALE_DISTRIBUTED_MAX_N, SCALE_N, SUITES
+
+    jobs = expand([(parse_list(s, "scenarios"), parse_list(m, "shields"),
+                    parse_list(p, "policies")) for s, m, p in SUITES["scale"].blocks], seeds=1)
+    n_of = {job.scenario.label: dict(job.scenario.params)["n_agents"] for job in jobs}
+    assert sorted(set(n_of.values())) == list(SCALE_N)
+    distributed = {n_of[j.scenario.label] for j in jobs if j.shield.label == "distributed"}
+    assert max(distributed) == SCALE_DISTRIBUTED_MAX_N
+    assert {j.policy.label for j in jobs} == {"consensus", "goal_seeking", "random"}
+
+
+def test_scale_plot_needs_a_family_at_two_robot_counts(tmp_path: Path) -> None:
+    from evaluation.report import plot_scale
+
+    def row(scenario: str, n: int, safe: bool) -> dict[str, Any]:
+        return {"scenario": scenario, "shield": "centralized", "n_agents": n, "safe": safe,
+                "finished": True}
+
+    assert not plot_scale([row("random:N=3", 3, True)], tmp_path / "none.png")
+    assert not (tmp_path / "none.png").exists()
+    rows = [row("random:N=3", 3, True), row("random:N=5", 5, False)]
+    assert plot_scale(rows, tmp_path / "scale.png") and (tmp_path / "scale.png").stat().st_size
