@@ -5,7 +5,7 @@ command     module                 what it does
 =========== ====================== ==========================================================
 ``rollout`` :mod:`ccbf_app.rollout` the paper's nominal policy through the shield, summarised
 ``demo``    :mod:`ccbf_app.demo`    the paper's demo under every shield: figures, GIF, tables
-``bench``   :mod:`ccbf_env.bench`   env steps per second, the split of a step, per shield and N
+``bench``   :mod:`ccbf_app.bench`   env steps per second, the split of a step, per shield and N
 ``train``   :mod:`ccbf_app.train`   PPO through the shield: stable-baselines3, or Ray RLlib
 ``eval``    :mod:`ccbf_app.evaluate` shields x policies x scenarios x seeds (``evaluation``)
 =========== ====================== ==========================================================
@@ -28,7 +28,7 @@ from typing import Any, NoReturn
 COMMANDS: dict[str, tuple[str, str]] = {
     "rollout": ("ccbf_app.rollout", "run the constant-leader policy and summarise the episode"),
     "demo": ("ccbf_app.demo", "reproduce the paper's 3-agent demo under every shield"),
-    "bench": ("ccbf_env.bench", "measure env and shield speed"),
+    "bench": ("ccbf_app.bench", "measure env and shield speed"),
     "train": ("ccbf_app.train", "train PPO through the safety shield: stable-baselines3 "
               "(default) or Ray RLlib (--backend rllib)"),
     "eval": ("ccbf_app.evaluate", "evaluate shields and policies over scenarios and seeds"),

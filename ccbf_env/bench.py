@@ -21,8 +21,8 @@ advances; agent-steps/s = steps/s x agents x batch):
 
     ccbf bench --quick --out bench-out
     ccbf bench --peers --quick
-    python -m ccbf_env.bench --out bench-out
 
+(the command line is :mod:`ccbf_app.bench`; :func:`run_bench` runs the same from Python).
 Writes ``bench.json`` (one row per case plus machine information), ``bench.md`` and
 ``bench_scaling.png`` (time per step vs N, log-log, and agent-steps/s vs batch size when batched
 cases ran; needs the ``render`` extra).
@@ -30,12 +30,10 @@ cases ran; needs the ``render`` extra).
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import json
 import os
 import platform
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -45,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from ccbf_env.errors import ConfigError, DependencyNotInstalled, missing_dependency
+from ccbf_env.errors import ConfigError, missing_dependency
 from ccbf_env.formation_v0 import parallel_env
 from ccbf_env.plotting import new_figure
 from ccbf_env.shield import SHIELD_MODES
@@ -502,55 +500,3 @@ def run_bench(out_dir: str | Path = "bench-out", quick: bool = False,
     (out / "bench.md").write_text(to_markdown(rows, machine))
     plot_scaling(rows, out / "bench_scaling.png")
     return rows
-
-
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options of ``ccbf bench`` (run them with :func:`command`)."""
-    parser.description = ("Measure env steps per second, the split of a step and the solver "
-                          "share, per shield and N.")
-    parser.add_argument("--quick", action="store_true", help="N = 3 and 10 only, shorter blocks")
-    parser.add_argument("--out", default="bench-out", help="output folder (default ./bench-out)")
-    parser.add_argument("--shield", action="append", choices=SHIELD_MODES, dest="shields",
-                        help="shield mode to measure (repeatable; default: all, the distributed "
-                             f"one up to N = {MAX_N['distributed']} and the centralized one up "
-                             f"to N = {MAX_N['centralized']})")
-    parser.add_argument("--peers", action="store_true",
-                        help="also run MPE2 simple_spread_v4 and simple_formation_v2 and VMAS "
-                             f"navigation (1 and {PEER_BATCH} envs, CPU), N = {PEER_N}, in the "
-                             "same table (the peers extra)")
-    parser.add_argument("--batch", action="append", type=_positive, dest="batch_sizes",
-                        metavar="K",
-                        help="batch size of the batched cases (repeatable; default "
-                             f"{', '.join(map(str, BATCH_SIZES))}; needs the batched core)")
-
-
-def command(args: argparse.Namespace) -> int:
-    """Run ``ccbf bench`` from parsed arguments; return 0."""
-    shields = tuple(args.shields) if args.shields else None
-    batch_sizes = tuple(args.batch_sizes) if getattr(args, "batch_sizes", None) else None
-    rows = run_bench(args.out, quick=args.quick, shields=shields,
-                     peers=getattr(args, "peers", False), batch_sizes=batch_sizes)
-    print(f"wrote {len(rows)} cases to {args.out}/bench.json, bench.md, bench_scaling.png")
-    return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m ccbf_env.bench [options]``: the options of ``ccbf bench``."""
-    parser = argparse.ArgumentParser(prog="python -m ccbf_env.bench")
-    add_arguments(parser)
-    try:
-        return command(parser.parse_args(sys.argv[1:] if argv is None else argv))
-    except (ConfigError, DependencyNotInstalled) as exc:
-        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -89,6 +89,7 @@ def test_rollout_scenario_errors_are_one_line(capsys: pytest.CaptureFixture[str]
     (["eval", "--workers", "x"], "--workers"),
     (["eval", "--suite", "nope"], "--suite"),
     (["bench", "--batch", "0"], "--batch"),
+    (["bench", "--batch", "x"], "--batch"),
     (["bench", "--shield", "magic"], "--shield"),
 ])
 def test_usage_errors_are_one_line_naming_the_flag(argv: list[str], flag: str,
@@ -99,6 +100,20 @@ def test_usage_errors_are_one_line_naming_the_flag(argv: list[str], flag: str,
     command = "ccbf" if argv == ["fly"] else f"ccbf {argv[0]}"
     assert err.count("\n") == 1 and err.startswith(f"{command}: error: argument {flag}: ")
     assert err.rstrip().endswith(f"(see {command} --help)") and "usage:" not in err
+
+
+@pytest.mark.parametrize(("argv", "minimum"), [
+    (["rollout", "--steps", "many"], 1),
+    (["train", "--seed", "-1"], 0),
+    (["bench", "--batch", "x"], 1),
+    (["bench", "--batch", "0"], 1),
+])
+def test_integer_flags_say_what_they_take(argv: list[str], minimum: int,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    """One refusal (``cli.integer``) for a non-integer and an integer below the minimum."""
+    assert cli.main(argv) == 2
+    assert (f"argument {argv[1]}: must be an integer >= {minimum}, got {argv[2]!r}"
+            in capsys.readouterr().err)
 
 
 @pytest.mark.parametrize(("argv", "start"), [
@@ -167,9 +182,9 @@ def test_the_readme_synopses_use_the_help_s_metavars() -> None:
 
 def test_shared_options_have_one_metavar() -> None:
     """An option of several subcommands reads the same in each one's help (``--shield MODE``,
-    ``--steps N``, ``--seed S``, ``--out DIR``). ``bench`` (ccbf_env.bench) is not checked."""
+    ``--steps N``, ``--seed S``, ``--out DIR``)."""
     metavars: dict[str, set[object]] = {}
-    for name in ("rollout", "demo", "train", "eval"):
+    for name in cli.COMMANDS:
         parser = argparse.ArgumentParser()
         importlib.import_module(cli.COMMANDS[name][0]).add_arguments(parser)
         for action in parser._actions:

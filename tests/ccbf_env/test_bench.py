@@ -115,7 +115,6 @@ def test_peers_without_mpe2_and_vmas_name_the_extra_and_exit_2(tmp_path, monkeyp
     assert err.count("\n") == 1 and "Traceback" not in err
     assert 'pip install -e ".[peers]"' in err and "mpe2" in err and "vmas" in err
     assert not (tmp_path / "out").exists()  # nothing ran
-    assert bench.main(["--peers", "--out", str(tmp_path / "out")]) == 2
 
 
 def test_peers_run_what_is_installed_and_say_what_was_skipped(tmp_path, monkeypatch, capsys):
