@@ -4,12 +4,14 @@ policy x seed); see that module for the specifications, the seeds and the backen
 from __future__ import annotations
 
 import argparse
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from typing import Any
 
 from ccbf_app.cli import integer
 from ccbf_env.cbf.config import PRESETS
 from ccbf_env.errors import ConfigError
+from ccbf_env.formation_v0 import parallel_env
 from ccbf_env.provenance import display_path
 from ccbf_env.scenarios import SCENARIOS
 from ccbf_env.shield import SHIELD_MODES
@@ -18,6 +20,7 @@ from evaluation.evaluate import (
     EVAL_OUT,
     Job,
     Spec,
+    env_kwargs,
     evaluate,
     expand,
     parse_list,
@@ -27,7 +30,7 @@ from evaluation.evaluate import (
 from evaluation.ray_backend import add_ray_address_argument
 from evaluation.report import shield_table
 from evaluation.suites import SUITES, Suite
-from policies import POLICIES
+from policies import POLICIES, make_policy
 
 DEFAULTS = {"scenarios": "paper", "shields": ",".join(SHIELD_MODES), "policies": "goal_seeking"}
 """The spec lists of ``--scenarios``, ``--shields`` and ``--policies`` when none is given."""
@@ -48,6 +51,39 @@ def check_names(specs: Sequence[Spec], option: str, what: str) -> None:
         if spec.name not in SPEC_NAMES[what]:
             raise ConfigError(f"{option}: unknown {what} {spec.name!r}; choose from "
                               f"{SPEC_NAMES[what]}")
+
+
+NO_SHIELD = parse_spec("none")
+"""The shield of a scenario spec checked on its own."""
+
+
+@contextmanager
+def _naming(option: str, spec: Spec) -> Iterator[None]:
+    """Prefix a ConfigError raised inside with ``option`` and ``spec`` (the user's text)."""
+    try:
+        yield
+    except ConfigError as exc:
+        raise ConfigError(f"{option} {spec.label}: {exc}") from exc
+
+
+def check_params(scenarios: Sequence[Spec], shields: Sequence[Spec],
+                 policies: Sequence[Spec]) -> None:
+    """Raise the ConfigError naming the option and the spec whose parameters are refused
+    (``--scenarios paper:mass=-1: mass must be ...``), before any job is built: each scenario
+    built alone, each shield on the first scenario, each policy on every scenario (a policy
+    may need a goal). A shield refused only on a later scenario is left to
+    :func:`evaluation.evaluate.validate`, which names the combination."""
+    built = []
+    for spec in scenarios:
+        with _naming("--scenarios", spec):
+            built.append(parallel_env(**env_kwargs(spec, NO_SHIELD, 0)).scenario)
+    for spec in shields:
+        with _naming("--shields", spec):
+            parallel_env(**env_kwargs(scenarios[0], spec, 0))
+    for spec in policies:
+        with _naming("--policies", spec):
+            for scenario in built:
+                make_policy(spec.name, scenario, **dict(spec.params))
 
 
 def parse_scenario_option(text: str) -> tuple[str, dict[str, Any]]:
@@ -111,7 +147,8 @@ def jobs_from_args(args: argparse.Namespace) -> tuple[list[Job], dict[str, Any]]
     ------
     ConfigError
         If ``--suite`` is combined with ``--scenarios``, ``--shields`` or ``--policies``, or a
-        spec is malformed or names an unknown scenario, shield or policy.
+        spec is malformed, names an unknown scenario, shield or policy, or has a refused
+        parameter (:func:`check_params`).
     """
     given = [name for name in DEFAULTS if getattr(args, name) is not None]
     suite: Suite | None = None
@@ -134,6 +171,8 @@ def jobs_from_args(args: argparse.Namespace) -> tuple[list[Job], dict[str, Any]]
     if args.shield_config is not None:
         blocks = [(s, [with_preset(h, args.shield_config) for h in shields], p)
                   for s, shields, p in blocks]
+    for block in blocks:
+        check_params(*block)
     argv = ["ccbf", "eval"]
     if suite is not None:
         argv += ["--suite", args.suite]

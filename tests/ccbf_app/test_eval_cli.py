@@ -69,7 +69,7 @@ def test_cli_eval_errors_are_one_line(argv: list[str], message: str, tmp_path: P
 def test_eval_runs_every_shield_under_a_preset():
     parser = argparse.ArgumentParser()
     add_arguments(parser)
-    argv = ["--scenarios", "gate", "--seeds", "1", "--shields",
+    argv = ["--scenarios", "gate", "--policies", "constant_leader", "--seeds", "1", "--shields",
             "none,centralized,collaborative:config=paper_literal", "--shield-config", "input_aware"]
     jobs, meta = jobs_from_args(parser.parse_args(argv))
     assert [j.shield.label for j in jobs] == [
