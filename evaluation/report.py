@@ -94,7 +94,8 @@ def aggregate(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
 def shield_summary(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per shield label, pooled over every scenario, policy and seed it ran: ``episodes``,
     ``groups`` (scenario x policy combinations), the rates, and the means of intervention,
-    violation steps, fallback steps, requests and shield ms/step."""
+    violation steps, fallback steps, requests and shield ms/step, and the pooled share of
+    robot-steps in a fallback stage (``fallback_share``)."""
     pooled: dict[str, list[dict[str, Any]]] = {}
     for row in rows:
         pooled.setdefault(row["shield"], []).append(row)
@@ -108,6 +109,10 @@ def shield_summary(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
         for name in ("intervention", "violation_steps", "fallback_steps", "requests",
                      "ms_per_step"):
             entry[f"{name}_mean"] = _stats(m[name] for m in members)[0]
+        robot_steps = [m["steps"] * m["n_agents"] for m in members]
+        entry["fallback_share"] = (sum(m["fallback_share"] * w for m, w in
+                                       zip(members, robot_steps, strict=True))
+                                   / max(sum(robot_steps), 1))
         result.append(entry)
     return result
 
@@ -137,14 +142,16 @@ def _plus_minus(mean: float | None, std: float | None, fmt: str) -> str:
 def shield_table(summary: Sequence[dict[str, Any]]) -> str:
     """The per-shield summary as a markdown table."""
     lines = ["| shield | episodes | groups | safe rate | finish rate | success rate | "
-             "intervention [N] | violation steps | fallback steps | requests | shield ms/step |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "intervention [N] | violation steps | fallback steps | fallback robot-steps | "
+             "requests | shield ms/step |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for e in summary:
         lines.append(
             f"| `{e['shield']}` | {e['episodes']} | {e['groups']} | {_percent(e['safe_rate'])} | "
             f"{_percent(e['finish_rate'])} | {_percent(e['success_rate'])} | "
             f"{e['intervention_mean']:.2f} | {e['violation_steps_mean']:.1f} | "
-            f"{e['fallback_steps_mean']:.1f} | {e['requests_mean']:.0f} | "
+            f"{e['fallback_steps_mean']:.1f} | {100 * e['fallback_share']:.2f}% | "
+            f"{e['requests_mean']:.0f} | "
             f"{e['ms_per_step_mean']:.2f} |")
     return "\n".join(lines)
 
@@ -197,7 +204,9 @@ def write_markdown(results: dict[str, Any], path: Path) -> None:
         "certificate holds; `rounds` the mean negotiation rounds per step; `shield ms/step` "
         "the shield's wall time per step (machine-dependent, the only numbers that change "
         "between runs); `violation steps` steps with a distance below the safety distance "
-        "minus 1e-3 m; `fallback steps` steps with a robot in a fallback stage; `capped "
+        "minus 1e-3 m; `fallback steps` steps with a robot in a fallback stage, `fallback "
+        "robot-steps` the share of robot-steps in one (each stage counted in results.json's "
+        "`fallback_<stage>`); `capped "
         "steps` steps where the negotiation hit the round cap, `stalled steps` those where it "
         f"stopped at a fixed point with a deficit left. Seeds jitter the start by "
         f"±{meta['default_init_noise_m']:g} m (scenarios with a fixed layout) or pick the "

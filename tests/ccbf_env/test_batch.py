@@ -25,9 +25,10 @@ STEPS = 40
 
 def _config(mode: str) -> ShieldConfig | None:
     # Message loss draws from each formation's own fault generator: the batch must keep them
-    # apart. (The distributed shield runs its ADMM rounds; the cap keeps the test short.)
+    # apart (the authors' choices negotiate at tow_limit; the default's braking rows do not).
+    # The distributed shield runs its ADMM rounds; the cap keeps the test short.
     if mode == "collaborative":
-        return ShieldConfig(message_loss=0.2)
+        return ShieldConfig.authors(message_loss=0.2)
     if mode == "distributed":
         return ShieldConfig(admm_max_rounds=5, admm_extra_rounds=5)
     return None

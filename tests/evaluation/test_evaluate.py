@@ -205,13 +205,24 @@ def test_a_scenario_without_a_goal_reports_no_finish_rate(tmp_path: Path) -> Non
 
 def test_pooled_rates_without_any_goal_are_none() -> None:
     row = {"scenario": "gate", "shield": "none", "policy": "p", "safe": True, "success": None,
-           "finished": None, "min_distance_margin": 0.1,
+           "finished": None, "min_distance_margin": 0.1, "n_agents": 3,
            **{k: 0 for k in NUMERIC}}
     (group,) = aggregate([row, row])
     assert group["finish_rate"] is None and group["finished"] is None
     (pooled,) = shield_summary([row])
     assert pooled["finish_rate"] is None and pooled["success_rate"] is None
     assert "| 100% | - | - |" in shield_table([pooled])
+
+
+def test_pooled_fallback_share_weighs_robot_steps() -> None:
+    def row(steps: int, n: int, share: float) -> dict[str, Any]:
+        return {"scenario": "s", "shield": "centralized", "policy": "p", "safe": True,
+                "success": True, "finished": True, **{k: 0 for k in NUMERIC},
+                "steps": steps, "n_agents": n, "fallback_share": share}
+
+    (pooled,) = shield_summary([row(100, 3, 0.0), row(100, 1, 0.4)])
+    assert pooled["fallback_share"] == pytest.approx(40 / 400)
+    assert "| 10.00% |" in shield_table([pooled])
 
 
 def test_scale_suite_runs_the_distributed_shield_up_to_its_largest_n() -> None:
