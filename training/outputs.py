@@ -74,17 +74,36 @@ def write_outputs(out: Path, config: TrainConfig, *, timesteps: int, totals: Epi
     return metrics
 
 
-def _moving_average(values: Sequence[float], window: int) -> np.ndarray:
-    values = np.asarray(values, dtype=float)
-    if values.size == 0:
-        return values
-    kernel = np.ones(min(window, values.size))
-    return np.convolve(values, kernel, mode="valid") / kernel.size
+def episode_curve(episodes: Sequence[Mapping[str, Any]], key: str,
+                  window: int | None = CURVE_WINDOW) -> tuple[np.ndarray, np.ndarray]:
+    """One point per agent-step at which training episodes ended (the env copies often end
+    theirs at the same step): ``(steps, values)``.
+
+    A value is the mean of ``key`` over the episodes ended up to that step, the last ``window``
+    of them or more, in whole steps (all those ending together count; before ``window`` have
+    ended there is no point); ``window=None`` gives the running total instead.
+    """
+    steps = np.array([e["timesteps"] for e in episodes], dtype=np.int64)
+    order = np.argsort(steps, kind="stable")
+    ends, first = np.unique(steps[order], return_index=True)
+    last = np.append(first[1:], steps.size)[:ends.size]  # past each step's last episode
+    total = np.append(0.0, np.cumsum([float(episodes[i][key]) for i in order]))
+    if window is None:
+        return ends, total[last]
+    need = min(window, steps.size)
+    keep = last >= need
+    start = first[np.searchsorted(first, last[keep] - need, side="right") - 1]
+    return ends[keep], (total[last[keep]] - total[start]) / (last[keep] - start)
 
 
 def plot_learning_curves(runs: Mapping[str, Mapping[str, Any]], path: str | Path,
-                         title: str = "", colors: Mapping[str, str] | None = None) -> None:
-    """Three panels against agent-steps: return, cumulative contacts, shield interventions.
+                         title: str = "", colors: Mapping[str, str] | None = None) -> Any:
+    """Three panels against agent-steps: return, cumulative contacts, shield interventions;
+    return the figure.
+
+    The training curves have one point per agent-step at which episodes ended
+    (:func:`episode_curve`), not one per episode; the return panel also shows each episode's
+    return as a dot.
 
     Parameters
     ----------
@@ -93,32 +112,39 @@ def plot_learning_curves(runs: Mapping[str, Mapping[str, Any]], path: str | Path
     title : figure title.
     colors : label -> matplotlib colour (default: the colour cycle).
     """
-    from matplotlib.ticker import FuncFormatter
+    from matplotlib.ticker import FuncFormatter, MaxNLocator
 
     fig = new_figure(figsize=(13, 3.8), layout="constrained")
     axes = fig.subplots(1, 3)
     for k, (label, run) in enumerate(runs.items()):
         color = (colors or {}).get(label, f"C{k}")
         episodes = run["episodes"]
-        steps = [e["timesteps"] for e in episodes]
         if episodes:
-            smooth_steps = steps[min(CURVE_WINDOW, len(steps)) - 1:]
-            axes[0].plot(smooth_steps, _moving_average([e["return"] for e in episodes],
-                                                       CURVE_WINDOW),
-                         color=color, label=f"{label}: training (mean of {CURVE_WINDOW})")
-            axes[1].step(steps, np.cumsum([e["contacts"] for e in episodes]), where="post",
+            axes[0].scatter([e["timesteps"] for e in episodes], [e["return"] for e in episodes],
+                            s=6, color=color, alpha=0.25, linewidths=0, zorder=1,
+                            label=f"{label}: training episodes")
+            for ax, key, name in ((axes[0], "return",
+                                   f"{label}: training, mean of the last {CURVE_WINDOW}+"),
+                                  (axes[2], "intervention_rate", label)):
+                steps, values = episode_curve(episodes, key)
+                ax.plot(steps, values, marker="o" if steps.size <= 50 else None, ms=3,
+                        color=color, label=name)
+            steps, contacts = episode_curve(episodes, "contacts", window=None)
+            axes[1].step(np.append(0, steps), np.append(0, contacts), where="post",
                          color=color, label=label)
-            axes[2].plot(smooth_steps, _moving_average(
-                [e["intervention_rate"] for e in episodes], CURVE_WINDOW), color=color,
-                label=label)
         history = run["eval"]
         if history:
             axes[0].plot([h["timesteps"] for h in history], [h["mean_return"] for h in history],
                          "o--", color=color, label=f"{label}: evaluation")
-    axes[0].set(xlabel="agent-steps", ylabel="episode return", title="return")
-    axes[1].set(xlabel="agent-steps", ylabel="contacts", title="cumulative contacts in training")
-    axes[2].set(xlabel="agent-steps", ylabel="fraction of steps",
+    axes[0].set(xlabel="agent-steps trained", ylabel="episode return (summed reward)",
+                title="return")
+    axes[1].set(xlabel="agent-steps trained", ylabel="contacts (events)",
+                title="cumulative contacts in training")
+    axes[2].set(xlabel="agent-steps trained", ylabel="fraction of control periods",
                 title="shield interventions in training")
+    top = max(1.0, axes[1].get_ylim()[1])
+    axes[1].set_ylim(-0.03 * top, top)  # a run without contacts: its line above the frame
+    axes[1].yaxis.set_major_locator(MaxNLocator(integer=True))
     trained = max([1, *(e["timesteps"] for run in runs.values() for e in run["episodes"]),
                    *(h["timesteps"] for run in runs.values() for h in run["eval"])])
     if not any(run["episodes"] for run in runs.values()):
@@ -136,3 +162,4 @@ def plot_learning_curves(runs: Mapping[str, Mapping[str, Any]], path: str | Path
     if title:
         fig.suptitle(title)
     fig.savefig(path, dpi=110)
+    return fig
