@@ -114,9 +114,12 @@ def parameters(scenario: Scenario) -> str:
         substeps=scenario.physics_substeps, robot_radius=f"{scenario.robot_radius:g}",
         capability_lp=default.capability_lp, scaling=default.neighbor_accel_scaling,
         box=default.box, inter_agent_rows=default.inter_agent_rows,
+        braking_rows=default.braking_rows, pair_braking_rows=default.pair_braking_rows,
+        final_fallback=default.final_fallback,
         own_rows=default.own_rows_in_base_set, safety_margin=f"{default.safety_margin:g}",
         max_rounds=default.max_rounds, solver=default.solver,
-        literal_lp=literal.capability_lp, literal_scaling=literal.neighbor_accel_scaling)
+        literal_lp=literal.capability_lp, literal_scaling=literal.neighbor_accel_scaling,
+        literal_box=literal.box, literal_fallback=literal.final_fallback)
 
 
 def write_summary(metrics: dict[str, dict[str, Any]], records: dict[str, RunRecord],

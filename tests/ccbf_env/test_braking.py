@@ -230,11 +230,13 @@ def test_tow_limit_independent_input_aware_needs_no_fallback():
     assert authors["fallback_steps"] > 0 and authors["min_distance_margin"] < -SAFETY_TOLERANCE
 
 
-def test_paper_demo_collaborative_input_aware_keeps_its_progress():
-    m, final = rollout("paper", "collaborative", "input_aware")
-    today, today_final = rollout("paper", "collaborative", "authors")
+@pytest.mark.parametrize("preset", ["input_aware", None])
+def test_paper_demo_collaborative_with_braking_rows_keeps_its_progress(preset):
+    m, final = rollout("paper", "collaborative", preset)
+    before, before_final = rollout("paper", "collaborative", "authors")
     assert m["contacts"] == 0 and m["violation_steps"] == 0 and m["fallback_steps"] == 0
-    assert abs(final[0, 0] - today_final[0, 0]) < 1.0
+    assert abs(final[0, 0] - before_final[0, 0]) < 1.0
+    assert m["min_distance_margin"] > before["min_distance_margin"]
 
 
 def test_formation_stop_row_stops_the_formation_at_the_gate_without_fallback():
