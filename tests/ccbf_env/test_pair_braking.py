@@ -19,6 +19,7 @@ from ccbf_env.cbf.model import formation_acceleration
 from ccbf_env.metrics import SAFETY_TOLERANCE
 from ccbf_env.runner import run_episode
 from ccbf_env.shield import SHIELD_MODES
+from ccbf_env.sim import FormationWorld
 
 RNG = np.random.default_rng(5)
 N = 3
@@ -218,3 +219,45 @@ def test_a_robot_faster_than_it_can_brake_is_not_certified(mode, preset):
         cert = SafetyShield(scen, mode, preset).filter(P, V, np.zeros_like(P)).certificates[0]
     assert not cert.certified and cert.failure == "cannot_stop"
     assert "obstacle" in cert.message and "stopping margin" in cert.message
+
+
+def can_still_stop(scen, P, V, post) -> bool:
+    """Ground truth from the physics: the leader, braking at full authority from (P, V) with no
+    shield while the others command nothing, stays outside the post's safety distance."""
+    world = FormationWorld(scen, P, V)
+    for _ in range(300):
+        v = world.velocities[0]
+        if np.linalg.norm(v) < 1e-2:
+            return True
+        forces = np.zeros_like(P)
+        forces[0] = -np.sign(v) * scen.u_max * (np.abs(v) > 1e-3)
+        world.step(forces)
+        if np.linalg.norm(world.positions[0] - post[:2]) - post[2] < -SAFETY_TOLERANCE:
+            return False
+    return True
+
+
+@pytest.mark.parametrize("preset", ["default", "authors"])
+@pytest.mark.parametrize("mode", [m for m in SHIELD_MODES if m != "none"])
+def test_the_fast_launch_is_uncertified_while_the_post_cannot_be_avoided(mode, preset):
+    # The leader launched at its nearest post at 45 m/s with zero actions: at every step from
+    # which braking at full authority can no longer keep it off the post, it is uncertified
+    # (here from the first step: it needs more than 4.5 m to stop).
+    scen = make_scenario("paper")
+    P, V = launch(45.0, np.random.default_rng(0))
+    V[1:] = 0.0
+    post = scen.obstacles[np.argmin(np.linalg.norm(scen.obstacles[:, :2] - P[0], axis=1))]
+    env = formation_v0.parallel_env(scenario="paper", shield=mode, shield_config=preset,
+                                    initial_velocities=V, max_cycles=30)
+    env.reset(seed=0)
+    doomed_steps = 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        while env.agents:
+            infos = env.step(zero_policy(env.agents))[-1]
+            state = [np.array([infos[a][key] for a in env.possible_agents])
+                     for key in ("position", "velocity")]
+            if not can_still_stop(scen, *state, post):
+                doomed_steps += 1
+                assert not infos["agent_0"]["certificate"]["certified"]
+    assert doomed_steps > 0  # the launch was beyond saving
