@@ -275,30 +275,60 @@ def pair_braking_rows(d: FloatArray, w: FloatArray, a_bar: FloatArray, r: FloatA
         share : e.u_i <= (a_i / A) slack + e.a_bar_i.
 
     Robot k's share, built from its own side (d -> -d, w -> -w), has the same slack; the two
-    shares sum to the pair row, and each needs only its own drift. ``h`` is h_p [m/s].
+    shares sum to the pair row, and each needs only its own drift. ``h`` is h_p [m/s]. One
+    compiled pass over the rows.
     """
-    dist = np.sqrt(_dot(d, d))
-    apart = dist > 1e-12
-    safe_dist = np.where(apart, dist, 1.0)
-    e = np.where(apart[:, None], d / safe_dist[:, None], 0.0)
-    c = _dot(e, w)
-    total = a_own + a_other
-    root = np.sqrt(2.0 * total * np.maximum(dist - r, PAIR_MIN_GAP))
-    h_p = root + c
-    tangential = np.where(apart, (_dot(w, w) - c * c) / safe_dist, 0.0)
-    slack = total * c / root + tangential + alpha_b * h_p
-    return BrakingTerms(h_p, e, a_own / total * slack + _dot(e, a_bar))
+    rows = d.shape[0]
+    G, rhs, h = np.empty((rows, 2)), np.empty(rows), np.empty(rows)
+    _pair_braking_rows(d, w, a_bar, r, a_own, a_other, float(alpha_b), G, rhs, h)
+    return BrakingTerms(h, G, rhs)
+
+
+@compiled
+def _pair_braking_rows(d: FloatArray, w: FloatArray, a_bar: FloatArray, r: FloatArray,
+                       a_own: FloatArray, a_other: FloatArray, alpha_b: float, G: FloatArray,
+                       rhs: FloatArray, h: FloatArray) -> None:
+    # The formulas of pair_braking_rows, one row at a time; a robot on its partner's centre
+    # (D = 0) gets e = 0 and no tangential term: the finite row 0 <= slack.
+    for e in range(d.shape[0]):
+        dx, dy, wx, wy = d[e, 0], d[e, 1], w[e, 0], w[e, 1]
+        dist = np.sqrt(dx * dx + dy * dy)
+        ex = ey = tangential = 0.0
+        if dist > 1e-12:
+            ex, ey = dx / dist, dy / dist
+        c = ex * wx + ey * wy
+        if dist > 1e-12:
+            tangential = (wx * wx + wy * wy - c * c) / dist
+        total = a_own[e] + a_other[e]
+        root = np.sqrt(2.0 * total * max(dist - r[e], PAIR_MIN_GAP))
+        h_p = root + c
+        slack = total * c / root + tangential + alpha_b * h_p
+        G[e, 0], G[e, 1] = ex, ey
+        rhs[e] = a_own[e] / total * slack + (ex * a_bar[e, 0] + ey * a_bar[e, 1])
+        h[e] = h_p
 
 
 def stopping_margins(d: FloatArray, w: FloatArray, r: FloatArray,
-                     budget: FloatArray) -> FloatArray:
-    """(R,) gap left when braking at ``budget`` [m/s^2] from now: D - r - c^2 / (2 budget), with
-    D = |d|, c = max(0, -d.w / D) the closing speed [m/s]; negative when the object is reached
-    before the speed along d is gone (docs/math.md §11.3).
+                     budget: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """(R,) gaps D - r and (R,) stopping margins D - r - c^2 / (2 budget) [m], with D = |d| and
+    c = max(0, -d.w / D) the closing speed [m/s]: the margin is the gap left when braking at
+    ``budget`` [m/s^2] from now, negative when the object is reached before the speed along d
+    is gone (docs/math.md §11.3).
 
     ``d`` is p_i minus the sensed object's position, ``w`` the relative velocity, ``budget`` the
     braking the pair can count on (a_i for a static obstacle, a_i + a_k for robots i and k).
     """
-    dist = np.sqrt(_dot(d, d))
-    closing = np.maximum(0.0, -_dot(d, w) / np.where(dist > 1e-12, dist, 1.0))
-    return dist - r - closing * closing / (2.0 * budget)
+    gap, margin = np.empty(d.shape[0]), np.empty(d.shape[0])
+    _stopping_margins(d, w, r, budget, gap, margin)
+    return gap, margin
+
+
+@compiled
+def _stopping_margins(d: FloatArray, w: FloatArray, r: FloatArray, budget: FloatArray,
+                      gap: FloatArray, margin: FloatArray) -> None:
+    for e in range(d.shape[0]):
+        dist = np.sqrt(d[e, 0] * d[e, 0] + d[e, 1] * d[e, 1])
+        closing = -(d[e, 0] * w[e, 0] + d[e, 1] * w[e, 1]) / (dist if dist > 1e-12 else 1.0)
+        closing = max(closing, 0.0)
+        gap[e] = dist - r[e]
+        margin[e] = gap[e] - closing * closing / (2.0 * budget[e])

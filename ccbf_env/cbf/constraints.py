@@ -26,6 +26,7 @@ from ccbf_env.cbf.barriers import (
     pair_braking_rows,
     stopping_margins,
 )
+from ccbf_env.cbf.compiled import compiled
 from ccbf_env.cbf.config import ShieldConfig
 from ccbf_env.cbf.model import (
     edge_formation_acceleration,
@@ -332,23 +333,18 @@ class BatchRows:
         breaks in :data:`STATE_FAILURES` order (index + 1), and a message per failing robot
         (global index ``k * N + i``) that names the sensed object and the value.
         """
-        a, tol = self._arrays, self._set_tolerance
-        first_order = a["phi1"] / (2.0 * np.maximum(a["gap"] + a["r"], 1e-12))
-        broken = np.stack([a["gap"] < -tol, a["margin"] < -tol,
-                           first_order < -self._alpha0 * tol])
-        row_code = np.where(broken.any(axis=0), np.argmax(broken, axis=0) + 1, _NO_FAILURE)
-        # Per robot the first condition in priority order: segment minima (inf closes).
-        minima = np.minimum.reduceat(np.concatenate([row_code, [_NO_FAILURE]]),
-                                     self._bounds[:-1])
-        codes = np.where((self.n_rows.ravel() > 0) & (minima < _NO_FAILURE), minima, 0)
+        a = self._arrays
+        codes, rows = np.empty(self._bounds.size - 1, np.int64), np.empty_like(self._bounds[1:])
+        _state_codes(a["gap"], a["margin"], a["phi1"], a["r"], self._bounds,
+                     float(self._alpha0), float(self._set_tolerance), codes, rows)
         messages = {}
         for g in np.flatnonzero(codes).tolist():
-            s = slice(self._bounds[g], self._bounds[g + 1])
-            at = s.start + int(np.argmax(row_code[s] == codes[g]))
+            at, code = int(rows[g]), int(codes[g])
             label = int(self._labels[at])
             thing = f"obstacle {label}" if label >= 0 else f"agent_{-label - 1}"
-            value = (a["gap"], a["margin"], first_order)[codes[g] - 1][at]
-            messages[g] = STATE_MESSAGES[codes[g] - 1].format(thing=thing, value=value)
+            value = (-a["gap"][at], a["margin"][at], _first_order(a["phi1"][at], a["gap"][at],
+                                                                   a["r"][at]))[code - 1]
+            messages[g] = STATE_MESSAGES[code - 1].format(thing=thing, value=value)
         return codes.reshape(self.n_rows.shape), messages
 
     def formation(self, k: int) -> StepProblems:
@@ -386,11 +382,38 @@ SET_TOLERANCE = 1e-3
 #: (stopping margin < 0), outside the first-order set (phi1 < 0, scaled to a speed).
 STATE_FAILURES = ("inside_safety_distance", "cannot_stop", "first_order_set")
 STATE_MESSAGES = (
-    "{thing} is {value:.4g} m inside the safety distance",
+    "{value:.4g} m inside the safety distance of {thing}",
     "cannot stop short of {thing} at the braking budget (stopping margin {value:.4g} m)",
     "outside the first-order set of {thing} (phi1 / 2|d| = {value:.4g} m/s)",
 )
-_NO_FAILURE = len(STATE_FAILURES) + 1
+
+
+def _first_order(phi1: float, gap: float, r: float) -> float:
+    # phi1 / (2 |d|): the first-order condition as a speed [m/s] (|d| = gap + r).
+    return phi1 / (2.0 * max(gap + r, 1e-12))
+
+
+@compiled
+def _state_codes(gap: FloatArray, margin: FloatArray, phi1: FloatArray, r: FloatArray,
+                 bounds: NDArray[np.intp], alpha0: float, tol: float,
+                 codes: NDArray[np.int64], rows: NDArray[np.intp]) -> None:
+    # Per robot: the first condition of STATE_FAILURES it breaks (1, 2, 3; 0 for none) and the
+    # first of its rows (sorted by robot) that breaks it.
+    for g in range(bounds.size - 1):
+        codes[g], rows[g] = 0, -1
+        for e in range(bounds[g], bounds[g + 1]):
+            if gap[e] < -tol:
+                code = 1
+            elif margin[e] < -tol:
+                code = 2
+            elif phi1[e] / (2.0 * max(gap[e] + r[e], 1e-12)) < -alpha0 * tol:
+                code = 3
+            else:
+                continue
+            if codes[g] == 0 or code < codes[g]:
+                codes[g], rows[g] = code, e
+            if code == 1:
+                break
 
 
 class _PairIndex:
@@ -572,11 +595,10 @@ class ConstraintBuilder:
         v_i = Vf.take(rows, axis=0)
         budget = st.braking_budget.take(rows) + np.where(
             robot, st.braking_budget.take(other), 0.0)
-        gap = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) - pairs.object_r
+        gap, margin = stopping_margins(d, v_i - v_k, pairs.object_r, budget)
         arrays = {"h": terms.h, "G1": terms.G1, "h1": terms.h1, "B": terms.B, "q": terms.q,
                   "d": d, "labels": pairs.labels, "exact": exact, "phi1": terms.phi1,
-                  "r": pairs.object_r, "gap": gap,
-                  "margin": stopping_margins(d, v_i - v_k, pairs.object_r, budget)}
+                  "r": pairs.object_r, "gap": gap, "margin": margin}
         if self.config.pair_braking_rows:
             at, owners, others = pairs.pair, pairs.pair_owner, pairs.pair_other
             share = pair_braking_rows(d[at], Vf[owners] - Vf[others], a_bar[owners],

@@ -130,7 +130,8 @@ def test_a_lone_pair_on_its_safe_set_always_has_a_command():
 def test_stopping_margin_is_the_gap_left_after_braking():
     d = np.array([[3.0, 4.0], [3.0, 4.0], [-2.0, 0.0]])
     w = np.array([[-0.6, -0.8], [0.6, 0.8], [1.0, 5.0]])  # closing at 1, opening, closing 1
-    margins = stopping_margins(d, w, np.ones(3), np.full(3, 2.0))
+    gaps, margins = stopping_margins(d, w, np.ones(3), np.full(3, 2.0))
+    np.testing.assert_allclose(gaps, [4.0, 4.0, 1.0])
     np.testing.assert_allclose(margins, [5.0 - 1.0 - 1.0 / 4.0, 4.0, 1.0 - 1.0 / 4.0])
 
 
@@ -261,3 +262,27 @@ def test_the_fast_launch_is_uncertified_while_the_post_cannot_be_avoided(mode, p
                 doomed_steps += 1
                 assert not infos["agent_0"]["certificate"]["certified"]
     assert doomed_steps > 0  # the launch was beyond saving
+
+
+def test_the_state_test_reports_the_first_condition_broken_and_its_object():
+    # Robot 0 sits 0.1 m inside obstacle 1 and closes on obstacle 0 faster than it can stop:
+    # the worse condition (inside) is reported, naming obstacle 1. Robot 1 only closes too fast
+    # on obstacle 0; robot 2 is fine.
+    from ccbf_env import BarrierParams, FormationModel, ShieldSetting
+
+    model = FormationModel.complete(mass=np.ones(3), spring_constant=0.0, rest_length=0.0,
+                                    damping=0.0, u_max=10.0)
+    setting = ShieldSetting(model, BarrierParams(5.0, 5.0, 5.0, tau=0.01,
+                                                 agent_safety_distance=1.0),
+                            obstacles=[[10.0, 0.0, 1.0], [0.0, 0.9, 1.0]])
+    P = np.array([[0.0, 0.0], [4.0, -5.0], [-20.0, 10.0]])
+    V = np.array([[30.0, 0.0], [25.0, 0.0], [0.0, 0.0]])
+    ahead = setting.obstacles[0, :2] - P[1]
+    V[1] = 25.0 * ahead / np.linalg.norm(ahead)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        certs = SafetyShield(setting, "independent").filter(P, V, np.zeros((3, 2))).certificates
+    assert certs[0].failure == "inside_safety_distance"
+    assert certs[0].message.startswith("0.105 m inside the safety distance of obstacle 1")
+    assert certs[1].failure == "cannot_stop" and "obstacle 0" in certs[1].message
+    assert certs[2].certified and certs[2].failure is None
