@@ -78,7 +78,8 @@ class Certificate:
         can stop short of every sensed obstacle and robot at its braking budget
         (``ShieldConfig.braking_budget``; against a robot, at the two robots' summed budgets),
         it is inside the first-order set (phi1 >= 0) of every sensed object, each within
-        1e-3 m; the iteration settled (converged, or an accepted distributed round), the final
+        1e-3 m at the true safety distances (the shield's ``safety_margin`` may be spent);
+        the iteration settled (converged, or an accepted distributed round), the final
         QP was feasible with every constraint (no fallback), and every neighbour that
         committed to this agent kept its commitment. With the default
         ``retain_share_row=False`` the second-order rows hold at the agent's capability point
