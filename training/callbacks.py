@@ -22,6 +22,7 @@ from ccbf_env.env import FormationEnv
 from ccbf_env.progress import Progress
 from ccbf_env.runner import AnyPolicy
 from training.background import BackgroundWorker, background_available
+from training.outputs import episodes_progress
 from training.safety import SAFETY_KEY, EpisodeStats, policy_episodes, summarize
 
 
@@ -57,17 +58,28 @@ class EpisodeTracker:
 
 class ProgressBarCallback(BaseCallback):
     """The project's progress bar (:class:`ccbf_env.progress.Progress`) over the agent-steps of
-    ``learn`` (SB3's own needs ``rich``)."""
+    ``learn`` (SB3's own needs ``rich``); with a ``recorder`` it says after each rollout how
+    many training episodes have ended and which share of the last ones finished
+    (:func:`training.outputs.episodes_progress`)."""
+
+    def __init__(self, recorder: TrainingSafetyRecorder | None = None) -> None:
+        super().__init__()
+        self.recorder = recorder
 
     def _on_training_start(self) -> None:
         # On-policy algorithms stop at the first whole rollout past total_timesteps.
         rollout = getattr(self.model, "n_steps", 1) * self.training_env.num_envs
         total = -(-self.locals["total_timesteps"] // rollout) * rollout - self.model.num_timesteps
         self.pbar = Progress(total, "training", "step")
+        self._on_rollout_end()
 
     def _on_step(self) -> bool:
         self.pbar.update(self.training_env.num_envs)
         return True
+
+    def _on_rollout_end(self) -> None:
+        if self.recorder is not None:
+            self.pbar.label(episodes_progress(self.recorder.episodes))
 
     def _on_training_end(self) -> None:
         self.pbar.close()

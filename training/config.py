@@ -27,6 +27,16 @@ POLICY_MAPPINGS = ("shared", "per_role")
 RLLIB_ONLY = ("env_runners", "policy_mapping", "ray_address")  # fields the SB3 backend refuses
 ENV_IDS = (PETTINGZOO_ID, *GYMNASIUM_IDS)
 EVAL_SEED_OFFSET = 10_000  # evaluation starts are seeded away from the training copies'
+#: The default task, one that PPO learns in a default run (docs/training.md, "The default
+#: task"): the random field of 3 robots and 6 obstacles (field seed 0), a 0.02 s control
+#: period (2 Pymunk substeps of 0.01 s), so a trip to the goal is about 250 decisions, 10 s
+#: episodes, and the edge damping the documented runs used. These keywords go with
+#: TRAIN_SCENARIO only: a configuration that names another scenario starts from its own.
+TRAIN_SCENARIO = "random"
+TRAIN_SCENARIO_KWARGS: dict[str, Any] = {
+    "n_agents": 3, "n_obstacles": 6, "seed": 0, "dt": 0.02, "physics_substeps": 2,
+    "damping": 1.0, "max_cycles": 500,
+}
 PPO_DEFAULTS: dict[str, Any] = {
     "n_steps": 32,  # control periods per slot and rollout (32 x 32 copies x 3 robots = 3072)
     "batch_size": 512,
@@ -53,13 +63,17 @@ class TrainConfig:
         :class:`training.sb3_vec_env.FormationVecEnv`) or a Gymnasium id,
         ``"ccbf_env/LeaderFormation-v0"`` or ``"ccbf_env/CentralFormation-v0"`` (plain SB3
         ``DummyVecEnv``).
-    scenario : a name in ``ccbf_env.SCENARIOS``.
+    scenario : a name in ``ccbf_env.SCENARIOS``; default the learnable task's
+        ``TRAIN_SCENARIO``.
     scenario_kwargs : overrides passed to ``make_scenario`` (``n_agents``, ``n_obstacles``,
-        ``seed``, ``goal_radius``, ...).
+        ``seed``, ``goal_radius``, ``max_cycles``, ...); None: ``TRAIN_SCENARIO_KWARGS`` for
+        ``TRAIN_SCENARIO``, none for another scenario.
     shield : a mode in ``ccbf_env.SHIELD_MODES``; every action passes it during training.
     shield_config : a shield preset name (``"default"``, ``"paper_literal"``) or None.
-    max_cycles : episode length in control periods (None: the scenario's).
-    init_noise : start jitter [m] drawn at every reset.
+    max_cycles : episode length in control periods (None: ``scenario_kwargs``'s, else the
+        scenario's).
+    init_noise : start jitter [m] drawn at every reset (a policy trained on one start learns
+        that start).
     reward : reward-weight keywords of the env (``ccbf_env.env.REWARD_KEYS``, the fields of
         ``RewardWeights``), e.g. ``contact_penalty``.
     correction_feedback : feed the shield's correction to the learner: the last two observation
@@ -92,21 +106,21 @@ class TrainConfig:
 
     algo: str = "ppo"
     env: str = PETTINGZOO_ID
-    scenario: str = "paper"
-    scenario_kwargs: dict[str, Any] = field(default_factory=dict)
+    scenario: str = TRAIN_SCENARIO
+    scenario_kwargs: dict[str, Any] | None = None
     shield: str = "collaborative"
     shield_config: str | None = None
     max_cycles: int | None = None
-    init_noise: float = 0.0
+    init_noise: float = 0.3
     reward: dict[str, float] = field(default_factory=dict)
     correction_feedback: bool = True
-    timesteps: int = 100_000
+    timesteps: int = 300_000
     n_envs: int = 32
     seed: int = 0
-    eval_freq: int = 20_000
+    eval_freq: int = 30_000
     eval_episodes: int = 2
     eval_in_background: bool | None = None
-    checkpoint_freq: int = 50_000
+    checkpoint_freq: int = 100_000
     ppo: dict[str, Any] = field(default_factory=dict)
     torch_threads: int = 1
     device: str = "cpu"
@@ -123,6 +137,12 @@ class TrainConfig:
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"{name} must be one of {list(allowed)}, "
                                   f"got {getattr(self, name)!r}")
+        if self.scenario_kwargs is None:
+            self.scenario_kwargs = dict(TRAIN_SCENARIO_KWARGS) \
+                if self.scenario == TRAIN_SCENARIO else {}
+        if not isinstance(self.scenario_kwargs, dict):
+            raise ConfigError(f"scenario_kwargs must be a table of scenario overrides, got "
+                              f"{self.scenario_kwargs!r}")
         for name in ("timesteps", "n_envs", "eval_episodes", "torch_threads"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -171,9 +191,10 @@ class TrainConfig:
         """Keywords of :class:`ccbf_env.env.FormationEnv` (and of the Gymnasium views)."""
         kwargs: dict[str, Any] = {
             "scenario": self.scenario, "shield": self.shield, "shield_config": self.shield_config,
-            "max_cycles": self.max_cycles, "init_noise": self.init_noise, **self.reward,
-            **self.scenario_kwargs,
+            "init_noise": self.init_noise, **self.reward, **(self.scenario_kwargs or {}),
         }
+        if self.max_cycles is not None:  # the flag wins over scenario_kwargs' episode length
+            kwargs["max_cycles"] = self.max_cycles
         if not self.correction_feedback:
             kwargs["correction_weight"] = 0.0
         return kwargs

@@ -21,6 +21,17 @@ LAST_EPISODES = 20  # training episodes averaged into mean_return_last
 CURVE_WINDOW = 10  # episodes in the moving averages of learning_curve.png
 
 
+def episodes_progress(episodes: Sequence[Mapping[str, Any]], window: int = LAST_EPISODES) -> str:
+    """The progress bar's words for the training episodes ended so far: "12 episodes, 75% of
+    the last 12 finished" ("no episode ended yet" before the first)."""
+    if not episodes:
+        return "no episode ended yet"
+    last = episodes[-window:]
+    share = sum(bool(e["finished"]) for e in last) / len(last)
+    return (f"{len(episodes)} episode{'s' * (len(episodes) > 1)}, {share:.0%} of the last "
+            f"{len(last)} finished")
+
+
 def write_outputs(out: Path, config: TrainConfig, *, timesteps: int, totals: EpisodeStats,
                   episodes: Sequence[dict[str, Any]], history: Sequence[dict[str, Any]],
                   wall_s: float, slots: int, library: Mapping[str, str],
@@ -98,8 +109,8 @@ def episode_curve(episodes: Sequence[Mapping[str, Any]], key: str,
 
 def plot_learning_curves(runs: Mapping[str, Mapping[str, Any]], path: str | Path,
                          title: str = "", colors: Mapping[str, str] | None = None) -> Any:
-    """Three panels against agent-steps: return, cumulative contacts, shield interventions;
-    return the figure.
+    """Four panels against agent-steps: return, finish rate, cumulative contacts, shield
+    interventions; return the figure.
 
     The training curves have one point per agent-step at which episodes ended
     (:func:`episode_curve`), not one per episode; the return panel also shows each episode's
@@ -114,8 +125,8 @@ def plot_learning_curves(runs: Mapping[str, Mapping[str, Any]], path: str | Path
     """
     from matplotlib.ticker import FuncFormatter, MaxNLocator
 
-    fig = new_figure(figsize=(13, 3.8), layout="constrained")
-    axes = fig.subplots(1, 3)
+    fig = new_figure(figsize=(16, 3.8), layout="constrained")
+    axes = fig.subplots(1, 4)
     for k, (label, run) in enumerate(runs.items()):
         color = (colors or {}).get(label, f"C{k}")
         episodes = run["episodes"]
@@ -125,26 +136,32 @@ def plot_learning_curves(runs: Mapping[str, Mapping[str, Any]], path: str | Path
                             label=f"{label}: training episodes")
             for ax, key, name in ((axes[0], "return",
                                    f"{label}: training, mean of the last {CURVE_WINDOW}+"),
-                                  (axes[2], "intervention_rate", label)):
+                                  (axes[1], "finished", f"{label}: training"),
+                                  (axes[3], "intervention_rate", label)):
                 steps, values = episode_curve(episodes, key)
                 ax.plot(steps, values, marker="o" if steps.size <= 50 else None, ms=3,
                         color=color, label=name)
             steps, contacts = episode_curve(episodes, "contacts", window=None)
-            axes[1].step(np.append(0, steps), np.append(0, contacts), where="post",
+            axes[2].step(np.append(0, steps), np.append(0, contacts), where="post",
                          color=color, label=label)
         history = run["eval"]
         if history:
-            axes[0].plot([h["timesteps"] for h in history], [h["mean_return"] for h in history],
-                         "o--", color=color, label=f"{label}: evaluation")
+            evaluated = [h["timesteps"] for h in history]
+            axes[0].plot(evaluated, [h["mean_return"] for h in history], "o--", color=color,
+                         label=f"{label}: evaluation")
+            axes[1].plot(evaluated, [h["finish_rate"] for h in history], "o--", color=color,
+                         label=f"{label}: evaluation")
     axes[0].set(xlabel="agent-steps trained", ylabel="episode return (summed reward)",
                 title="return")
-    axes[1].set(xlabel="agent-steps trained", ylabel="contacts (events)",
+    axes[1].set(xlabel="agent-steps trained", ylabel="share of episodes at the goal",
+                title="finish rate", ylim=(-0.03, 1.03))
+    axes[2].set(xlabel="agent-steps trained", ylabel="contacts (events)",
                 title="cumulative contacts in training")
-    axes[2].set(xlabel="agent-steps trained", ylabel="fraction of control periods",
+    axes[3].set(xlabel="agent-steps trained", ylabel="fraction of control periods",
                 title="shield interventions in training")
-    top = max(1.0, axes[1].get_ylim()[1])
-    axes[1].set_ylim(-0.03 * top, top)  # a run without contacts: its line above the frame
-    axes[1].yaxis.set_major_locator(MaxNLocator(integer=True))
+    top = max(1.0, axes[2].get_ylim()[1])
+    axes[2].set_ylim(-0.03 * top, top)  # a run without contacts: its line above the frame
+    axes[2].yaxis.set_major_locator(MaxNLocator(integer=True))
     trained = max([1, *(e["timesteps"] for run in runs.values() for e in run["episodes"]),
                    *(h["timesteps"] for run in runs.values() for h in run["eval"])])
     if not any(run["episodes"] for run in runs.values()):
@@ -156,7 +173,7 @@ def plot_learning_curves(runs: Mapping[str, Mapping[str, Any]], path: str | Path
         ax.grid(alpha=0.3)
         ax.set_xlim(0, 1.03 * trained)  # the whole run, so the ticks span it
         ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k" if x else "0"))
-    for ax in axes[:2]:
+    for ax in axes[:3]:
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7)
     if title:

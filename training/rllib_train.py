@@ -55,7 +55,7 @@ from ccbf_env.progress import Progress
 from evaluation.ray_backend import ray_session
 from policies.rllib import FOLLOWER, LEADER, LEADER_AGENT, SHARED, RLlibPolicy
 from training.config import EVAL_SEED_OFFSET, TrainConfig, save_config
-from training.outputs import write_outputs
+from training.outputs import episodes_progress, write_outputs
 from training.rllib_env import EPISODE_KEY, FormationEnvRunner, RLlibFormationVectorEnv
 from training.safety import (
     SAFETY_KEY,
@@ -276,6 +276,7 @@ def _train(algo: Algorithm, config: TrainConfig, out: Path) -> dict[str, Any]:
         ended = [{**record, "timesteps": agent_steps}
                  for record in runners.get(f"{METRIC}/episodes", [])]
         episodes.extend(ended)
+        bar.label(episodes_progress(episodes))
         _log_iteration(writer, result, rollout, totals, ended, agent_steps, config)
         if agent_steps >= next_eval:
             while next_eval <= agent_steps:

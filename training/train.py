@@ -133,7 +133,7 @@ def train(config: TrainConfig, out: str | Path,
         callbacks.append(CheckpointCallback(max(config.checkpoint_freq // env.num_envs, 1),
                                             str(out / "checkpoints"), name_prefix="model"))
     if config.progress_bar:
-        callbacks.append(ProgressBarCallback())
+        callbacks.append(ProgressBarCallback(recorder))
     start = time.perf_counter()
     with warnings.catch_warnings():
         # Uncertified steps are counted (training_safety, eval/certified_fraction), not warned

@@ -16,9 +16,10 @@ pytest.importorskip("matplotlib")
 NO_EPISODE = "no training episode ended"
 
 
-def _episode(step: int, value: float, contacts: int = 0) -> dict[str, Any]:
+def _episode(step: int, value: float, contacts: int = 0,
+             finished: bool = False) -> dict[str, Any]:
     return {"timesteps": step, "return": value, "intervention_rate": value / 100,
-            "contacts": contacts}
+            "contacts": contacts, "finished": finished}
 
 
 def _line(ax: Any, label_start: str) -> np.ndarray:
@@ -27,8 +28,8 @@ def _line(ax: Any, label_start: str) -> np.ndarray:
 
 
 def _plot(tmp_path: Path, episodes: list[dict[str, Any]]) -> Any:
-    history = [{"timesteps": 20_000, "mean_return": 2.5}, {"timesteps": 30_720,
-                                                           "mean_return": 4.0}]
+    history = [{"timesteps": 20_000, "mean_return": 2.5, "finish_rate": 0.0},
+               {"timesteps": 30_720, "mean_return": 4.0, "finish_rate": 0.5}]
     return plot_learning_curves({"collaborative": {"episodes": episodes, "eval": history}},
                                 tmp_path / "learning_curve.png")
 
@@ -36,10 +37,15 @@ def _plot(tmp_path: Path, episodes: list[dict[str, Any]]) -> Any:
 def test_episodes_ending_at_one_step_are_one_point(tmp_path: Path) -> None:
     # 32 env copies of a 300-period, 3-robot episode all end at agent-step 300 x 32 x 3
     returns = np.linspace(-4.0, -1.0, 32)
-    episodes = [_episode(28_800, r, contacts=k % 2) for k, r in enumerate(returns)]
+    episodes = [_episode(28_800, r, contacts=k % 2, finished=k < 8)
+                for k, r in enumerate(returns)]
     fig = _plot(tmp_path, episodes)
-    ret, contacts, interventions = fig.axes
+    ret, finish, contacts, interventions = fig.axes
     np.testing.assert_allclose(_line(ret, "collaborative: training,"), [[28_800, returns.mean()]])
+    # 8 of the 32 episodes reached the goal; the evaluations' finish rates beside them
+    np.testing.assert_allclose(_line(finish, "collaborative: training"), [[28_800, 0.25]])
+    np.testing.assert_allclose(_line(finish, "collaborative: evaluation"),
+                               [[20_000, 0.0], [30_720, 0.5]])
     np.testing.assert_allclose(_line(interventions, "collaborative"),
                                [[28_800, returns.mean() / 100]])
     np.testing.assert_allclose(_line(contacts, "collaborative"), [[0, 0], [28_800, 16]])
@@ -74,8 +80,9 @@ def test_a_run_without_an_ended_episode_says_so(tmp_path: Path) -> None:
     for ax in fig.axes:
         assert any(t.get_text().startswith(NO_EPISODE) and "30,720 agent-steps" in t.get_text()
                    for t in ax.texts)
-    ret, contacts, interventions = fig.axes
+    ret, finish, contacts, interventions = fig.axes
     assert [line.get_label() for line in ret.lines] == ["collaborative: evaluation"]
+    assert [line.get_label() for line in finish.lines] == ["collaborative: evaluation"]
     assert not contacts.lines and not interventions.lines and not ret.collections
     for ax in fig.axes:
         assert ax.get_xlabel() == "agent-steps trained" and ax.get_ylabel()

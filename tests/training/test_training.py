@@ -20,7 +20,13 @@ from ccbf_env.env import FormationEnv
 from ccbf_env.metrics import safety_margin
 from tests.problems import PUSH
 from training.background import background_available
-from training.config import TrainConfig, load_config_file, resolve_train_config
+from training.config import (
+    TRAIN_SCENARIO,
+    TRAIN_SCENARIO_KWARGS,
+    TrainConfig,
+    load_config_file,
+    resolve_train_config,
+)
 from training.safety import correction_mask
 
 
@@ -53,6 +59,25 @@ def test_config_file_then_flags(tmp_path: Path) -> None:
     saved = tmp_path / "config.json"
     saved.write_text(json.dumps({"version": "0", **config.to_dict()}))
     assert resolve_train_config(saved) == TrainConfig(**{**load_config_file(saved)})
+
+
+def test_the_default_task_goes_with_its_scenario() -> None:
+    # The default is the learnable task: 3 robots, 6 obstacles, 0.02 s periods, 10 s episodes,
+    # jittered starts; another scenario starts from its own keywords and episode length.
+    default = TrainConfig()
+    assert (default.scenario, default.scenario_kwargs) == (TRAIN_SCENARIO, TRAIN_SCENARIO_KWARGS)
+    assert default.scenario_kwargs is not TRAIN_SCENARIO_KWARGS  # a run's copy
+    scenario = FormationEnv(**default.env_kwargs).scenario
+    assert (scenario.n_agents, len(scenario.obstacles), scenario.dt, scenario.max_cycles) == (
+        3, 6, 0.02, 500)
+    assert default.init_noise == 0.3
+    paper = TrainConfig(scenario="paper")
+    assert paper.scenario_kwargs == {} and "max_cycles" not in paper.env_kwargs
+    assert FormationEnv(**paper.env_kwargs).scenario.max_cycles == make_scenario(
+        "paper").max_cycles
+    assert TrainConfig(max_cycles=120).env_kwargs["max_cycles"] == 120  # the flag wins
+    with pytest.raises(ConfigError, match="scenario_kwargs must be a table"):
+        TrainConfig(scenario_kwargs=[("n_agents", 3)])  # type: ignore[arg-type]
 
 
 def test_no_correction_feedback_zeroes_the_penalty() -> None:
@@ -512,3 +537,23 @@ def test_adapter_names_the_slot_of_a_bad_action_and_clips_the_rest(sb3: Any) -> 
         venv.step(np.zeros((5, 2)))
     venv.step(np.full((6, 2), 7.0))
     np.testing.assert_allclose(venv.core.u_nominal, venv.core.scenario.u_max)  # clipped to 1
+
+
+def test_the_progress_bar_says_episodes_ended_and_their_finish_rate(sb3: Any) -> None:
+    from types import SimpleNamespace
+
+    from training.callbacks import ProgressBarCallback
+    from training.outputs import LAST_EPISODES
+
+    labels: list[str] = []
+    recorder = SimpleNamespace(episodes=[])
+    bar = ProgressBarCallback(recorder)  # type: ignore[arg-type]
+    bar.pbar = SimpleNamespace(label=labels.append)
+    bar._on_rollout_end()
+    recorder.episodes.extend({"finished": k % 4 != 0} for k in range(LAST_EPISODES + 5))
+    bar._on_rollout_end()
+    recorder.episodes[:] = [{"finished": True}]
+    bar._on_rollout_end()
+    assert labels == ["no episode ended yet",
+                      f"{LAST_EPISODES + 5} episodes, 75% of the last {LAST_EPISODES} finished",
+                      "1 episode, 100% of the last 1 finished"]
