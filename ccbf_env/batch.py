@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 
 from ccbf_env.cbf.compiled import compiled
 from ccbf_env.cbf.sensing import DENSE_MAX_PAIRS, nearest_within
+from ccbf_env.cost import step_costs
 from ccbf_env.errors import ActionError, ConfigError
 from ccbf_env.scenarios import Scenario, real_array
 from ccbf_env.shield import BatchShieldOutput, ShieldBatch
@@ -678,6 +679,13 @@ class FormationBatch:
     def contacts(self) -> NDArray[np.int64]:
         """(K, N) contacts of each robot that began in the last step."""
         return np.stack([world.contacts_this_step for world in self.worlds])
+
+    def costs(self) -> NDArray[np.int64]:
+        """(K, N) safe-RL costs of the last step (:mod:`ccbf_env.cost`): 1 where a robot's
+        contact began in it or it ended it inside a safety distance."""
+        scen = self.scenario
+        return step_costs(self.contacts(), self.positions, scen.obstacles,
+                          scen.agent_safety_distance)
 
     def contacts_total(self, k: int) -> int:
         """Contacts (robot-obstacle plus robot-robot pairs) of formation k's episode."""

@@ -156,7 +156,9 @@ class FormationEnv(ParallelEnv, EzPickle):
     ``shield="none"`` is the unfiltered baseline (it applies the nominal command).
     ``infos[agent]`` (at reset too) holds ``position`` (2,) [m], ``velocity`` (2,) [m/s],
     ``u_nominal`` (2,) [N], ``u_applied`` (2,) [N], ``contacts`` (int, contacts of this robot
-    that began this step) and ``certificate`` (:meth:`ccbf_env.Certificate.to_dict`: certified,
+    that began this step), ``cost`` (int, the safe-RL cost of :mod:`ccbf_env.cost`: 1 if a
+    contact of this robot began this step or it ends the step inside a safety distance, as
+    Safety-Gymnasium's ``cost``) and ``certificate`` (:meth:`ccbf_env.Certificate.to_dict`: certified,
     converged, feasible, rounds, gamma, min_h, correction, fallback, messages, ...). At reset
     the commands are zero and the certificate is the uncertified ``"none"`` kind.
     ``contacts_total`` counts the contacts of the episode. ``step_timings`` holds the wall time
@@ -448,7 +450,7 @@ class FormationEnv(ParallelEnv, EzPickle):
         positions, velocities = core.physics.state[:, 0].copy()  # new arrays each step
         rows = zip(self.possible_agents, positions, velocities, core.u_nominal[0].copy(),
                    core.u_applied[0].copy(), self.sim.contacts_this_step.tolist(),
-                   certificates, strict=True)
+                   core.costs()[0].tolist(), certificates, strict=True)
         infos = {
             agent: {
                 "position": position,
@@ -456,9 +458,11 @@ class FormationEnv(ParallelEnv, EzPickle):
                 "u_nominal": u_nominal,
                 "u_applied": u_applied,
                 "contacts": contacts,
+                "cost": cost,
                 "certificate": certificate,
             }
-            for agent, position, velocity, u_nominal, u_applied, contacts, certificate in rows
+            for agent, position, velocity, u_nominal, u_applied, contacts, cost, certificate
+            in rows
         }
         if self.info_format == "flat":
             return {agent: flat_info(info) for agent, info in infos.items()}

@@ -20,7 +20,8 @@ unfiltered baseline) is passed. They are registered on ``import ccbf_env``:
 episode ends when it ends (goal: terminated; ``max_cycles``: truncated). ``info`` holds,
 stacked over robots in agent order:
 ``position`` (N, 2) [m], ``velocity`` (N, 2) [m/s], ``u_nominal`` (N, 2) [N], ``u_applied``
-(N, 2) [N], ``contacts`` (N,) int and ``certificates`` (a list of N certificate dicts). With
+(N, 2) [N], ``contacts`` and ``cost`` (N,) int (:mod:`ccbf_env.cost`) and ``certificates`` (a
+list of N certificate dicts). With
 ``info_format="flat"`` it holds the flat keys of :func:`ccbf_env.env.flat_info` instead, each
 stacked into an (N, ...) array (``certificate_certified`` (N,) bool, ``certificate_correction``
 (N, 2), ...). ``contacts_total`` counts the episode's contacts, as on the parallel env (through
@@ -111,7 +112,8 @@ class _FormationGymEnv(gymnasium.Env[ObsArray, ObsArray], ABC):
             key: np.stack([agent_info[key] for agent_info in per_agent])
             for key in ("position", "velocity", "u_nominal", "u_applied")
         }
-        info["contacts"] = np.array([agent_info["contacts"] for agent_info in per_agent])
+        for key in ("contacts", "cost"):
+            info[key] = np.array([agent_info[key] for agent_info in per_agent])
         info["certificates"] = [agent_info["certificate"] for agent_info in per_agent]
         return info
 

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ccbf_env.cost import SAFETY_TOLERANCE
 from ccbf_env.runner import EpisodeRecord
 from ccbf_env.scenarios import Scenario
 from ccbf_env.shield import FLAT_CODES
@@ -32,7 +33,6 @@ from ccbf_env.shield import FLAT_CODES
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
-SAFETY_TOLERANCE = 1e-3  # m: a distance below the safety distance minus this is a violation
 #: The fallback stages counted one by one (``fallback_<kind>``), in their certificate codes' order.
 FALLBACK_KINDS: tuple[str, ...] = tuple(FLAT_CODES["fallback"][1:])
 
@@ -173,6 +173,7 @@ def episode_metrics(record: EpisodeRecord) -> dict[str, Any]:
         "safe": is_safe(min_margin, contacts),
         "finished": bool(record.terminated) if has_goal else None,
         "contacts": contacts,
+        "cost": int(record.cost.sum()),
         "min_distance_margin": min_margin,
         "formation_error": formation_error(record.positions, record.desired_distances,
                                            scen.graph),

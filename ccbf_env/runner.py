@@ -171,6 +171,8 @@ class EpisodeRecord:
     termination : (T,) str, how each step's negotiation ended (the certificate's
         ``termination``: converged, stalled, round_cap, or none without a shield).
     contacts : (T,) int, contacts (robot-obstacle and robot-robot pairs) that began each step.
+    cost : (T, N) int, each robot's safe-RL cost of each step (:mod:`ccbf_env.cost`, the
+        infos' ``cost``).
     rewards : (T,) the shared reward of each step.
     terminated : the formation's centroid reached the goal; truncated: ``max_cycles`` ran out.
     shield_ms, step_ms : (T,) the shield's own wall time (:attr:`Step.shield_s`) and that of
@@ -198,6 +200,7 @@ class EpisodeRecord:
     messages_lost: IntArray
     termination: NDArray[np.str_]
     contacts: IntArray
+    cost: IntArray
     rewards: FloatArray
     terminated: bool
     truncated: bool
@@ -262,6 +265,7 @@ def run_episode(env: Any, policy: AnyPolicy, seed: int | None = None,
         messages_sent=summed("messages_sent"), messages_lost=summed("messages_lost"),
         termination=np.asarray([cs[0]["termination"] for cs in certificates], dtype=str),
         contacts=np.asarray([s.contacts for s in periods], dtype=np.int64),
+        cost=np.asarray(column("cost"), dtype=np.int64).reshape(-1, n),
         rewards=np.asarray([s.reward for s in periods], dtype=np.float64),
         terminated=last.terminated, truncated=last.truncated,
         shield_ms=np.asarray([1e3 * s.shield_s for s in periods], dtype=np.float64),
@@ -357,6 +361,7 @@ def run_episodes(core: FormationBatch, policies: Sequence[AnyPolicy],
             columns[name].append(certs.arrays[key].sum(axis=1))
         columns["termination"].append(certs.termination[:, 0].copy())
         columns["contacts"].append(result.contact_events.tolist())
+        columns["cost"].append(core.costs())
         columns["rewards"].append(result.rewards.copy())
         columns["shield_ms"].append(share * core.step_timings.get("shield_total", 0.0))
         columns["step_ms"].append(step_ms)
@@ -389,7 +394,8 @@ def run_episodes(core: FormationBatch, policies: Sequence[AnyPolicy],
             termination=np.asarray([codes[c] if c >= 0 else None
                                     for c in stacked["termination"][:steps, k].tolist()],
                                    dtype=str),
-            contacts=take("contacts", np.int64), rewards=take("rewards", np.float64),
+            contacts=take("contacts", np.int64), cost=take("cost", np.int64),
+            rewards=take("rewards", np.float64),
             terminated=bool(terminated[k]), truncated=bool(truncated[k]),
             shield_ms=np.array(stacked["shield_ms"][:steps], dtype=np.float64),
             step_ms=np.array(stacked["step_ms"][:steps], dtype=np.float64),
@@ -402,7 +408,8 @@ def run_episodes(core: FormationBatch, policies: Sequence[AnyPolicy],
 _BATCH_COLUMNS = ("positions", "u_nominal", "u_applied", "certified", "converged", "fallback",
                   "fallback_kind",
                   "rounds", "rounds_checked", "requests", "compromises", "messages_sent",
-                  "messages_lost", "termination", "contacts", "rewards", "shield_ms", "step_ms")
+                  "messages_lost", "termination", "contacts", "cost", "rewards", "shield_ms",
+                  "step_ms")
 
 
 def _commands(actions: Mapping[str, Any], agents: list[str], k: int) -> FloatArray:

@@ -27,7 +27,8 @@ sub-env's physics diverged (a ``ConfigError`` naming it) every ``step`` raises u
 ``reset()``.
 
 Infos hold per-formation arrays with a leading K, each with its ``"_<key>"`` mask:
-``position``, ``velocity``, ``u_nominal``, ``u_applied`` (K, N, 2), ``contacts`` (K, N) and the
+``position``, ``velocity``, ``u_nominal``, ``u_applied`` (K, N, 2), ``contacts`` and ``cost``
+(K, N) and the
 certificate's fields as ``certificate_<field>`` (K, N) arrays (the keys of
 ``info_format="flat"``; :class:`ccbf_env.shield.CertificateArrays`), plus ``contacts_total``
 (K,). No per-agent dict is built.
@@ -220,7 +221,7 @@ class _FormationVectorEnv(VectorEnv):
         infos: dict[str, Any] = {
             "position": core.positions.copy(), "velocity": core.velocities.copy(),
             "u_nominal": core.u_nominal.copy(), "u_applied": core.u_applied.copy(),
-            "contacts": core.contacts(),
+            "contacts": core.contacts(), "cost": core.costs(),
             "contacts_total": np.array([core.contacts_total(k) for k in range(self.num_envs)]),
         }
         flat = {} if certificates is None else certificates.flat()

@@ -45,6 +45,7 @@ def two_robot_record(**changes: object) -> EpisodeRecord:
         compromises=np.array([0, 1, 0]), messages_sent=np.array([0, 4, 0]),
         messages_lost=np.array([0, 1, 0]),
         termination=np.array(["converged", "round_cap", "converged"]), contacts=np.array([0, 0, 1]),
+        cost=np.array([[0, 0], [0, 0], [1, 0]]),
         rewards=np.zeros(steps), terminated=True, truncated=False,
         shield_ms=np.array([1.0, 2.0, 3.0]),
         step_ms=np.array([2.0, 3.0, 4.0]), desired_distances=scen.rest_lengths,

@@ -29,7 +29,8 @@ from ccbf_env.errors import ConfigError
 from ccbf_env.shield import Certificate
 
 GYM_IDS = sorted(ccbf_env.GYMNASIUM_IDS)
-NESTED_KEYS = {"position", "velocity", "u_nominal", "u_applied", "contacts", "certificate"}
+NESTED_KEYS = {"position", "velocity", "u_nominal", "u_applied", "contacts", "cost",
+               "certificate"}
 FLAT_KEYS = (NESTED_KEYS - {"certificate"}) | {
     f"certificate_{f.name}" for f in dataclasses.fields(Certificate)
     if f.name not in FLAT_DROPPED} | {f"certificate_has_{name}" for name in FLAT_OPTIONAL}

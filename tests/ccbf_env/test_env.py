@@ -25,7 +25,7 @@ from ccbf_env.errors import ActionError, ConfigError
 from ccbf_env.scenarios import Scenario, make_scenario
 from ccbf_env.shield import Certificate, ShieldOutput
 
-INFO_KEYS = {"position", "velocity", "u_nominal", "u_applied", "contacts", "certificate"}
+INFO_KEYS = {"position", "velocity", "u_nominal", "u_applied", "contacts", "cost", "certificate"}
 SMALL = [  # (scenario, keywords) tables for the PettingZoo helpers
     ("paper", {}),
     ("random", {"n_agents": 5, "seed": 1}),

@@ -12,7 +12,8 @@ from ccbf_env.errors import ActionError, ConfigError
 from ccbf_env.gym_envs import CentralFormationEnv, LeaderFormationEnv
 
 IDS = sorted(ccbf_env.GYMNASIUM_IDS)
-STACKED_KEYS = {"position", "velocity", "u_nominal", "u_applied", "contacts", "certificates"}
+STACKED_KEYS = {"position", "velocity", "u_nominal", "u_applied", "contacts", "cost",
+                "certificates"}
 
 
 @pytest.mark.parametrize("env_id", IDS)

@@ -1,0 +1,51 @@
+"""The safe-RL cost signal, as Safety-Gymnasium defines one: per robot and control period, 1 when
+the robot is unsafe in that period, else 0.
+
+A robot is unsafe in a period when a contact of it began in the period (Pymunk's count,
+:attr:`ccbf_env.sim.FormationWorld.contacts_this_step`) or when it ends the period closer to an
+obstacle or another robot than their safety distance minus :data:`SAFETY_TOLERANCE` (the
+tolerance of every violation the metrics count, docs/metrics.md). Summed over the robots and an
+episode it is the episode's ``cost`` (``ccbf_env.metrics.episode_metrics``).
+
+>>> import numpy as np
+>>> robot_violations(np.array([[0.0, 0.0], [0.9, 0.0], [5.0, 0.0]]), np.zeros((0, 3)), 1.0)
+array([ True,  True, False])
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ccbf_env.cbf.sensing import sensed_pairs
+
+SAFETY_TOLERANCE = 1e-3  # m: a distance below the safety distance minus this is a violation
+
+
+def robot_violations(positions: NDArray[np.float64], obstacles: NDArray[np.float64],
+                     agent_safety_distance: float,
+                     tolerance: float = SAFETY_TOLERANCE) -> NDArray[np.bool_]:
+    """(N,) True for every robot of ``positions`` (N, 2) [m] closer than its safety distance
+    minus ``tolerance`` to an obstacle of ``obstacles`` (M, 3: x, y, r_io) or another robot
+    (``agent_safety_distance``); only pairs within the safety distances are looked at."""
+    positions = np.asarray(positions, dtype=np.float64)
+    unsafe = np.zeros(positions.shape[0], dtype=bool)
+    if obstacles.shape[0]:
+        rows, cols = sensed_pairs(positions, obstacles[:, :2], float(obstacles[:, 2].max()))
+        gaps = np.linalg.norm(positions[rows] - obstacles[cols, :2], axis=1) - obstacles[cols, 2]
+        unsafe[rows[gaps < -tolerance]] = True
+    rows, cols = sensed_pairs(positions, positions, agent_safety_distance, self_offset=0)
+    gaps = np.linalg.norm(positions[rows] - positions[cols], axis=1) - agent_safety_distance
+    unsafe[rows[gaps < -tolerance]] = True
+    return unsafe
+
+
+def step_costs(contacts: NDArray[np.integer], positions: NDArray[np.float64],
+               obstacles: NDArray[np.float64], agent_safety_distance: float,
+               ) -> NDArray[np.int64]:
+    """(..., N) costs of one period: 1 where a robot's contacts that began in it (``contacts``,
+    (..., N)) are not zero or it ends the period (``positions``, (..., N, 2)) in violation."""
+    positions = np.asarray(positions, dtype=np.float64)
+    flat = positions.reshape(-1, *positions.shape[-2:])
+    unsafe = np.stack([robot_violations(p, obstacles, agent_safety_distance) for p in flat])
+    return (unsafe.reshape(positions.shape[:-1]) | (np.asarray(contacts) > 0)).astype(np.int64)

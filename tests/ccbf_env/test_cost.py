@@ -1,0 +1,75 @@
+"""The safe-RL cost signal (``ccbf_env.cost``): its value on a known contact, checked against
+distances computed here, and its totals in the episode record and metrics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ccbf_env import Scenario, formation_v0
+from ccbf_env.cost import SAFETY_TOLERANCE, robot_violations, step_costs
+from ccbf_env.metrics import episode_metrics
+from ccbf_env.runner import run_episode
+
+OBSTACLE = np.array([[3.0, 0.0, 1.0]])  # x, y, r_io
+# Robot 0 is launched at the post at 6 m/s with no command; robot 1 waits 6 m away.
+LAUNCH = Scenario(name="launch", initial_positions=[[0.0, 0.0], [0.0, 6.0]],
+                  initial_velocities=[[6.0, 0.0], [0.0, 0.0]], obstacles=OBSTACLE,
+                  spring_constant=0.0, damping=0.0, rest_length=6.0, max_cycles=60)
+
+
+def _zero(observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    return {agent: np.zeros(2, dtype=np.float32) for agent in observations}
+
+
+def test_violations_use_the_tolerance_and_flag_both_robots_of_a_pair() -> None:
+    r = 1.0
+    at = np.array([[3.0 - (r - 0.5 * SAFETY_TOLERANCE), 0.0], [3.0 - (r - 2 * SAFETY_TOLERANCE),
+                                                            10.0]])
+    obstacles = np.array([[3.0, 0.0, r], [3.0, 10.0, r]])
+    assert robot_violations(at, obstacles, 1.0).tolist() == [False, True]
+    pair = np.array([[0.0, 0.0], [0.99, 0.0], [5.0, 5.0]])
+    assert robot_violations(pair, np.zeros((0, 3)), 1.0).tolist() == [True, True, False]
+    # A contact costs on its own (with contact_clearance = 0 a touch is no violation), and
+    # the leading axes are kept: (K, N) costs of K formations.
+    apart = np.array([[[0.0, 0.0], [5.0, 0.0]], [[0.0, 0.0], [0.5, 0.0]]])
+    np.testing.assert_array_equal(step_costs(np.array([[1, 0], [0, 0]]), apart,
+                                             np.zeros((0, 3)), 1.0), [[1, 0], [1, 1]])
+
+
+def test_cost_is_one_from_the_violation_through_the_contact_and_only_for_that_robot() -> None:
+    env = formation_v0.parallel_env(scenario=LAUNCH, shield="none")
+    observations, infos = env.reset(seed=0)
+    assert [info["cost"] for info in infos.values()] == [0, 0]
+    costs, contacts, margins = [], [], []
+    while env.agents:
+        observations, _, _, _, infos = env.step(_zero(observations))
+        costs.append([infos[a]["cost"] for a in env.possible_agents])
+        contacts.append([infos[a]["contacts"] for a in env.possible_agents])
+        p = infos["agent_0"]["position"]
+        margins.append(np.hypot(*(p - OBSTACLE[0, :2])) - OBSTACLE[0, 2])
+    costs, contacts, margins = np.array(costs), np.array(contacts), np.array(margins)
+    assert contacts[:, 0].sum() >= 1 and not contacts[:, 1].any()  # it hit the post
+    hit = int(np.argmax(contacts[:, 0] > 0))
+    expected = (margins < -SAFETY_TOLERANCE) | (contacts[:, 0] > 0)
+    np.testing.assert_array_equal(costs[:, 0], expected.astype(int))
+    assert costs[hit, 0] == 1 and costs[:hit - 5, 0].sum() == 0 and not costs[:, 1].any()
+
+
+def test_the_record_and_the_metrics_sum_the_infos_cost() -> None:
+    env = formation_v0.parallel_env(scenario=LAUNCH, shield="none")
+    seen: list[list[int]] = []
+    record = run_episode(env, _zero, seed=0,
+                         on_step=lambda step: seen.append(
+                             [info["cost"] for info in step.infos.values()]))
+    np.testing.assert_array_equal(record.cost, seen[1:])
+    assert record.cost.shape == (record.steps, 2)
+    metrics = episode_metrics(record)
+    assert metrics["cost"] == int(np.sum(seen[1:])) > 0 and not metrics["safe"]
+
+
+@pytest.mark.parametrize("shield", ["independent", "collaborative"])
+def test_a_shielded_launch_costs_nothing(shield: str) -> None:
+    env = formation_v0.parallel_env(scenario=LAUNCH, shield=shield)
+    record = run_episode(env, _zero, seed=0)
+    assert record.cost.sum() == 0 and record.contacts.sum() == 0
