@@ -158,8 +158,9 @@ class FormationEnv(ParallelEnv, EzPickle):
     ``u_nominal`` (2,) [N], ``u_applied`` (2,) [N], ``contacts`` (int, contacts of this robot
     that began this step), ``cost`` (int, the safe-RL cost of :mod:`ccbf_env.cost`: 1 if a
     contact of this robot began this step or it ends the step inside a safety distance, as
-    Safety-Gymnasium's ``cost``) and ``certificate`` (:meth:`ccbf_env.Certificate.to_dict`: certified,
-    converged, feasible, rounds, gamma, min_h, correction, fallback, messages, ...). At reset
+    Safety-Gymnasium's ``cost``) and ``certificate`` (:meth:`ccbf_env.Certificate.to_dict`:
+    certified, converged, feasible, rounds, gamma, min_h, correction, fallback, messages, ...).
+    At reset
     the commands are zero and the certificate is the uncertified ``"none"`` kind.
     ``contacts_total`` counts the contacts of the episode. ``step_timings`` holds the wall time
     [s] of the last step's ``physics`` and of its shield call as the shield reports it
