@@ -411,7 +411,7 @@ class Scenario:
     def barrier(self) -> BarrierParams:
         """The barrier chain and the sensing model, as the shield's mathematics takes them."""
         return BarrierParams(self.alpha0, self.alpha1, self.alpha2, self.tau,
-                             self.agent_safety_distance, self.sensing_radius)
+                             self.agent_safety_distance, self.sensing_radius, self.dt)
 
     @property
     def obstacle_body_radii(self) -> FloatArray:

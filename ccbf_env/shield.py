@@ -86,7 +86,8 @@ class Certificate:
         u_i*, not necessarily at the command applied (docs/math.md §3.3); the first-order rows and
         the box always hold at the applied command.
     failure : why it is not certified (None when it is): ``"inside_safety_distance"``,
-        ``"cannot_stop"`` or ``"first_order_set"`` (the state test, reported first), else
+        ``"cannot_stop"``, ``"first_order_set"`` or ``"outruns_sensing"`` (the state test,
+        reported first), else
         ``"fallback"`` (no command kept every row), ``"unsettled"`` (the iteration did not
         settle), ``"neighbor"`` (a neighbour could not keep its commitment, or nobody could
         help), or ``"unfiltered"`` (mode ``"none"``). ``message`` names the object and value.

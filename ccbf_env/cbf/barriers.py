@@ -24,8 +24,10 @@ stopping distance under a braking budget a_b, so they see the force bound that t
 ignores: h_b = dist - r - s(dist')^2 / (2 a_b), s = softplus(-dist'), row h_b' + alpha_b h_b >= 0.
 Pair braking rows (docs/math.md §11) do the same for two robots that both brake: the barrier of
 Wang, Ames & Egerstedt (IEEE T-RO 2017), h_p = sqrt(2 A (dist - r)) + e.w, its row split between
-the two robots in proportion to their budgets. :func:`stopping_margins` is the certificate's
-test that a robot can still stop short of what it senses (docs/math.md §11.3).
+the two robots in proportion to their budgets. Sensing speed rows (docs/math.md §11.5) keep
+each robot slow enough to stop within its sensing radius, before whatever it does not sense
+yet. :func:`stopping_margins` is the certificate's test that a robot can still stop short of
+what it senses (docs/math.md §11.3).
 """
 
 from __future__ import annotations
@@ -244,6 +246,31 @@ def braking_rows(d: FloatArray, v: FloatArray, a_bar: FloatArray, r: FloatArray,
     curvature = np.where(apart, (_dot(v, v) - c * c) / safe_dist, 0.0)
     rhs = c + gain * (curvature + _dot(n, a_bar)) + alpha_b * h_b
     return BrakingTerms(h_b, gain[:, None] * n, rhs)
+
+
+def sensing_speed_rows(v: FloatArray, a_bar: FloatArray, a_b: FloatArray,
+                       horizon: float | FloatArray, alpha_b: float) -> BrakingTerms:
+    """Sensing speed rows, one per robot (docs/math.md §11.5): a robot keeps a speed from which
+    it stops, at its braking budget, within ``horizon`` metres, the room its sensing radius
+    leaves before anything it does not yet sense.
+
+    Parameters
+    ----------
+    v : (R, 2) the robot's velocity.
+    a_bar : (R, 2) its drift acceleration (applied = a_bar - u).
+    a_b : (R,) its braking budget [m/s^2], > 0.
+    horizon : H [m], > 0 (one, or one per robot).
+    alpha_b : class-K gain of the row [1/s].
+
+    Notes
+    -----
+    h_s  = H - |v|^2 / (2 a_b)
+    h_s' = -v.(a_bar - u) / a_b
+    row  : -(v / a_b).u <= alpha_b h_s - v.a_bar / a_b.
+    At rest the row reads 0 <= alpha_b H: it binds only near the speed sqrt(2 a_b H).
+    """
+    h_s = horizon - _dot(v, v) / (2.0 * a_b)
+    return BrakingTerms(h_s, -v / a_b[:, None], alpha_b * h_s - _dot(v, a_bar) / a_b)
 
 
 # Smallest gap dist - r [m] that the pair barrier's square root sees: below it (the pair is at or

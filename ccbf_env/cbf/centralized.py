@@ -31,15 +31,15 @@ def joint_rows(
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """Stack every agent's rows over x = (u_0^s, ..., u_{N-1}^s): returns G, h, lb, ub.
 
-    Blocks per agent: its own first-order and braking rows, its second-order rows (left out
-    with ``second_order=False``) and its formation stop rows; then each robot pair's braking
-    row, whole (:func:`pair_rows`).
+    Blocks per agent: its own first-order, braking and sensing speed rows, its second-order
+    rows (left out with ``second_order=False``) and its formation stop rows; then each robot
+    pair's braking row, whole (:func:`pair_rows`).
     """
     n = len(problems)
     blocks_G, blocks_h = [], []
     for p in problems:
         i, K = p.agent, p.n_rows
-        own_G, own_h = own_rows(p.G1, p.h1, p.Gb, p.hb)
+        own_G, own_h = own_rows(p.G1, p.h1, p.Gb, p.hb, Gs=p.Gs, hs=p.hs)
         if own_G.shape[0]:
             own = np.zeros((own_G.shape[0], 2 * n))
             own[:, 2 * i: 2 * i + 2] = own_G

@@ -88,8 +88,14 @@ class ShieldConfig:
         each pair's row between its two robots in proportion to their budgets (each share
         needs only the robot's own drift); the centralized mode keeps the pair's row whole,
         with both corrections as variables. Default on.
-    braking_alpha : class-K gain alpha_b of the braking, pair braking and formation stop rows
-        [1/s], > 0.
+    sensing_speed_row : add one row per robot, with a sensing radius, to the rows every mode
+        keeps hard (docs/math.md §11.5): the robot keeps a speed from which it stops, at the
+        braking budget, within the room its sensing radius leaves (the sensing radius less the
+        largest obstacle safety distance, and half of what it leaves a robot pair), so nothing
+        it senses next can be too close to avoid. Without a sensing radius every object is
+        sensed and there is no row. Default on.
+    braking_alpha : class-K gain alpha_b of the braking, pair braking, sensing speed and
+        formation stop rows [1/s], > 0.
     braking_budget : share of the authority u_max / m_i that the barrier may spend on braking,
         in (0, 1]; the rest is left to the springs' pull. The certificate also tests, in every
         mode, that each robot can stop short of what it senses at this budget (docs/math.md
@@ -128,6 +134,7 @@ class ShieldConfig:
     braking_alpha: float = 2.0
     braking_budget: float = 0.5
     formation_stop_row: bool = False
+    sensing_speed_row: bool = True
 
     def __post_init__(self) -> None:
         choices = {
@@ -167,7 +174,8 @@ class ShieldConfig:
             value = getattr(self, name)
             if not (_is_number(value) and low <= value <= high):
                 raise ConfigError(f"{name} must be a number in [{low:g}, {high:g}], got {value!r}")
-        for name in ("braking_rows", "pair_braking_rows", "formation_stop_row"):
+        for name in ("braking_rows", "pair_braking_rows", "formation_stop_row",
+                     "sensing_speed_row"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if not (_is_number(self.braking_alpha) and 0 < self.braking_alpha < inf):
@@ -181,10 +189,10 @@ class ShieldConfig:
     def authors(cls, **changes: Any) -> ShieldConfig:
         """The algorithm as the paper and its authors' code run it, with this project's fixes
         to the negotiation (docs/math.md §8.3) but none of its additions: the additive box, no
-        braking or pair braking rows, the box-only final fallback. The default before the
-        braking rows (docs/evaluation.md)."""
+        braking, pair braking or sensing speed rows, the box-only final fallback. The default
+        before the braking rows (docs/evaluation.md)."""
         return cls(**{"box": "additive", "braking_rows": False, "pair_braking_rows": False,
-                      "final_fallback": "box_only", **changes})
+                      "sensing_speed_row": False, "final_fallback": "box_only", **changes})
 
     @classmethod
     def paper_literal(cls, **changes: Any) -> ShieldConfig:

@@ -24,6 +24,7 @@ from ccbf_env.cbf.barriers import (
     braking_rows,
     neighbor_effect,
     pair_braking_rows,
+    sensing_speed_rows,
     stopping_margins,
 )
 from ccbf_env.cbf.compiled import compiled
@@ -36,6 +37,7 @@ from ccbf_env.cbf.model import (
 )
 from ccbf_env.cbf.params import BarrierParams, FormationModel, FormationSetting
 from ccbf_env.cbf.sensing import ObjectSensing
+from ccbf_env.errors import ConfigError
 
 FloatArray = NDArray[np.float64]
 
@@ -58,6 +60,8 @@ class LocalProblem:
     Gp, hp : (Kp, 2), (Kp,) this robot's shares of the pair braking rows Gp u <= hp, one per
         sensed robot, in the order of the robot rows of G1 (empty unless
         ``ShieldConfig.pair_braking_rows``; docs/math.md §11).
+    Gs, hs : (1, 2), (1,) the robot's sensing speed row Gs u <= hs (empty unless
+        ``ShieldConfig.sensing_speed_row`` and a sensing radius; docs/math.md §11.5).
     stop_G, stop_h : (Ks, N, 2), (Ks,) formation stop rows sum_j stop_G[:, j] u_j <= stop_h
         over every robot's correction, one per sensed static obstacle (empty unless
         ``ShieldConfig.formation_stop_row``); only the joint modes can enforce them.
@@ -84,6 +88,8 @@ class LocalProblem:
     hb: FloatArray = field(default_factory=lambda: np.zeros(0))
     Gp: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))
     hp: FloatArray = field(default_factory=lambda: np.zeros(0))
+    Gs: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))
+    hs: FloatArray = field(default_factory=lambda: np.zeros(0))
     stop_G: FloatArray = field(default_factory=lambda: np.zeros((0, 0, 2)))
     stop_h: FloatArray = field(default_factory=lambda: np.zeros(0))
     zero_admissible: bool = False
@@ -97,7 +103,7 @@ class LocalProblem:
     @property
     def own_G(self) -> FloatArray:
         """Rows on u_i alone that every mode keeps hard: the first-order rows, the braking
-        rows, then the shares of the pair braking rows."""
+        rows, the shares of the pair braking rows, then the sensing speed row."""
         return self._own_rows()[0]
 
     @property
@@ -107,7 +113,8 @@ class LocalProblem:
 
     def _own_rows(self) -> tuple[FloatArray, FloatArray]:
         if self._own is None:
-            self._own = own_rows(self.G1, self.h1, self.Gb, self.hb, self.Gp, self.hp)
+            self._own = own_rows(self.G1, self.h1, self.Gb, self.hb, self.Gp, self.hp,
+                                 self.Gs, self.hs)
         return self._own
 
     @property
@@ -143,11 +150,12 @@ class LocalProblem:
 
 
 def own_rows(G1: FloatArray, h1: FloatArray, Gb: FloatArray, hb: FloatArray,
-             Gp: FloatArray | None = None,
-             hp: FloatArray | None = None) -> tuple[FloatArray, FloatArray]:
-    """The rows every mode keeps hard on one robot: first-order rows, braking rows, then its
-    shares of the pair braking rows."""
-    extra = [(G, h) for G, h in ((Gb, hb), (Gp, hp)) if h is not None and h.size]
+             Gp: FloatArray | None = None, hp: FloatArray | None = None,
+             Gs: FloatArray | None = None,
+             hs: FloatArray | None = None) -> tuple[FloatArray, FloatArray]:
+    """The rows every mode keeps hard on one robot: first-order rows, braking rows, its
+    shares of the pair braking rows, then its sensing speed row."""
+    extra = [(G, h) for G, h in ((Gb, hb), (Gp, hp), (Gs, hs)) if h is not None and h.size]
     if not extra:
         return G1, h1
     return (np.vstack([G1, *(G for G, _ in extra)]),
@@ -215,6 +223,8 @@ class StepProblems:
             if "hp" in a:
                 pr = slice(self._pair_bounds[i], self._pair_bounds[i + 1])
                 extra.update(Gp=a["Gp"][pr], hp=a["hp"][pr])
+            if "hs" in a:
+                extra.update(Gs=a["Gs"][i:i + 1], hs=a["hs"][i:i + 1])
             if "stop_h" in a:
                 # A row on the mass-weighted mean correction is a row on every u_j, by m_j / M.
                 extra.update(stop_G=a["stop_G"][o, None, :] * b.mass_share[None, :, None],
@@ -268,8 +278,9 @@ class BatchRows:
         self._zero_within: dict[tuple[float, bool], NDArray[np.bool_]] = {}
         box_ok = (lb <= 0.0).all(axis=1) & (ub >= 0.0).all(axis=1)
         violated = np.bincount(owner, arrays["h1"] < 0.0, robots)
+        self._robots = np.arange(robots)
         for key, key_owner in (("hb", pairs.obstacle_owner), ("stop_h", pairs.obstacle_owner),
-                               ("hp", pairs.pair_owner)):
+                               ("hp", pairs.pair_owner), ("hs", self._robots)):
             if key in arrays:
                 violated = violated + np.bincount(key_owner, arrays[key] < 0.0, robots)
         zero_admissible = box_ok & (violated == 0)
@@ -290,7 +301,8 @@ class BatchRows:
         pr = slice(self._pair_bounds[g], self._pair_bounds[g + 1])
         Gb, hb = (a["Gb"][o], a["hb"][o]) if "hb" in a else (_NO_G, _NO_H)
         Gp, hp = (a["Gp"][pr], a["hp"][pr]) if "hp" in a else (_NO_G, _NO_H)
-        return own_rows(a["G1"][s], a["h1"][s], Gb, hb, Gp, hp)
+        Gs, hs = (a["Gs"][g:g + 1], a["hs"][g:g + 1]) if "hs" in a else (_NO_G, _NO_H)
+        return own_rows(a["G1"][s], a["h1"][s], Gb, hb, Gp, hp, Gs, hs)
 
     def capability_rows(self, g: int) -> tuple[FloatArray, FloatArray]:
         """Robot g's second-order rows (B, q) of :class:`LocalProblem`."""
@@ -316,7 +328,7 @@ class BatchRows:
         ok = ((0.0 >= self.lb - tol).all(axis=1) & (0.0 <= self.ub + tol).all(axis=1))
         if with_own_rows:
             for rhs, owner in (("h1", self._owner), ("hb", self._obstacle_owner),
-                               ("hp", self._pair_owner)):
+                               ("hp", self._pair_owner), ("hs", self._robots)):
                 if rhs in self._arrays:
                     h = self._arrays[rhs]
                     broken = ~(0.0 <= h + tol * (1.0 + np.abs(h)))
@@ -338,7 +350,12 @@ class BatchRows:
         _state_codes(a["gap"], a["margin"], a["phi1"], a["r"], self._bounds,
                      float(self._alpha0), float(self._set_tolerance), codes, rows)
         messages = {}
-        for g in np.flatnonzero(codes).tolist():
+        if "speed_h" in a:
+            fast = (codes == 0) & (a["speed_h"] < -self._set_tolerance)
+            codes[fast] = len(STATE_FAILURES)
+            for g in np.flatnonzero(fast).tolist():
+                messages[g] = STATE_MESSAGES[-1].format(value=a["speed_h"][g])
+        for g in np.flatnonzero((codes > 0) & (codes < len(STATE_FAILURES))).tolist():
             at, code = int(rows[g]), int(codes[g])
             label = int(self._labels[at])
             thing = f"obstacle {label}" if label >= 0 else f"agent_{-label - 1}"
@@ -356,7 +373,8 @@ class BatchRows:
         obstacle_rows = slice(self._obstacle_bounds[first], self._obstacle_bounds[last])
         pair_rows = slice(self._pair_bounds[first], self._pair_bounds[last])
         arrays = {key: value[obstacle_rows if key in OBSTACLE_ROW_KEYS else
-                             pair_rows if key in PAIR_ROW_KEYS else rows]
+                             pair_rows if key in PAIR_ROW_KEYS else
+                             slice(first, last) if key in ROBOT_ROW_KEYS else rows]
                   for key, value in self._arrays.items()}
         return StepProblems(
             b, self._bounds[first:last + 1] - rows.start, arrays, self.lb[first:last],
@@ -369,6 +387,8 @@ class BatchRows:
 OBSTACLE_ROW_KEYS = frozenset({"Gb", "hb", "stop_G", "stop_h"})
 #: Row arrays with one entry per sensed robot.
 PAIR_ROW_KEYS = frozenset({"Gp", "hp"})
+#: Row arrays with one entry per robot.
+ROBOT_ROW_KEYS = frozenset({"Gs", "hs", "speed_h"})
 _INF = np.array([np.inf])
 _NO_G, _NO_H = np.zeros((0, 2)), np.zeros(0)
 #: Distance [m] by which a state may sit outside a set drawn at the true safety distance (the
@@ -379,13 +399,54 @@ _NO_G, _NO_H = np.zeros((0, 2)), np.zeros(0)
 SET_TOLERANCE = 1e-3
 #: The state conditions a certificate checks, in the order a failure is reported:
 #: inside the safety distance (gap < 0), unable to stop in time at the braking budget
-#: (stopping margin < 0), outside the first-order set (phi1 < 0, scaled to a speed).
-STATE_FAILURES = ("inside_safety_distance", "cannot_stop", "first_order_set")
+#: (stopping margin < 0), outside the first-order set (phi1 < 0, scaled to a speed), too fast
+#: to stop within the sensing radius (the sensing speed barrier h_s < 0; docs/math.md §11.5).
+STATE_FAILURES = ("inside_safety_distance", "cannot_stop", "first_order_set", "outruns_sensing")
 STATE_MESSAGES = (
     "{value:.4g} m inside the safety distance of {thing}",
     "cannot stop short of {thing} at the braking budget (stopping margin {value:.4g} m)",
     "outside the first-order set of {thing} (phi1 / 2|d| = {value:.4g} m/s)",
+    "too fast to stop within its sensing radius at the braking budget (sensing speed "
+    "margin {value:.4g} m)",
 )
+
+
+def sensing_horizon(sensing_radius: float | None, obstacle_r: FloatArray,
+                    pair_r: float | None) -> float | None:
+    """H_0 [m] of the sensing speed rows (docs/math.md §11.5): the room a sensing radius R
+    leaves to stop in before an object first sensed, R - max r_io for a static obstacle and
+    (R - D) / 2 for a robot (both may close in); None without a sensing radius.
+
+    Raises
+    ------
+    ConfigError
+        If R leaves no room (H <= 0).
+    """
+    if sensing_radius is None:
+        return None
+    room = [sensing_radius - float(obstacle_r.max())] if obstacle_r.size else []
+    if pair_r is not None:
+        room.append((sensing_radius - pair_r) / 2.0)
+    if not room:
+        return None
+    horizon = min(room)
+    if horizon <= 0.0:
+        largest = max(float(obstacle_r.max(initial=0.0)), pair_r or 0.0)
+        raise ConfigError(
+            f"sensing_radius {sensing_radius:g} m leaves no room to stop before what a robot "
+            f"first senses (the sensing speed rows, docs/math.md §11.5): it must exceed the "
+            f"largest safety distance plus the shield's margin ({largest:g} m), or set "
+            f"ShieldConfig(sensing_speed_row=False)")
+    return horizon
+
+
+def sampled_horizon(horizon: float, budget: FloatArray, period: float) -> FloatArray:
+    """(N,) H_i [m]: ``horizon`` less one control period's travel at the speed cap
+    sqrt(2 a_i H_i) it leaves, H_i = horizon - sqrt(2 a_i H_i) T (an object may first be
+    sensed that far inside the sensing radius), solved for sqrt(H_i)."""
+    b = np.sqrt(2.0 * budget) * period
+    root = (-b + np.sqrt(b * b + 4.0 * horizon)) / 2.0
+    return root * root
 
 
 def _first_order(phi1: float, gap: float, r: float) -> float:
@@ -452,6 +513,7 @@ class _Stacked:
         self.mass, self.damping = np.tile(model.mass, k), np.tile(model.damping, k)
         self.inv_m, self.b_over_m = np.tile(builder.inv_m, k), np.tile(builder.b_over_m, k)
         self.braking_budget = np.tile(builder.braking_budget, k)
+        self.horizon = None if builder.horizon is None else np.tile(builder.horizon, k)
         self.pairs = None
         if builder.fixed_pairs is not None:
             rows, cols, bounds, talks = builder.fixed_pairs
@@ -513,6 +575,11 @@ class ConstraintBuilder:
         self.communicates = np.zeros((n, m + n), dtype=bool)
         self.communicates[:, m:] = model.graph
         self.fixed_pairs = None if self.radius_sq is not None else self._pairs(candidate)
+        room = sensing_horizon(r, self.object_r[:m], self.object_r[m] if n > 1 and
+                               config.inter_agent_rows else None) \
+            if config.sensing_speed_row else None
+        self.horizon = None if room is None else sampled_horizon(room, self.braking_budget,
+                                                                 barrier.period)
         self._stacked: dict[int, _Stacked] = {}
         self.sensing = (None if barrier.sensing_radius is None else
                         ObjectSensing(self.obstacle_xy, barrier.sensing_radius,
@@ -605,6 +672,10 @@ class ConstraintBuilder:
                                       pairs.object_r[at], st.braking_budget[owners],
                                       st.braking_budget[others], self.config.braking_alpha)
             arrays.update(Gp=share.G, hp=share.rhs)
+        if st.horizon is not None:
+            speed = sensing_speed_rows(Vf, a_bar, st.braking_budget, st.horizon,
+                                       self.config.braking_alpha)
+            arrays.update(Gs=speed.G, hs=speed.rhs, speed_h=speed.h)
         # Braking and stop rows: static obstacles only (robots keep their reciprocal rows).
         # Pairs are sorted by robot, so the obstacle pairs stay grouped by robot too.
         obstacle = pairs.obstacle

@@ -73,6 +73,9 @@ class BarrierParams:
     tau : look-ahead of the neighbour velocity-to-acceleration channel [s].
     agent_safety_distance : required centre distance between two robots [m].
     sensing_radius : robots see obstacles and robots within this distance [m] (None: all).
+    control_period : the period over which a command is held [s] (None: ``tau``). An object
+        can first be sensed up to one period's travel inside the sensing radius; the sensing
+        speed rows keep that as room (docs/math.md §11.5).
     """
 
     alpha0: float
@@ -81,6 +84,12 @@ class BarrierParams:
     tau: float
     agent_safety_distance: float
     sensing_radius: float | None = None
+    control_period: float | None = None
+
+    @property
+    def period(self) -> float:
+        """The control period [s]: ``control_period``, else ``tau``."""
+        return self.tau if self.control_period is None else self.control_period
 
 
 class FormationSetting(Protocol):
@@ -132,7 +141,8 @@ class ShieldSetting:
         b = self.barrier
         positive = {"alpha0": b.alpha0, "alpha1": b.alpha1, "alpha2": b.alpha2, "tau": b.tau,
                     "agent_safety_distance": b.agent_safety_distance,
-                    "sensing_radius": 1.0 if b.sensing_radius is None else b.sensing_radius}
+                    "sensing_radius": 1.0 if b.sensing_radius is None else b.sensing_radius,
+                    "control_period": b.period}
         for name, value in positive.items():
             if not (isinstance(value, int | float) and np.isfinite(value) and value > 0):
                 raise ConfigError(f"barrier.{name} must be a finite number > 0, got {value!r}")
