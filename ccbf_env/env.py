@@ -160,8 +160,7 @@ class FormationEnv(ParallelEnv, EzPickle):
     contact of this robot began this step or it ends the step inside a safety distance, as
     Safety-Gymnasium's ``cost``) and ``certificate`` (:meth:`ccbf_env.Certificate.to_dict`:
     certified, converged, feasible, rounds, gamma, min_h, correction, fallback, messages, ...).
-    At reset
-    the commands are zero and the certificate is the uncertified ``"none"`` kind.
+    At reset the commands are zero and the certificate is the uncertified ``"none"`` kind.
     ``contacts_total`` counts the contacts of the episode. ``step_timings`` holds the wall time
     [s] of the last step's ``physics`` and of its shield call as the shield reports it
     (``shield_rows``, ``shield_solve``, ``shield_total``; :class:`ccbf_env.ShieldOutput`), so
