@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from ccbf_env.cbf.sensing import sensed_pairs
+from ccbf_env.cbf.sensing import DENSE_MAX_PAIRS, sensed_pairs
 
 SAFETY_TOLERANCE = 1e-3  # m: a distance below the safety distance minus this is a violation
 
@@ -44,8 +44,20 @@ def step_costs(contacts: NDArray[np.integer], positions: NDArray[np.float64],
                obstacles: NDArray[np.float64], agent_safety_distance: float,
                ) -> NDArray[np.int64]:
     """(..., N) costs of one period: 1 where a robot's contacts that began in it (``contacts``,
-    (..., N)) are not zero or it ends the period (``positions``, (..., N, 2)) in violation."""
+    (..., N)) are not zero or it ends the period (``positions``, (..., N, 2)) in violation.
+
+    Small batches (up to ``DENSE_MAX_PAIRS`` robot-object pairs in all) take every distance in
+    one array pass, larger ones :func:`robot_violations` per formation."""
     positions = np.asarray(positions, dtype=np.float64)
     flat = positions.reshape(-1, *positions.shape[-2:])
-    unsafe = np.stack([robot_violations(p, obstacles, agent_safety_distance) for p in flat])
+    k, n = flat.shape[:2]
+    if k * n * (n + obstacles.shape[0]) <= DENSE_MAX_PAIRS:
+        gaps = np.linalg.norm(flat[:, :, None] - flat[:, None], axis=-1) - agent_safety_distance
+        gaps[:, np.arange(n), np.arange(n)] = np.inf
+        if obstacles.shape[0]:
+            to_obstacles = np.linalg.norm(flat[:, :, None] - obstacles[:, :2], axis=-1)
+            gaps = np.concatenate([gaps, to_obstacles - obstacles[:, 2]], axis=2)
+        unsafe = (gaps < -SAFETY_TOLERANCE).any(axis=2)
+    else:
+        unsafe = np.stack([robot_violations(p, obstacles, agent_safety_distance) for p in flat])
     return (unsafe.reshape(positions.shape[:-1]) | (np.asarray(contacts) > 0)).astype(np.int64)

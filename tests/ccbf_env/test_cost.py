@@ -73,3 +73,20 @@ def test_a_shielded_launch_costs_nothing(shield: str) -> None:
     env = formation_v0.parallel_env(scenario=LAUNCH, shield=shield)
     record = run_episode(env, _zero, seed=0)
     assert record.cost.sum() == 0 and record.contacts.sum() == 0
+
+
+@pytest.mark.parametrize("k, n", [(64, 3), (1, 150)])  # one array pass; per formation
+def test_step_costs_equal_every_distance_taken_by_hand(k: int, n: int) -> None:
+    rng = np.random.default_rng(k + n)
+    side = 2.5 * np.sqrt(n + 10)  # m: some robots unsafe, most not
+    positions = rng.uniform(0.0, side, size=(k, n, 2))
+    obstacles = np.column_stack([rng.uniform(0.0, side, size=(10, 2)), rng.uniform(0.5, 1.5, 10)])
+    contacts = rng.integers(0, 2, size=(k, n)) * (rng.random((k, n)) < 0.1)
+    pair = np.linalg.norm(positions[:, :, None] - positions[:, None], axis=-1)
+    pair[:, np.arange(n), np.arange(n)] = np.inf
+    to_obstacles = np.linalg.norm(positions[:, :, None] - obstacles[:, :2], axis=-1)
+    unsafe = ((pair - 1.0 < -SAFETY_TOLERANCE).any(axis=2)
+              | (to_obstacles - obstacles[:, 2] < -SAFETY_TOLERANCE).any(axis=2))
+    expected = (unsafe | (contacts > 0)).astype(int)
+    assert 0 < expected.sum() < expected.size
+    np.testing.assert_array_equal(step_costs(contacts, positions, obstacles, 1.0), expected)
