@@ -456,6 +456,23 @@ def test_cli_trains_a_gymnasium_view(sb3: Any, tmp_path: Path,
     assert config["eval_in_background"] is background_available()
 
 
+def test_cli_defaults_train_the_default_task(sb3: Any, tmp_path: Path) -> None:
+    # The default run in a short form: the pipeline (the default task, its episodes ending
+    # within the run, the outputs), not the outcome, which docs/training.md records.
+    out = tmp_path / "default"
+    assert main(["train", "--timesteps", str(3072 * 6), "--eval-freq", "0", "--eval-episodes",
+                 "1", "--checkpoint-freq", "0", "--no-eval-in-background", "--no-progress",
+                 "--max-cycles", "40", "--out", str(out)]) == 0
+    saved = json.loads((out / "config.json").read_text())
+    assert (saved["scenario"], saved["scenario_kwargs"]) == (TRAIN_SCENARIO,
+                                                             TRAIN_SCENARIO_KWARGS)
+    assert saved["max_cycles"] == 40 and saved["init_noise"] == 0.3
+    metrics = json.loads((out / "train_metrics.json").read_text())
+    assert metrics["timesteps"] == 3072 * 6 and metrics["episodes"] == 32 * 4  # 192 periods
+    assert metrics["finish_rate_last"] is not None
+    assert (out / "learning_curve.png").is_file() and (out / "model.zip").is_file()
+
+
 def test_cli_takes_a_scenario_spec_and_says_what_it_trains(
         sb3: Any, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """``--scenario random:N=5``-style specs as in ccbf eval; the rounding to whole rollouts is
