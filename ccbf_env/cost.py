@@ -16,8 +16,9 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 
-from ccbf_env.cbf.sensing import DENSE_MAX_PAIRS, sensed_pairs
+from ccbf_env.cbf.sensing import DENSE_MAX_PAIRS
 
 SAFETY_TOLERANCE = 1e-3  # m: a distance below the safety distance minus this is a violation
 
@@ -27,16 +28,20 @@ def robot_violations(positions: NDArray[np.float64], obstacles: NDArray[np.float
                      tolerance: float = SAFETY_TOLERANCE) -> NDArray[np.bool_]:
     """(N,) True for every robot of ``positions`` (N, 2) [m] closer than its safety distance
     minus ``tolerance`` to an obstacle of ``obstacles`` (M, 3: x, y, r_io) or another robot
-    (``agent_safety_distance``); only pairs within the safety distances are looked at."""
+    (``agent_safety_distance``); one k-d tree of the robots finds the pairs within the safety
+    distances, whose gaps are then computed exactly."""
     positions = np.asarray(positions, dtype=np.float64)
     unsafe = np.zeros(positions.shape[0], dtype=bool)
+    robots = cKDTree(positions)
+    pairs = robots.query_pairs(agent_safety_distance, output_type="ndarray")
+    gaps = np.linalg.norm(positions[pairs[:, 0]] - positions[pairs[:, 1]], axis=1)
+    unsafe[pairs[gaps - agent_safety_distance < -tolerance].ravel()] = True
     if obstacles.shape[0]:
-        rows, cols = sensed_pairs(positions, obstacles[:, :2], float(obstacles[:, 2].max()))
-        gaps = np.linalg.norm(positions[rows] - obstacles[cols, :2], axis=1) - obstacles[cols, 2]
-        unsafe[rows[gaps < -tolerance]] = True
-    rows, cols = sensed_pairs(positions, positions, agent_safety_distance, self_offset=0)
-    gaps = np.linalg.norm(positions[rows] - positions[cols], axis=1) - agent_safety_distance
-    unsafe[rows[gaps < -tolerance]] = True
+        near = cKDTree(obstacles[:, :2]).sparse_distance_matrix(
+            robots, float(obstacles[:, 2].max()), output_type="ndarray")
+        o, i = near["i"].astype(np.intp), near["j"].astype(np.intp)
+        gaps = np.linalg.norm(positions[i] - obstacles[o, :2], axis=1) - obstacles[o, 2]
+        unsafe[i[gaps < -tolerance]] = True
     return unsafe
 
 

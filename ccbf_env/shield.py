@@ -44,7 +44,6 @@ from __future__ import annotations
 import time
 import warnings
 from dataclasses import dataclass, field, fields
-from operator import itemgetter
 from typing import Any, Literal
 
 import numpy as np
@@ -382,22 +381,28 @@ class CertificateArrays:
 
     def dicts(self, k: int) -> list[dict[str, Any]]:
         """Formation k's certificates as the dicts of :meth:`Certificate.to_dict`."""
-        bools, ints, floats = (block[:, k].T.tolist() for block in self._blocks)  # per robot
-        rows = zip(bools, ints, floats, self._correction[k].copy(), strict=True)
-        mode, texts, custom = self.mode, self.messages_text, self.custom_text
-        out = []
-        for i, (flags, counts, numbers, correction) in enumerate(rows):
-            # One robot's values in _ROW_FIELDS order, decoded, then picked in field order.
-            values = [mode, *flags, *counts, *numbers, correction, texts.get((k, i), "")]
-            for name, at in _ROW_CODES:
-                code = values[at]
-                values[at] = (FLAT_CODES[name][code] if code >= 0
-                              else custom.get((name, k, i)))
-            for at, has in _ROW_OPTIONAL:
-                if not values[has]:
-                    values[at] = None
-            out.append(dict(zip(CERTIFICATE_FIELDS, _pick_fields(values), strict=True)))
-        return out
+        # Decoded field by field (one list per field), then zipped robot by robot.
+        n = self._correction.shape[1]
+        columns: dict[str, list[Any]] = {"mode": [self.mode] * n,
+                                         "correction": list(self._correction[k].copy())}
+        for names, block in zip(_BLOCK_FIELDS, self._blocks, strict=True):
+            columns.update(zip(names, block[:, k].tolist(), strict=True))
+        for name in _CODED:
+            codes = self._blocks[1][_INT_FIELDS.index(name), k]
+            decoded = _DECODE[name][np.maximum(codes, 0)]
+            decoded[codes < 0] = [self.custom_text.get((name, k, i))
+                                  for i in np.flatnonzero(codes < 0).tolist()]
+            columns[name] = decoded.tolist()
+        for name in FLAT_OPTIONAL:
+            columns[name] = [value if has else None for value, has
+                             in zip(columns[name], columns[f"has_{name}"], strict=True)]
+        messages = [""] * n
+        for (kk, i), text in self.messages_text.items():
+            if kk == k:
+                messages[i] = text
+        columns["message"] = messages
+        return [dict(zip(CERTIFICATE_FIELDS, row, strict=True))
+                for row in zip(*(columns[name] for name in CERTIFICATE_FIELDS), strict=True)]
 
     def certificates(self, k: int) -> list[Certificate]:
         """Formation k's certificates as :class:`Certificate` objects."""
@@ -418,13 +423,10 @@ _ARRAY_FIELDS = (*_BOOL_FIELDS, *_INT_FIELDS, *FLAT_OPTIONAL, "correction")
 _CAPPED, _STALLED = (flat_code("termination", t) for t in ("round_cap", "stalled"))
 # BatchRows.state_failures' codes (1, 2, ...) -> the certificate's failure codes (0 unused).
 _STATE_CODE = np.array([0, *(flat_code("failure", name) for name in STATE_FAILURES)], np.int64)
-# CertificateArrays.dicts reads one robot's blocks as one row: these fields in this order.
-_ROW_FIELDS = ("mode", *_BOOL_FIELDS, *_INT_FIELDS, *FLAT_OPTIONAL, "correction", "message")
-_ROW_CODES = tuple((name, _ROW_FIELDS.index(name))
-                   for name in ("termination", "fallback", "failure"))
-_ROW_OPTIONAL = tuple((_ROW_FIELDS.index(name), _ROW_FIELDS.index(f"has_{name}"))
-                      for name in FLAT_OPTIONAL)
-_pick_fields = itemgetter(*(_ROW_FIELDS.index(name) for name in CERTIFICATE_FIELDS))
+# CertificateArrays.dicts: the fields of each block's rows, and the coded fields' decoders.
+_BLOCK_FIELDS = (_BOOL_FIELDS, _INT_FIELDS, FLAT_OPTIONAL)
+_CODED = ("termination", "fallback", "failure")
+_DECODE = {name: np.array(FLAT_CODES[name], dtype=object) for name in _CODED}
 
 
 @dataclass
