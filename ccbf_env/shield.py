@@ -388,11 +388,9 @@ class CertificateArrays:
         for names, block in zip(_BLOCK_FIELDS, self._blocks, strict=True):
             columns.update(zip(names, block[:, k].tolist(), strict=True))
         for name in _CODED:
-            codes = self._blocks[1][_INT_FIELDS.index(name), k]
-            decoded = _DECODE[name][np.maximum(codes, 0)]
-            decoded[codes < 0] = [self.custom_text.get((name, k, i))
-                                  for i in np.flatnonzero(codes < 0).tolist()]
-            columns[name] = decoded.tolist()
+            table, custom = FLAT_CODES[name], self.custom_text
+            columns[name] = [table[code] if code >= 0 else custom.get((name, k, i))
+                             for i, code in enumerate(columns[name])]
         for name in FLAT_OPTIONAL:
             columns[name] = [value if has else None for value, has
                              in zip(columns[name], columns[f"has_{name}"], strict=True)]
@@ -423,10 +421,9 @@ _ARRAY_FIELDS = (*_BOOL_FIELDS, *_INT_FIELDS, *FLAT_OPTIONAL, "correction")
 _CAPPED, _STALLED = (flat_code("termination", t) for t in ("round_cap", "stalled"))
 # BatchRows.state_failures' codes (1, 2, ...) -> the certificate's failure codes (0 unused).
 _STATE_CODE = np.array([0, *(flat_code("failure", name) for name in STATE_FAILURES)], np.int64)
-# CertificateArrays.dicts: the fields of each block's rows, and the coded fields' decoders.
+# CertificateArrays.dicts: the fields of each block's rows, and the fields stored as codes.
 _BLOCK_FIELDS = (_BOOL_FIELDS, _INT_FIELDS, FLAT_OPTIONAL)
 _CODED = ("termination", "fallback", "failure")
-_DECODE = {name: np.array(FLAT_CODES[name], dtype=object) for name in _CODED}
 
 
 @dataclass
