@@ -76,7 +76,8 @@ class Certificate:
         keeps every row (docs/math.md §11.3): it is outside every sensed safety distance, it
         can stop short of every sensed obstacle and robot at its braking budget
         (``ShieldConfig.braking_budget``; against a robot, at the two robots' summed budgets),
-        it is inside the first-order set (phi1 >= 0) of every sensed object, each within
+        it is inside the first-order set (phi1 >= 0) of every sensed object and, with a
+        sensing radius, slow enough to stop within it (docs/math.md §11.5), each within
         1e-3 m at the true safety distances (the shield's ``safety_margin`` may be spent);
         the iteration settled (converged, or an accepted distributed round), the final
         QP was feasible with every constraint (no fallback), and every neighbour that
@@ -253,7 +254,8 @@ _FLAGS = ("certified", "converged", "feasible")
 _COUNTS = ("rounds", "rounds_checked", "messages", "requests_sent", "requests_received",
            "compromises", "n_constraints", "messages_sent", "messages_lost", "iterations")
 _BOOL_FIELDS = (*_FLAGS, *(f"has_{name}" for name in FLAT_OPTIONAL))
-_INT_FIELDS = (*_COUNTS, "termination", "fallback", "failure")
+_CODED = ("termination", "fallback", "failure")  # string fields stored as FLAT_CODES codes
+_INT_FIELDS = (*_COUNTS, *_CODED)
 
 
 def flat_code(field_name: str, value: str | None) -> int:
@@ -366,7 +368,7 @@ class CertificateArrays:
         for i, cert in enumerate(certificates):
             for name in (*_FLAGS, *_COUNTS):
                 a[name][0, i] = getattr(cert, name)
-            for name in ("termination", "fallback", "failure"):
+            for name in _CODED:
                 code = a[name][0, i] = flat_code(name, getattr(cert, name))
                 if code == UNKNOWN_CODE:  # a custom shield's own word: kept for dicts()
                     out.custom_text[(name, 0, i)] = getattr(cert, name)
@@ -421,9 +423,8 @@ _ARRAY_FIELDS = (*_BOOL_FIELDS, *_INT_FIELDS, *FLAT_OPTIONAL, "correction")
 _CAPPED, _STALLED = (flat_code("termination", t) for t in ("round_cap", "stalled"))
 # BatchRows.state_failures' codes (1, 2, ...) -> the certificate's failure codes (0 unused).
 _STATE_CODE = np.array([0, *(flat_code("failure", name) for name in STATE_FAILURES)], np.int64)
-# CertificateArrays.dicts: the fields of each block's rows, and the fields stored as codes.
+# CertificateArrays.dicts: the fields of each block's rows.
 _BLOCK_FIELDS = (_BOOL_FIELDS, _INT_FIELDS, FLAT_OPTIONAL)
-_CODED = ("termination", "fallback", "failure")
 
 
 @dataclass

@@ -21,15 +21,22 @@ LAST_EPISODES = 20  # training episodes averaged into mean_return_last
 CURVE_WINDOW = 10  # episodes in the moving averages of learning_curve.png
 
 
-def episodes_progress(episodes: Sequence[Mapping[str, Any]], window: int = LAST_EPISODES) -> str:
+def finish_rate_last(episodes: Sequence[Mapping[str, Any]]) -> float | None:
+    """Share of the last ``LAST_EPISODES`` training episodes that reached the goal (None
+    before the first ended): ``train_metrics.json``'s ``finish_rate_last``."""
+    last = episodes[-LAST_EPISODES:]
+    return float(np.mean([e["finished"] for e in last])) if last else None
+
+
+def episodes_progress(episodes: Sequence[Mapping[str, Any]]) -> str:
     """The progress bar's words for the training episodes ended so far: "12 episodes, 75% of
-    the last 12 finished" ("no episode ended yet" before the first)."""
-    if not episodes:
+    the last 12 finished" (:func:`finish_rate_last`; "no episode ended yet" before the
+    first)."""
+    share = finish_rate_last(episodes)
+    if share is None:
         return "no episode ended yet"
-    last = episodes[-window:]
-    share = sum(bool(e["finished"]) for e in last) / len(last)
     return (f"{len(episodes)} episode{'s' * (len(episodes) > 1)}, {share:.0%} of the last "
-            f"{len(last)} finished")
+            f"{min(len(episodes), LAST_EPISODES)} finished")
 
 
 def write_outputs(out: Path, config: TrainConfig, *, timesteps: int, totals: EpisodeStats,
@@ -63,7 +70,7 @@ def write_outputs(out: Path, config: TrainConfig, *, timesteps: int, totals: Epi
         "episodes": len(episodes),
         "contacts_during_training": totals.contacts,
         "mean_return_last": float(np.mean([e["return"] for e in last])) if last else None,
-        "finish_rate_last": float(np.mean([e["finished"] for e in last])) if last else None,
+        "finish_rate_last": finish_rate_last(episodes),
         "wall_s": wall_s,
         "agent_steps_per_s": timesteps / wall_s,
         "env_steps_per_s": totals.steps / wall_s,

@@ -1,10 +1,10 @@
 """Shield configuration: every paper-versus-code discrepancy is a documented switch.
 
 Defaults follow docs/math.md §8 and §11 (what was measured to work end to end, at 3 to 50
-robots: the paper's total box, braking rows against obstacles and robots, the least-violation
-fallback); the ``authors`` preset is the algorithm without this project's additions, and the
-paper-literal preset reproduces the paper's printed choices where they are executable (literal
-LP, 1/tau scaling).
+robots: the paper's total box, braking rows against obstacles and robots, sensing speed rows,
+the least-violation fallback); the ``authors`` preset is the algorithm without this project's
+additions, and the paper-literal preset reproduces the paper's printed choices where they are
+executable (literal LP, 1/tau scaling).
 """
 
 from __future__ import annotations
