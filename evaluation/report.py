@@ -25,7 +25,7 @@ from ccbf_env.plotting import new_figure, require_matplotlib
 from ccbf_env.shield import SHIELD_MODES
 
 RATES = {"safe_rate": "safe", "finish_rate": "finished", "success_rate": "success"}
-NUMERIC = ("contacts", "min_distance_margin", "formation_error", "intervention",
+NUMERIC = ("contacts", "cost", "min_distance_margin", "formation_error", "intervention",
            "certified_fraction", "rounds_mean", "ms_per_step", "steps", "violation_steps",
            "fallback_steps", "fallback_share", *(f"fallback_{kind}" for kind in FALLBACK_KINDS),
            "requests", "compromises", "capped_steps", "stalled_steps")
@@ -38,7 +38,8 @@ SHIELD_MARKERS = {"none": ("o", 60), "independent": ("s", 70), "centralized": ("
 
 # columns of the per-scenario tables: (header, key of the group, format)
 _COLUMNS: tuple[tuple[str, str, str], ...] = (
-    ("contacts", "contacts", ".1f"), ("min margin [m] (worst)", "min_distance_margin", ".3f"),
+    ("contacts", "contacts", ".1f"), ("cost", "cost", ".1f"),
+    ("min margin [m] (worst)", "min_distance_margin", ".3f"),
     ("formation err [m]", "formation_error", ".2f"), ("intervention [N]", "intervention", ".2f"),
     ("certified", "certified_fraction", ".2f"), ("rounds", "rounds_mean", ".2f"),
     ("shield ms/step", "ms_per_step", ".2f"), ("steps", "steps", ".0f"),
@@ -198,7 +199,9 @@ def write_markdown(results: dict[str, Any], path: Path) -> None:
         "Rates as GCBF+ reports them: *safe* = no contact and no distance below its safety "
         "distance minus 1e-3 m; *finish* = the formation's centroid reached the goal; "
         "*success* = finished without any contact. Other columns: mean ± sample standard "
-        "deviation over the seeds; `min margin` is the smallest distance minus safety distance "
+        "deviation over the seeds; `cost` the safe-RL cost of the episode (robot-steps with a "
+        "contact begun or a distance below a safety distance, as Safety-Gymnasium counts "
+        "them); `min margin` is the smallest distance minus safety distance "
         "(robot-obstacle and robot-robot), with the worst seed in brackets; `intervention` the "
         "mean norm of the shield's correction; `certified` the share of robot-steps whose "
         "certificate holds; `rounds` the mean negotiation rounds per step; `shield ms/step` "

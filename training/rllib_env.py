@@ -135,7 +135,7 @@ class RLlibFormationVectorEnv(VectorMultiAgentEnv):
         truncated = result.truncated & stepping
         safety = safety_dicts(batch_safety(self.scenario, core.positions, result.contact_events,
                                            result.shield.certificates.certified,
-                                           result.shield.corrections))
+                                           result.shield.corrections, core.costs()))
         rewards_out, terminated_out, truncated_out, infos_out = [], [], [], []
         for c, (reward, reached, cut, live) in enumerate(zip(
                 result.rewards.tolist(), terminated.tolist(), truncated.tolist(),

@@ -12,11 +12,14 @@ copy and control period:
 ``all_certified``   every robot's shield certificate is ``certified``
 ``correction``      mean over robots of |correction_i| / u_max (the reward's correction term)
 ``intervened``      some robot's |correction_i| / u_max exceeds ``INTERVENTION_THRESHOLD``
+``cost``            robots with a safe-RL cost this step (:mod:`ccbf_env.cost`: a contact
+                    begun or a distance below a safety distance; the per-agent ``cost`` summed)
 ==================  =========================================================================
 
 Per-episode record (:meth:`EpisodeStats.as_dict` plus ``return`` and ``finished``):
 ``return``, ``length`` (control periods), ``finished`` (goal reached), ``contacts`` (contact
-events), ``min_margin`` [m] (smallest distance minus safety distance; < 0 is a violation),
+events), ``cost`` (the robots' safe-RL costs summed over the episode), ``min_margin`` [m]
+(smallest distance minus safety distance; < 0 is a violation),
 ``all_certified_rate`` (steps on which every robot was certified), ``intervention_rate``
 (steps on which the shield changed some command) and ``mean_correction`` (mean |correction| /
 u_max). :func:`summarize` rates them with ``ccbf eval``'s definitions (the GCBF+ rates; safe is
@@ -60,13 +63,14 @@ def step_safety(env: FormationEnv, certificates: Sequence[Mapping[str, Any]]) ->
     certified = np.array([bool(c["certified"]) for c in certificates])
     arrays = batch_safety(env.scenario, env.sim.positions[None],
                           np.array([env.sim.contact_events_this_step]), certified[None],
-                          corrections[None])
+                          corrections[None], env.core.costs())
     return safety_dicts(arrays)[0]
 
 
 def batch_safety(scenario: Scenario, positions: NDArray[np.float64],
                  contact_events: NDArray[np.int64], certified: NDArray[np.bool_],
-                 corrections: NDArray[np.float64]) -> dict[str, NDArray[Any]]:
+                 corrections: NDArray[np.float64], costs: NDArray[np.integer],
+                 ) -> dict[str, NDArray[Any]]:
     """The ``info["safety"]`` entries of K formations after a step, one (K,) array per key.
 
     Parameters
@@ -76,6 +80,7 @@ def batch_safety(scenario: Scenario, positions: NDArray[np.float64],
     contact_events : (K,) contact events begun in the step.
     certified : (K, N) the step's certificates' ``certified``.
     corrections : (K, N, 2) the step's corrections [N].
+    costs : (K, N) the step's safe-RL costs (``FormationBatch.costs``).
     """
     scaled = np.sqrt((corrections * corrections).sum(axis=2)) / scenario.u_max
     return {
@@ -85,6 +90,7 @@ def batch_safety(scenario: Scenario, positions: NDArray[np.float64],
         "all_certified": certified.all(axis=1),
         "correction": scaled.mean(axis=1),
         "intervened": (scaled > INTERVENTION_THRESHOLD).any(axis=1),
+        "cost": np.asarray(costs, dtype=np.int64).sum(axis=1),
     }
 
 
@@ -100,6 +106,7 @@ class EpisodeStats:
 
     steps: int = 0
     contacts: int = 0
+    cost: int = 0
     min_margin: float = math.inf
     all_certified_steps: int = 0
     intervened_steps: int = 0
@@ -109,6 +116,7 @@ class EpisodeStats:
         """Add one control period's ``info["safety"]``."""
         self.steps += 1
         self.contacts += int(safety["contact_events"])
+        self.cost += int(safety["cost"])
         self.min_margin = min(self.min_margin, float(safety["min_margin"]))
         self.all_certified_steps += bool(safety["all_certified"])
         self.intervened_steps += bool(safety["intervened"])
@@ -118,6 +126,7 @@ class EpisodeStats:
         """Add the totals of another span of control periods."""
         self.steps += other.steps
         self.contacts += other.contacts
+        self.cost += other.cost
         self.min_margin = min(self.min_margin, other.min_margin)
         self.all_certified_steps += other.all_certified_steps
         self.intervened_steps += other.intervened_steps
@@ -129,6 +138,7 @@ class EpisodeStats:
         return {
             "length": self.steps,
             "contacts": self.contacts,
+            "cost": self.cost,
             "min_margin": self.min_margin if math.isfinite(self.min_margin) else None,
             "all_certified_rate": self.all_certified_steps / steps,
             "intervention_rate": self.intervened_steps / steps,
@@ -156,6 +166,7 @@ def summarize(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         "success_rate": float(np.mean([e["finished"] and e["contacts"] == 0
                                        for e in episodes])),
         "contacts": int(sum(e["contacts"] for e in episodes)),
+        "mean_cost": float(np.mean([e["cost"] for e in episodes])),
         "min_margin": float(min(margins)) if margins else None,
         "all_certified_rate": float(np.mean([e["all_certified_rate"] for e in episodes])),
         "intervention_rate": float(np.mean([e["intervention_rate"] for e in episodes])),
@@ -340,7 +351,7 @@ def _batched_episodes(env: FormationEnv, core: FormationBatch, policies: Sequenc
                                 [seed if k == 0 else None for k in firsts]):
         recorder = EpisodeRecorder()
         safety = batch_safety(core.scenario, episode.positions[1:], episode.contacts,
-                              episode.certified, episode.corrections)
+                              episode.certified, episode.corrections, episode.cost)
         for step, reward in zip(safety_dicts(safety), episode.rewards.tolist(), strict=True):
             recorder.step(step, reward)
         records.append(recorder.record(finished=episode.terminated))

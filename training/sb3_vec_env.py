@@ -16,11 +16,13 @@ We use this adapter instead of SuperSuit's ``pettingzoo_env_to_vec_env_v1`` +
 time-limit truncations (PPO would treat them as terminal and not bootstrap) and has no
 ``env_method``.
 
-**Infos** hold only what SB3 and the callbacks (:mod:`training.callbacks`) read. Every slot's
-info has ``TimeLimit.truncated`` (the time limit ended the episode, not the goal); when a copy's
-episode ends (all its agents end together), every slot of the copy also gets
-``terminal_observation`` and the copy is reset in the same step (SB3's convention). The copy's
-first slot carries what belongs to the copy rather than to a robot: ``info["safety"]``
+**Infos** hold only what SB3 and the callbacks (:mod:`training.callbacks`,
+:mod:`training.lagrangian`) read. Every slot's info has ``TimeLimit.truncated`` (the time limit
+ended the episode, not the goal) and ``cost`` (the robot's safe-RL cost of the step,
+:mod:`ccbf_env.cost`); when a copy's episode ends (all its agents end together), every slot of
+the copy also gets ``terminal_observation`` and the copy is reset in the same step (SB3's
+convention). The copy's first slot carries what belongs to the copy rather than to a robot:
+``info["safety"]``
 (:func:`training.safety.step_safety`'s dict, computed for all copies in one array pass by
 :func:`training.safety.batch_safety`) every step, and at the episode end ``info["episode"]``
 (``r``: the shared return, ``l``: the length, ``t``: seconds since construction, as SB3's
@@ -178,15 +180,18 @@ class FormationVecEnv(VecEnv):
         self.last_step = result
         self.last_positions, self.last_velocities = positions.copy(), core.velocities.copy()
         certificates = result.shield.certificates
+        costs = core.costs()
         self.last_safety = batch_safety(self.scenario, positions, result.contact_events,
-                                        certificates.certified, result.shield.corrections)
+                                        certificates.certified, result.shield.corrections, costs)
         self._returns += result.rewards  # the reward is shared by a copy's agents
         self._lengths += 1
         self._write_observations(core.observations())
         rewards = np.repeat(result.rewards.astype(np.float32), n)
         dones = np.repeat(done, n)
         time_limit = np.repeat(truncated & ~terminated, n).tolist()
-        infos: list[dict[str, Any]] = [{"TimeLimit.truncated": t} for t in time_limit]
+        infos: list[dict[str, Any]] = [{"TimeLimit.truncated": t, "cost": cost}
+                                       for t, cost in zip(time_limit, costs.ravel().tolist(),
+                                                          strict=True)]
         for c, safety in enumerate(safety_dicts(self.last_safety)):
             infos[c * n][SAFETY_KEY] = safety
         ended = np.flatnonzero(done).tolist()

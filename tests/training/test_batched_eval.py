@@ -190,7 +190,8 @@ def test_safety_eval_callback_logs_the_one_at_a_time_evaluation(
         assert summary[key] == pytest.approx(value, rel=0, abs=1e-9), key
     assert set(logged) == {f"eval/{key}" for key in (
         "mean_return", "mean_length", "safe_rate", "finish_rate", "success_rate", "contacts",
-        "min_margin", "all_certified_rate", "intervention_rate", "mean_correction")} | {
+        "mean_cost", "min_margin", "all_certified_rate", "intervention_rate",
+        "mean_correction")} | {
         "time/total_timesteps"}
     assert steps == [model.num_timesteps]  # written once, at the evaluation's step
 

@@ -136,7 +136,7 @@ def test_adapter_maps_agents_to_slots(sb3: Any) -> None:
     u_max = venv.scenario.u_max
     np.testing.assert_allclose(venv.last_step.shield.u_applied.reshape(6, 2), actions * u_max,
                                rtol=1e-6)  # shield "none": the nominal commands
-    assert set(infos[1]) == {"TimeLimit.truncated"}  # no per-agent copies in the infos
+    assert set(infos[1]) == {"TimeLimit.truncated", "cost"}  # the robot's own, nothing copied
     assert rewards[0] == rewards[1] == rewards[2] and not dones.any()
     assert ["safety" in info for info in infos] == [True, False, False, True, False, False]
     assert venv.last_safety["min_margin"].shape == (2,)
@@ -189,6 +189,7 @@ def _reference_rollout(n_copies: int, seed: int, actions: np.ndarray, mask: bool
             for i, a in enumerate(agents):
                 rewards[c * n + i], dones[c * n + i] = r[a], done
                 infos[c * n + i]["TimeLimit.truncated"] = bool(trunc[a] and not term[a])
+                infos[c * n + i]["cost"] = info[a]["cost"]
                 if done:
                     infos[c * n + i]["terminal_observation"] = masked(o[a])
             infos[c * n]["safety"] = step_safety(env, [info[a]["certificate"] for a in agents])
@@ -226,6 +227,7 @@ def test_adapter_equals_k_formation_envs(sb3: Any, shield: str, mask: bool) -> N
         np.testing.assert_array_equal(done, done_ref)
         for info, ref in zip(infos, infos_ref, strict=True):
             assert info["TimeLimit.truncated"] == ref["TimeLimit.truncated"]
+            assert info["cost"] == ref["cost"]
             assert ("terminal_observation" in info) == ("terminal_observation" in ref)
             if "terminal_observation" in ref:
                 np.testing.assert_allclose(info["terminal_observation"],
@@ -500,7 +502,7 @@ def test_summary_rates_are_ccbf_evals() -> None:
     from training.safety import summarize
 
     base = {"return": 1.0, "length": 10, "all_certified_rate": 1.0, "intervention_rate": 0.5,
-            "mean_correction": 0.1}
+            "mean_correction": 0.1, "cost": 3}
     episodes = [
         {**base, "finished": True, "contacts": 0, "min_margin": 0.2},  # safe, success
         {**base, "finished": True, "contacts": 0, "min_margin": -0.0005},  # within 1e-3 m
@@ -510,7 +512,7 @@ def test_summary_rates_are_ccbf_evals() -> None:
     ]
     s = summarize(episodes)
     assert (s["safe_rate"], s["finish_rate"], s["success_rate"]) == (0.6, 0.8, 0.6)
-    assert s["contacts"] == 2 and s["min_margin"] == -0.2
+    assert s["contacts"] == 2 and s["min_margin"] == -0.2 and s["mean_cost"] == 3.0
 
 
 def test_policy_episodes_match_the_training_vec_env(sb3: Any) -> None:
