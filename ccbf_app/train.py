@@ -28,11 +28,14 @@ from training.config import (
     POLICY_MAPPINGS,
     PPO_DEFAULTS,
     TRAIN_BACKENDS,
+    TRAIN_SCENARIO,
+    TRAIN_SCENARIO_KWARGS,
     TrainConfig,
     resolve_train_config,
 )
 
 N_ENVS = TrainConfig.n_envs  # the default env copies
+DEFAULT = TrainConfig()  # the help's defaults, read from the configuration they describe
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -42,51 +45,62 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                           "train_metrics.json, learning_curve.png, config.json, TensorBoard "
                           "logs and checkpoints to --out. Needs the train extra: "
                           + INSTALL_COMMANDS["train"])
-    parser.add_argument("--algo", choices=ALGOS, default=None, help="algorithm (default: ppo)")
+    parser.add_argument("--algo", choices=ALGOS, default=None,
+                        help="ppo (sb3, rllib); ppo_lagrangian: PPO with the cost penalised by "
+                             "a Lagrange multiplier (sb3; the constrained-RL baseline, usually "
+                             "with --shield none); mappo, ippo, masac (benchmarl) (default: "
+                             "ppo)")
     parser.add_argument("--backend", choices=TRAIN_BACKENDS, default=None,
                         help="sb3: stable-baselines3 in this process; rllib: Ray RLlib, the "
                              "shield inside every env runner (needs the ray extra: "
-                             + INSTALL_COMMANDS["ray"] + ") (default: sb3)")
+                             + INSTALL_COMMANDS["ray"] + "); benchmarl: BenchMARL's MAPPO, "
+                             "IPPO, MASAC (needs the benchmarl extra: "
+                             + INSTALL_COMMANDS["benchmarl"] + ") (default: sb3)")
     parser.add_argument("--env", choices=ENV_IDS, default=None, metavar="ID",
                         help=f"environment, among {', '.join(ENV_IDS)} (default: "
                              f"{PETTINGZOO_ID}, parameter-shared)")
     parser.add_argument("--scenario", default=None, metavar="SPEC",
                         help="a named scenario with overrides, NAME[:KEY=VALUE...] as in ccbf "
-                             "eval (paper, random:N=5, tow_help:shape=line; default: paper)")
+                             "eval (paper, random:N=5, tow_help:shape=line; default: the learnable "
+                             f"task, {TRAIN_SCENARIO} with {TRAIN_SCENARIO_KWARGS['n_agents']} "
+                             "robots, docs/training.md)")
     parser.add_argument("--shield", choices=SHIELD_MODES, default=None, metavar="MODE",
                         help="shield mode during training, among " + ", ".join(SHIELD_MODES)
-                        + " (default: collaborative)")
+                        + f" (default: {DEFAULT.shield})")
     parser.add_argument("--timesteps", type=integer(1), default=None, metavar="N",
                         help="agent-steps to train for, rounded up to whole PPO rollouts of "
                              "n_steps control periods x env copies x robots agent-steps "
                              f"({PPO_DEFAULTS['n_steps']} x {N_ENVS} x 3 = "
-                             f"{PPO_DEFAULTS['n_steps'] * N_ENVS * 3:,} with the defaults on the "
-                             "paper's 3 robots; with --backend rllib times the env runners); "
-                             "the run says how many it will train (default: 100000)")
+                             f"{PPO_DEFAULTS['n_steps'] * N_ENVS * 3:,} with the defaults on 3 "
+                             "robots; with --backend rllib times the env runners); "
+                             f"the run says how many it will train (default: {DEFAULT.timesteps})")
     parser.add_argument("--n-envs", type=integer(1), default=None, metavar="K",
                         help=f"env copies (default: {N_ENVS})")
     parser.add_argument("--seed", type=integer(0), default=None, metavar="S",
-                        help="seed (default: 0)")
+                        help=f"seed (default: {DEFAULT.seed})")
     parser.add_argument("--max-cycles", type=integer(1), default=None, metavar="N",
-                        help="episode length in control periods (default: the scenario's)")
+                        help="episode length in control periods (default: the scenario's; "
+                             f"{TRAIN_SCENARIO_KWARGS['max_cycles']} for the default task)")
     parser.add_argument("--correction-feedback", action=argparse.BooleanOptionalAction,
                         default=None, help="observe the shield's last correction and penalise "
                         "it (default: on)")
     parser.add_argument("--eval-freq", type=integer(0), default=None, metavar="N",
-                        help="agent-steps between safety evaluations (default: 20000)")
+                        help="agent-steps between safety evaluations (default: "
+                             f"{DEFAULT.eval_freq})")
     parser.add_argument("--eval-episodes", type=integer(1), default=None, metavar="N",
-                        help="episodes per evaluation (default: 2)")
+                        help=f"episodes per evaluation (default: {DEFAULT.eval_episodes})")
     parser.add_argument("--eval-in-background", action=argparse.BooleanOptionalAction,
                         default=None, help="sb3: run the evaluations in a forked worker "
                         "process, on another CPU core, while PPO goes on (the same records; "
                         "default: on Linux with more than one core)")
     parser.add_argument("--checkpoint-freq", type=integer(0), default=None, metavar="N",
-                        help="agent-steps between checkpoints, 0 for none (default: 50000)")
+                        help="agent-steps between checkpoints, 0 for none (default: "
+                             f"{DEFAULT.checkpoint_freq})")
     parser.add_argument("--config", default=None, metavar="FILE",
                         help="TOML or JSON settings, overridden by the flags given")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
                         help="output folder (default: runs/train/<shield>-seed<S>, with "
-                             "-rllib appended for --backend rllib)")
+                             "-rllib appended for --backend rllib, -ALGO for --backend benchmarl)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--env-runners", type=integer(0), default=None, metavar="R",
                         help="rllib: env runner processes (one CPU each), each with --n-envs "
@@ -121,8 +135,10 @@ def training_plan(config: TrainConfig, env_runners: int = 1) -> tuple[int, str]:
     if config.backend == "rllib":
         parts.append(f"{runners} env runner{'s' * (runners > 1)}")
     parts.append(f"{robots} robots" if config.env == PETTINGZOO_ID else "1 agent-step per copy")
-    unit = "RLlib iteration" if config.backend == "rllib" else "PPO rollout"
-    size = f"{rollouts} whole {unit}{'s' * (rollouts > 1)} of {rollout:,} agent-steps " \
+    unit, units = {"sb3": ("PPO rollout", "PPO rollouts"),
+                   "rllib": ("RLlib iteration", "RLlib iterations"),
+                   "benchmarl": ("BenchMARL batch", "BenchMARL batches")}[config.backend]
+    size = f"{rollouts} whole {units if rollouts > 1 else unit} of {rollout:,} agent-steps " \
         f"({' x '.join(parts)})"
     trained = rollouts * rollout
     if trained == config.timesteps:
@@ -147,9 +163,16 @@ def command(args: argparse.Namespace) -> int:
     if scenario_overrides:
         config = replace(config, scenario_kwargs={**config.scenario_kwargs,
                                                   **scenario_overrides})
-    out = args.out or Path("runs/train") / (
-        f"{config.shield}-seed{config.seed}{'-rllib' if config.backend == 'rllib' else ''}")
-    if config.backend == "rllib":
+    suffix = {"sb3": "", "rllib": "-rllib", "benchmarl": f"-{config.algo}"}[config.backend]
+    out = args.out or Path("runs/train") / f"{config.shield}-seed{config.seed}{suffix}"
+    if config.backend == "benchmarl":
+        try:
+            from training.benchmarl_train import train_benchmarl as train
+        except ImportError as exc:
+            raise missing_dependency(f"ccbf train --backend benchmarl needs BenchMARL and "
+                                     f"torch ({exc.name} is missing)", "benchmarl") from exc
+        _, plan = training_plan(config)
+    elif config.backend == "rllib":
         try:
             from training.rllib_train import env_runners
             from training.rllib_train import train_rllib as train
@@ -176,6 +199,6 @@ def command(args: argparse.Namespace) -> int:
     print(f"final evaluation ({final['episodes']} episodes): return {final['mean_return']:.2f}, "
           f"safe {final['safe_rate']:.2f}, finished {final['finish_rate']:.2f}, success "
           f"{final['success_rate']:.2f}, contacts {final['contacts']}")
-    model = "checkpoint/" if config.backend == "rllib" else "model.zip"
+    model = {"sb3": "model.zip", "rllib": "checkpoint/", "benchmarl": "policy.pt"}[config.backend]
     print(f"wrote {model}, train_metrics.json, learning_curve.png, config.json in {out}")
     return 0

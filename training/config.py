@@ -2,17 +2,20 @@
 imported here; the ``ccbf train`` command line is :mod:`ccbf_app.train`).
 
 Resolution order: :class:`TrainConfig` defaults, then ``--config FILE`` (TOML or JSON, top-level
-keys are the fields below, ``[scenario_kwargs]``, ``[reward]`` and ``[ppo]`` as tables), then the
-command-line flags that were given. The resolved configuration is saved with every run as
-``config.json`` (loadable again with ``--config``).
+keys are the fields below, ``[scenario_kwargs]``, ``[reward]``, ``[ppo]`` and ``[lagrangian]``
+as tables), then the command-line flags that were given. The resolved configuration is saved
+with every run as ``config.json`` (loadable again with ``--config``).
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from ccbf_env import GYMNASIUM_IDS, PETTINGZOO_ID, __version__
 from ccbf_env.env import REWARD_KEYS
@@ -21,8 +24,12 @@ from ccbf_env.scenarios import SCENARIOS
 from ccbf_env.shield import SHIELD_MODES
 from training.background import background_available
 
-ALGOS = ("ppo",)
-TRAIN_BACKENDS = ("sb3", "rllib")
+#: ``ppo``: PPO through the shield; ``ppo_lagrangian``: PPO on the reward less a Lagrange
+#: multiplier times the cost (:mod:`training.lagrangian`), the constrained-RL baseline;
+#: ``mappo``, ``ippo``, ``masac``: BenchMARL's (:mod:`training.benchmarl_train`).
+BENCHMARL_ALGOS = ("mappo", "ippo", "masac")
+ALGOS = ("ppo", "ppo_lagrangian", *BENCHMARL_ALGOS)
+TRAIN_BACKENDS = ("sb3", "rllib", "benchmarl")
 POLICY_MAPPINGS = ("shared", "per_role")
 RLLIB_ONLY = ("env_runners", "policy_mapping", "ray_address")  # fields the SB3 backend refuses
 ENV_IDS = (PETTINGZOO_ID, *GYMNASIUM_IDS)
@@ -50,15 +57,56 @@ PPO_DEFAULTS: dict[str, Any] = {
 }
 
 
+@dataclass(frozen=True)
+class LagrangianConfig:
+    """The multiplier's settings (``TrainConfig.lagrangian``, the ``[lagrangian]`` table).
+
+    Attributes
+    ----------
+    cost_limit : the cost per agent-step the policy may keep (0: none, the shield's promise).
+    multiplier_init : lambda at the start.
+    multiplier_lr : the dual step size, per rollout and unit of cost rate.
+    multiplier_max : the cap on lambda (keeps the penalised reward on PPO's scale).
+    """
+
+    cost_limit: float = 0.0
+    multiplier_init: float = 1.0
+    multiplier_lr: float = 50.0
+    multiplier_max: float = 100.0
+
+    def __post_init__(self) -> None:
+        for name, value in asdict(self).items():
+            if not (isinstance(value, (int, float)) and not isinstance(value, bool)
+                    and np.isfinite(value) and value >= 0):
+                raise ConfigError(f"lagrangian {name} must be a finite number >= 0, got "
+                                  f"{value!r}")
+        if self.multiplier_init > self.multiplier_max:
+            raise ConfigError(f"lagrangian multiplier_init {self.multiplier_init} exceeds "
+                              f"multiplier_max {self.multiplier_max}")
+
+    @classmethod
+    def from_dict(cls, settings: Mapping[str, Any]) -> LagrangianConfig:
+        """The settings of a ``[lagrangian]`` table; unknown keys raise ConfigError."""
+        unknown = sorted(set(settings) - set(cls.__dataclass_fields__))
+        if unknown:
+            raise ConfigError(f"unknown lagrangian key(s) {unknown}; valid: "
+                              f"{list(cls.__dataclass_fields__)}")
+        return cls(**settings)
+
+
+
 @dataclass
 class TrainConfig:
     """Everything a training run depends on.
 
     Attributes
     ----------
-    algo : the algorithm; ``"ppo"``.
-    backend : ``"sb3"`` (stable-baselines3, :mod:`training.train`) or ``"rllib"`` (Ray RLlib,
-        :mod:`training.rllib_train`; PettingZoo env only).
+    algo : the algorithm: ``"ppo"`` (SB3 or RLlib), ``"ppo_lagrangian"`` (SB3 only; the cost
+        penalised by a Lagrange multiplier, :mod:`training.lagrangian`; usually with
+        ``shield="none"``), or ``"mappo"``, ``"ippo"``, ``"masac"`` (backend ``benchmarl``).
+    backend : ``"sb3"`` (stable-baselines3, :mod:`training.train`), ``"rllib"`` (Ray RLlib,
+        :mod:`training.rllib_train`; PettingZoo env only) or ``"benchmarl"`` (BenchMARL's
+        MAPPO, IPPO, MASAC, :mod:`training.benchmarl_train`; PettingZoo env only).
     env : ``"ccbf_env/formation-v0"`` (PettingZoo, one policy shared by every robot through
         :class:`training.sb3_vec_env.FormationVecEnv`) or a Gymnasium id,
         ``"ccbf_env/LeaderFormation-v0"`` or ``"ccbf_env/CentralFormation-v0"`` (plain SB3
@@ -92,6 +140,8 @@ class TrainConfig:
         False: in the training process. The RLlib backend evaluates in its driver.
     checkpoint_freq : agent-steps between checkpoints in ``checkpoints/`` (0: none).
     ppo : keyword arguments of ``stable_baselines3.PPO`` over ``PPO_DEFAULTS``.
+    lagrangian : ``ppo_lagrangian`` only: fields of :class:`LagrangianConfig` over its
+        defaults (``cost_limit``, ``multiplier_init``, ``multiplier_lr``, ``multiplier_max``).
     torch_threads : ``torch.set_num_threads``; one thread is as fast as two for this MLP.
     device : torch device.
     progress_bar : show a tqdm progress bar.
@@ -122,6 +172,7 @@ class TrainConfig:
     eval_in_background: bool | None = None
     checkpoint_freq: int = 100_000
     ppo: dict[str, Any] = field(default_factory=dict)
+    lagrangian: dict[str, Any] = field(default_factory=dict)
     torch_threads: int = 1
     device: str = "cpu"
     progress_bar: bool = True
@@ -155,18 +206,25 @@ class TrainConfig:
             raise ConfigError(f"eval_in_background must be true, false or null, got "
                               f"{self.eval_in_background!r}")
         if self.eval_in_background and self.backend != "sb3":
-            raise ConfigError("eval_in_background needs backend 'sb3' (the RLlib backend "
-                              "evaluates in its driver)")
+            raise ConfigError("eval_in_background needs backend 'sb3' (the RLlib and "
+                              "BenchMARL backends evaluate in the training process)")
         if self.eval_in_background and not background_available():
             raise ConfigError("eval_in_background needs the fork start method (Linux) and a "
                               "process that may have children (not a multiprocessing pool "
                               "worker); leave it unset or false here")
-        if self.backend == "sb3":
+        if (self.algo in BENCHMARL_ALGOS) != (self.backend == "benchmarl"):
+            raise ConfigError(f"backend 'benchmarl' trains {', '.join(BENCHMARL_ALGOS)}; got "
+                              f"algo {self.algo!r} with backend {self.backend!r}")
+        if self.backend != "rllib":
             given = [name for name in RLLIB_ONLY if getattr(self, name) is not None]
             if given:
-                raise ConfigError(f"{', '.join(given)} need backend 'rllib' (the SB3 backend "
-                                  f"trains one shared policy in this process)")
-        else:
+                raise ConfigError(f"{', '.join(given)} need backend 'rllib' (the "
+                                  f"{self.backend} backend trains one shared policy in this "
+                                  f"process)")
+        if self.backend == "benchmarl" and self.env != PETTINGZOO_ID:
+            raise ConfigError(f"backend 'benchmarl' trains on {PETTINGZOO_ID} (multi-agent); "
+                              f"got env {self.env!r}")
+        if self.backend == "rllib":
             if self.env != PETTINGZOO_ID:
                 raise ConfigError(f"backend 'rllib' trains on {PETTINGZOO_ID} (multi-agent); "
                                   f"got env {self.env!r}")
@@ -177,9 +235,21 @@ class TrainConfig:
             if self.policy_mapping not in (None, *POLICY_MAPPINGS):
                 raise ConfigError(f"policy_mapping must be one of {list(POLICY_MAPPINGS)}, got "
                                   f"{self.policy_mapping!r}")
+        if self.lagrangian and self.algo != "ppo_lagrangian":
+            raise ConfigError("lagrangian settings need algo 'ppo_lagrangian'")
+        if self.algo == "ppo_lagrangian" and self.backend != "sb3":
+            raise ConfigError("algo 'ppo_lagrangian' needs backend 'sb3'")
+        if not isinstance(self.lagrangian, Mapping):
+            raise ConfigError(f"lagrangian must be a table, got {self.lagrangian!r}")
+        LagrangianConfig.from_dict(self.lagrangian)  # a bad table raises here
         unknown = sorted(set(self.reward) - set(REWARD_KEYS))
         if unknown:
             raise ConfigError(f"unknown reward key(s) {unknown}; valid: {list(REWARD_KEYS)}")
+
+    @property
+    def lagrangian_config(self) -> LagrangianConfig:
+        """:class:`LagrangianConfig` updated with ``lagrangian``."""
+        return LagrangianConfig.from_dict(self.lagrangian)
 
     @property
     def ppo_kwargs(self) -> dict[str, Any]:
@@ -203,6 +273,8 @@ class TrainConfig:
         """The resolved configuration as plain data (``ppo`` with the defaults filled in)."""
         data = asdict(self)
         data["ppo"] = self.ppo_kwargs
+        if self.algo == "ppo_lagrangian":
+            data["lagrangian"] = asdict(self.lagrangian_config)
         return data
 
 

@@ -14,6 +14,8 @@
 ``episodes.json``       every training episode (:mod:`training.callbacks` record, ``timesteps``)
 ``learning_curve.png``  returns, contacts and shield interventions over training
 ``checkpoints/``        ``model_<steps>_steps.zip`` every ``checkpoint_freq`` agent-steps
+``lagrangian``          (in ``train_metrics.json``, ``ppo_lagrangian`` only) the multiplier and
+                        the cost per agent-step after each rollout
 ``tb/``                 TensorBoard logs (``tensorboard --logdir DIR/tb``)
 ======================  =======================================================================
 """
@@ -47,9 +49,12 @@ from training.callbacks import (
     TrainingSafetyRecorder,
 )
 from training.config import EVAL_SEED_OFFSET, TrainConfig, save_config
+from training.lagrangian import CostPenalty, LagrangeMultiplierCallback
 from training.outputs import write_outputs
 from training.safety import MaskCorrection, SafetyInfo, policy_episodes, summarize
 from training.sb3_vec_env import FormationVecEnv
+
+ALGORITHM_NAMES = {"ppo": "PPO", "ppo_lagrangian": "PPO-Lagrangian"}  # figure titles
 
 
 def make_vec_env(config: TrainConfig, n_copies: int) -> VecEnv:
@@ -121,6 +126,12 @@ def train(config: TrainConfig, out: str | Path,
     out.mkdir(parents=True, exist_ok=True)
     save_config(config, out / "config.json")
     env = make_vec_env(config, config.n_envs)
+    callbacks: list[BaseCallback] = []
+    if config.algo == "ppo_lagrangian":
+        lagrangian = config.lagrangian_config
+        env = CostPenalty(env, lagrangian.multiplier_init)
+        multiplier = LagrangeMultiplierCallback(env, lagrangian)
+        callbacks.append(multiplier)
     model = build_model(config, env, tensorboard_log=str(out / "tb"))
     recorder = TrainingSafetyRecorder()
     eval_env, eval_policy = model_policy(config, model)
@@ -128,7 +139,7 @@ def train(config: TrainConfig, out: str | Path,
                                    seed=config.seed + EVAL_SEED_OFFSET,
                                    masked=not config.correction_feedback,
                                    background=eval_in_background(config, model.device))
-    callbacks: list[BaseCallback] = [recorder, evaluator, *extra_callbacks]
+    callbacks += [recorder, evaluator, *extra_callbacks]
     if config.checkpoint_freq:
         callbacks.append(CheckpointCallback(max(config.checkpoint_freq // env.num_envs, 1),
                                             str(out / "checkpoints"), name_prefix="model"))
@@ -140,7 +151,8 @@ def train(config: TrainConfig, out: str | Path,
         # once per episode, which would be hundreds of lines.
         warnings.simplefilter("ignore", ShieldWarning)
         try:
-            model.learn(config.timesteps, callback=CallbackList(callbacks), tb_log_name="ppo")
+            model.learn(config.timesteps, callback=CallbackList(callbacks),
+                        tb_log_name=config.algo)
         finally:
             evaluator.close()  # a learn that raised leaves no worker behind
     wall_s = time.perf_counter() - start
@@ -150,7 +162,10 @@ def train(config: TrainConfig, out: str | Path,
     return write_outputs(out, config, timesteps=int(model.num_timesteps),
                          totals=recorder.totals, episodes=recorder.episodes,
                          history=evaluator.history, wall_s=wall_s, slots=env.num_envs,
-                         library={"stable_baselines3": stable_baselines3.__version__})
+                         library={"stable_baselines3": stable_baselines3.__version__},
+                         extra=({"lagrangian": multiplier.history}
+                                if config.algo == "ppo_lagrangian" else None),
+                         algorithm=ALGORITHM_NAMES[config.algo])
 
 
 def load_model(path: str | Path) -> PPO:
