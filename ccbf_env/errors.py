@@ -32,6 +32,7 @@ INSTALL_COMMANDS = {
     "train": f'{TORCH_CPU} && pip install -e ".[train]"',
     "ray": f'{TORCH_CPU} && pip install -e ".[ray]"',
     "peers": f'{TORCH_CPU} && pip install -e ".[peers]"',
+    "benchmarl": f'{TORCH_CPU} && pip install -e ".[benchmarl]"',
 }
 """Optional extra -> the command that installs it, run in a clone of the repository."""
 

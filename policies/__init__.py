@@ -5,7 +5,7 @@ A policy maps the parallel env's observation dict to its action dict and has ``r
 (``from policies import ConstantLeaderPolicy``) so a clash with another distribution's
 ``policies`` package shows at once. Importing it never loads torch (:mod:`policies.sb3` imports
 stable-baselines3 only when a model is loaded, :mod:`policies.rllib` Ray only when a
-checkpoint is loaded).
+checkpoint is loaded, :mod:`policies.torchrl` TorchRL only when a policy is loaded).
 
 =====================  ============================================================  ========
 name                   policy                                                        reads
@@ -19,6 +19,8 @@ name                   policy                                                   
 ``sb3``                :func:`load_sb3_policy`: a trained SB3 model, shared           own obs
 ``rllib``              :func:`load_rllib_policy`: an RLlib checkpoint, shared or      own obs
                        leader / follower
+``torchrl``            :func:`load_torchrl_policy`: a TorchRL policy module (a         own obs
+                       BenchMARL run's ``policy.pt``), shared
 =====================  ============================================================  ========
 
 >>> from ccbf_env import make_scenario
@@ -42,11 +44,13 @@ from policies.leader import ConstantLeaderPolicy, GoalSeekingLeaderPolicy
 from policies.random_policy import RandomPolicy
 from policies.rllib import RLlibPolicy, load_rllib_policy
 from policies.sb3 import SB3Policy, load_sb3_policy
+from policies.torchrl import TorchRLPolicy, load_torchrl_policy
 
 __all__ = [
     "POLICIES", "SHAPES", "ConsensusFormationPolicy", "ConstantLeaderPolicy",
     "GoalSeekingLeaderPolicy", "PerAgentPolicy", "Policy", "RLlibPolicy", "RandomPolicy",
-    "SB3Policy", "formation_shape", "load_rllib_policy", "load_sb3_policy", "make_policy",
+    "SB3Policy", "TorchRLPolicy", "formation_shape", "load_rllib_policy", "load_sb3_policy",
+    "load_torchrl_policy", "make_policy",
 ]
 
 POLICIES: dict[str, Callable[..., Policy]] = {
@@ -56,6 +60,7 @@ POLICIES: dict[str, Callable[..., Policy]] = {
     "random": lambda scenario, **params: RandomPolicy(**params),
     "sb3": lambda scenario, path, **params: load_sb3_policy(path, **params),
     "rllib": lambda scenario, path, **params: load_rllib_policy(path, **params),
+    "torchrl": lambda scenario, path, **params: load_torchrl_policy(path, **params),
 }
 """Policy name -> factory ``(scenario, **params) -> Policy``."""
 

@@ -34,7 +34,7 @@ def _observations(scenario_name: str = "paper", **overrides: Any) -> dict[str, n
 def test_every_policy_follows_the_interface() -> None:
     scen = make_scenario("paper")
     obs = _observations()
-    for name in sorted(set(POLICIES) - {"sb3", "rllib"}):
+    for name in sorted(set(POLICIES) - {"sb3", "rllib", "torchrl"}):  # these load a file
         policy = make_policy(name, scen)
         policy.reset(0)
         actions = policy(obs)
