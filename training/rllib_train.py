@@ -35,6 +35,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
+from collections.abc import Mapping
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -100,6 +101,13 @@ class SafetyMetricsCallback(RLlibCallback):
                            ("correction", part.correction_sum)):
             metrics_logger.log_value(f"{METRIC}/{key}", value, reduce="sum")
         metrics_logger.log_value(f"{METRIC}/min_margin", part.min_margin, reduce="min")
+
+
+def ended_episodes(runners: Mapping[str, Any]) -> list[Mapping[str, Any]]:
+    """The episode records the env runners logged in an iteration (``ccbf/episodes``): RLlib
+    gives a list of them, or the record itself when one episode ended."""
+    logged = runners.get(f"{METRIC}/episodes", [])
+    return [logged] if isinstance(logged, Mapping) else list(logged)
 
 
 def policy_mapping_fn(agent_id: str, episode: Any = None, **kwargs: Any) -> str:
@@ -273,8 +281,7 @@ def _train(algo: Algorithm, config: TrainConfig, out: Path) -> dict[str, Any]:
         runners = result["env_runners"]
         rollout = _iteration_stats(runners)
         totals.add(rollout)
-        ended = [{**record, "timesteps": agent_steps}
-                 for record in runners.get(f"{METRIC}/episodes", [])]
+        ended = [{**record, "timesteps": agent_steps} for record in ended_episodes(runners)]
         episodes.extend(ended)
         bar.label(episodes_progress(episodes))
         _log_iteration(writer, result, rollout, totals, ended, agent_steps, config)

@@ -280,6 +280,17 @@ def test_rllib_training_outputs_and_safety_record(ray_local: Any, tmp_path: Path
                                   if k not in ("timesteps", "final")}
 
 
+def test_rllib_training_records_a_lone_episode(ray_local: Any, tmp_path: Path) -> None:
+    """One env copy in the driver ends one episode an iteration: RLlib then hands over the
+    record itself, not a list of one (a full-length default run stopped on it)."""
+    out, metrics = _tiny_train(tmp_path, "lone", "--n-envs", "1", "--env-runners", "0",
+                               "--max-cycles", "64", "--eval-freq", "0",
+                               "--checkpoint-freq", "0")
+    episodes = json.loads((out / "episodes.json").read_text())
+    assert metrics["episodes"] == len(episodes) >= 2
+    assert all(e["length"] == 64 for e in episodes)
+
+
 def test_rllib_train_metrics_have_the_sb3_fields(ray_local: Any, tmp_path: Path) -> None:
     pytest.importorskip("stable_baselines3")
     _, rllib = _tiny_train(tmp_path, "rllib", "--eval-freq", "0", "--checkpoint-freq", "0",
