@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from ccbf_env.errors import ConfigError, missing_dependency
+from ccbf_env.errors import missing_dependency
 from ccbf_env.formation_v0 import parallel_env
 from ccbf_env.plotting import new_figure
 from ccbf_env.shield import SHIELD_MODES
@@ -166,16 +166,6 @@ def run_case(scenario: str, n_agents: int | None, shield: str, steps: int, repea
         "shield_over_solve": shield_us / solve_us if solve_us else None,
         "steps": steps, "repeats": repeats,
     }
-
-
-def batched_core_available() -> bool:
-    """Whether :data:`BATCH_ENV_ID` has a vector entry point (the batched core) here."""
-    import gymnasium
-
-    import ccbf_env  # noqa: F401  (registers the env ids)
-
-    spec = gymnasium.envs.registry.get(BATCH_ENV_ID)
-    return spec is not None and getattr(spec, "vector_entry_point", None) is not None
 
 
 def run_batched_case(scenario: str, shield: str, k: int, steps: int, repeats: int,
@@ -457,13 +447,7 @@ def bench_cases(quick: bool, shields: tuple[str, ...] | None = None,
 def batch_cases(shields: tuple[str, ...] | None = None,
                 sizes: tuple[int, ...] | None = None) -> list[tuple[str, str, int]]:
     """(scenario, shield, K) of the batched cases: the paper scenario, :data:`BATCH_SHIELDS`
-    (or ``shields``) x :data:`BATCH_SIZES` (or ``sizes``); none without the batched core
-    (``sizes`` named then: :class:`ConfigError`)."""
-    if not batched_core_available():
-        if sizes:
-            raise ConfigError(f"--batch: {BATCH_ENV_ID} has no vector entry point in this "
-                              "checkout (the batched core is not installed)")
-        return []
+    (or ``shields``) x :data:`BATCH_SIZES` (or ``sizes``)."""
     return [(BATCH_SCENARIO, sh, k) for sh in (shields or BATCH_SHIELDS)
             for k in (sizes or BATCH_SIZES)]
 

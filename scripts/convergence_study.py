@@ -1,4 +1,4 @@
-"""How often does the collaborative algorithm converge? (issue 3; docs/math.md §8.4)
+"""How often does the collaborative algorithm converge? (docs/math.md §8.4)
 
 Samples random states of 3-6 robots among obstacles (``ccbf_env.random_states.scattered_state``),
 keeps those that *need help* (some robot sends a request in round 1) and where the centralized

@@ -1,4 +1,4 @@
-"""The distributed shield against the other modes (issue 15): convergence, stress rollouts, cost.
+"""The distributed shield against the other modes: convergence, stress rollouts, cost.
 
 Three tables, printed as Markdown (``--out`` also writes them to a file):
 

@@ -1,4 +1,4 @@
-"""How do safety and certification degrade when negotiation messages are lost? (issue 8)
+"""How do safety and certification degrade when negotiation messages are lost?
 
 Runs the collaborative shield (or ``--shield distributed``) with seeded message loss (and
 optionally delay) on scenarios where robots negotiate (S-TOW-HELP, S-TOW-LIMIT, the paper field

@@ -1,4 +1,4 @@
-"""Env steps per second against the number of robots N on the random field (issue 17).
+"""Env steps per second against the number of robots N on the random field.
 
 Every case is ``parallel_env(scenario="random", n_agents=N, seed=0, shield=..., goal=None)``
 stepped with the scenario's leader pull (agent_0 at ``leader_command``, the rest at 0), as

@@ -16,7 +16,6 @@ from ccbf_app.cli import main
 from ccbf_env import batch, bench, shield
 from ccbf_env.cbf import constraints
 from ccbf_env.env import FormationEnv
-from ccbf_env.errors import ConfigError
 from ccbf_env.scenarios import make_scenario
 from ccbf_env.sim import WorldBatch
 
@@ -55,7 +54,7 @@ def test_run_case_reports_the_split_of_a_step(monkeypatch):
 def test_bench_command_writes_json_markdown_and_plot(tmp_path, monkeypatch):
     monkeypatch.setattr(bench, "cases", lambda quick: [("paper", None)])
     monkeypatch.setattr(bench, "_steps_for", lambda n, quick: (4, 2, 1))
-    monkeypatch.setattr(bench, "batched_core_available", lambda: False)
+    monkeypatch.setattr(bench, "batch_cases", lambda shields=None, sizes=None: [])
     assert main(["bench", "--quick", "--out", str(tmp_path), "--shield", "none",
                  "--shield", "independent"]) == 0
     data = json.loads((tmp_path / "bench.json").read_text())
@@ -83,7 +82,7 @@ def _tiny(monkeypatch, peers=(), batch=False):
     monkeypatch.setattr(bench, "_batch_steps_for", lambda k, quick: (3, 2, 1))
     monkeypatch.setattr(bench, "PEER_CASES", tuple(peers))
     if not batch:
-        monkeypatch.setattr(bench, "batched_core_available", lambda: False)
+        monkeypatch.setattr(bench, "batch_cases", lambda shields=None, sizes=None: [])
 
 
 ROW_KEYS = {"env", "scenario", "n_agents", "shield", "batch", "steps_per_s_median",
@@ -161,7 +160,6 @@ def test_peer_rows_share_the_table_and_the_plot(tmp_path, monkeypatch):
 
 def test_batched_cases_are_rows_with_their_batch_size(tmp_path, monkeypatch):
     _tiny(monkeypatch, batch=True)
-    assert bench.batched_core_available()
     assert bench.batch_cases() == [("paper", sh, k) for sh in ("none", "collaborative")
                                    for k in (1, 64)]
     assert main(["bench", "--quick", "--out", str(tmp_path), "--shield", "collaborative",
@@ -196,13 +194,6 @@ def test_a_batched_case_pulls_every_leader(monkeypatch):
     expected = np.zeros((2, 2 * scen.n_agents), np.float32)
     expected[:, :2] = scen.leader_command / scen.u_max
     np.testing.assert_array_equal(seen[0], expected)
-
-
-def test_batch_sizes_without_the_batched_core_are_a_config_error(monkeypatch):
-    monkeypatch.setattr(bench, "batched_core_available", lambda: False)
-    assert bench.batch_cases() == []
-    with pytest.raises(ConfigError, match="vector entry point"):
-        bench.batch_cases(sizes=(64,))
 
 
 def test_only_the_bench_imports_the_peers_and_only_inside_functions():
