@@ -160,7 +160,9 @@ class FormationEnv(ParallelEnv, EzPickle):
     contact of this robot began this step or it ends the step inside a safety distance, as
     Safety-Gymnasium's ``cost``) and ``certificate`` (:meth:`ccbf_env.Certificate.to_dict`:
     certified, converged, feasible, rounds, gamma, min_h, correction, fallback, messages, ...).
-    At reset the commands are zero and the certificate is the uncertified ``"none"`` kind.
+    At reset the commands are zero and the certificate is that of a ``shield="none"`` step
+    (``CertificateArrays.unfiltered``: not certified, termination ``"none"``, failure
+    ``"unfiltered"``), in every info format and in the vector env.
     ``contacts_total`` counts the contacts of the episode. ``step_timings`` holds the wall time
     [s] of the last step's ``physics`` and of its shield call as the shield reports it
     (``shield_rows``, ``shield_solve``, ``shield_total``; :class:`ccbf_env.ShieldOutput`), so
@@ -361,9 +363,7 @@ class FormationEnv(ParallelEnv, EzPickle):
         self.core.reset(0, seed)
         self.agents = self.possible_agents[:]
         observations = self._observations()
-        none_certificate = Certificate(mode="none", certified=False, converged=False,
-                                       feasible=False).to_dict()
-        infos = self._infos([none_certificate] * self.scenario.n_agents)
+        infos = self._infos(CertificateArrays.unfiltered((1, self.scenario.n_agents)).dicts(0))
         if self.render_mode == "human":
             self.render()
         return observations, infos

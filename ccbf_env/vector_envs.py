@@ -53,7 +53,7 @@ from numpy.typing import NDArray
 from ccbf_env.batch import action_array, observation_bounds
 from ccbf_env.env import make_core
 from ccbf_env.errors import ConfigError
-from ccbf_env.shield import Certificate, CertificateArrays
+from ccbf_env.shield import CertificateArrays
 
 try:  # Gymnasium >= 1.1 names the modes; 1.0 has next-step autoreset only
     from gymnasium.vector import AutoresetMode
@@ -120,9 +120,8 @@ class _FormationVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
         self._diverged = False
-        none = CertificateArrays.from_certificates(
-            [Certificate(mode="none", certified=False, converged=False, feasible=False)] * n)
-        self._reset_certificate = {key: value[0] for key, value in none.flat().items()}
+        self._reset_certificate = {key: value[0] for key, value in
+                                   CertificateArrays.unfiltered((1, n)).flat().items()}
 
     # -- the view -------------------------------------------------------------------------------
     def _build_spaces(self) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pickle
 from typing import Any
 
+import gymnasium
 import numpy as np
 import pettingzoo
 import pytest
@@ -23,7 +24,7 @@ from ccbf_env.batch import stacked_actions
 from ccbf_env.env import FormationEnv, agent_observations, observation_size, rest_length_error
 from ccbf_env.errors import ActionError, ConfigError
 from ccbf_env.scenarios import Scenario, make_scenario
-from ccbf_env.shield import Certificate, ShieldOutput
+from ccbf_env.shield import Certificate, ShieldOutput, flat_code
 
 INFO_KEYS = {"position", "velocity", "u_nominal", "u_applied", "contacts", "cost", "certificate"}
 SMALL = [  # (scenario, keywords) tables for the PettingZoo helpers
@@ -266,6 +267,32 @@ def test_infos_at_reset_and_step() -> None:
     np.testing.assert_allclose(infos["agent_0"]["u_applied"], infos["agent_0"]["u_nominal"])
     np.testing.assert_array_equal(infos["agent_2"]["position"], env.sim.positions[2])
     assert isinstance(infos["agent_0"]["contacts"], int)
+
+
+@pytest.mark.parametrize("info_format", ["nested", "flat"])
+def test_the_reset_certificate_is_an_unfiltered_steps(info_format: str) -> None:
+    """At reset nothing has been filtered: the certificate is the one a shield="none" step
+    gives (not certified, termination "none", failure "unfiltered"), in the parallel env, both
+    info formats and the vector env, whatever the shield."""
+    unfiltered = FormationEnv(shield="none", info_format=info_format)
+    unfiltered.reset(seed=0)
+    *_, stepped = unfiltered.step(_zeros(unfiltered))
+    _, reset = FormationEnv(shield="collaborative", info_format=info_format).reset(seed=0)
+    key = "certificate" if info_format == "nested" else None
+    for agent in unfiltered.possible_agents:
+        got = reset[agent][key] if key else {k: v for k, v in reset[agent].items()
+                                             if k.startswith("certificate_")}
+        want = stepped[agent][key] if key else {k: v for k, v in stepped[agent].items()
+                                                if k.startswith("certificate_")}
+        assert got.keys() == want.keys()
+        for field in got:
+            np.testing.assert_array_equal(got[field], want[field], err_msg=field)
+    vector = gymnasium.make_vec("ccbf_env/CentralFormation-v0", num_envs=2,
+                                vectorization_mode="vector_entry_point", shield="collaborative")
+    _, infos = vector.reset(seed=0)
+    assert infos["certificate_termination"][0].tolist() == [flat_code("termination", "none")] * 3
+    assert infos["certificate_failure"][0].tolist() == [flat_code("failure", "unfiltered")] * 3
+    vector.close()
 
 
 def test_observation_layout() -> None:
