@@ -577,11 +577,11 @@ class ShieldBatch:
             if shape != (k_all, n, 2):
                 raise ConfigError(f"{name} must have shape ({k_all}, {n}, 2) (formations, "
                                   f"robots, xy), got {shape}")
-        P, V, W = validated_state(n, positions=positions, velocities=velocities,
+        P, V, U_nom = validated_state(n, positions=positions, velocities=velocities,
                                   u_nominal=u_nominal)
-        return self.certify(P, V, W, warn_skip=2)
+        return self.certify(P, V, U_nom, warn_skip=2)
 
-    def certify(self, P: FloatArray, V: FloatArray, W: FloatArray,
+    def certify(self, P: FloatArray, V: FloatArray, U_nom: FloatArray,
                 active: NDArray[np.bool_] | None = None, warn_skip: int = 1,
                 ) -> BatchShieldOutput:
         """:meth:`filter` for arrays already known to be (K, N, 2) finite float64 (the
@@ -592,11 +592,11 @@ class ShieldBatch:
         start = time.perf_counter()
         n, k_all = self.model.n_agents, self.n_formations
         if self.mode == "none":
-            return BatchShieldOutput(W.copy(), np.zeros(W.shape), self._unfiltered.copy(),
+            return BatchShieldOutput(U_nom.copy(), np.zeros(U_nom.shape), self._unfiltered.copy(),
                                      {"rows": 0.0, "solve": 0.0,
                                       "total": time.perf_counter() - start})
         certs = CertificateArrays(self.mode, (k_all, n))
-        rows = self._builder.build_batch(P, V, W)
+        rows = self._builder.build_batch(P, V, U_nom)
         built = time.perf_counter()
         certs.arrays["n_constraints"][:] = rows.n_rows
         has_rows = rows.n_rows > 0
@@ -609,7 +609,7 @@ class ShieldBatch:
         corrections = certs.arrays["correction"]
         timings = {"rows": built - start, "solve": solved - built,
                    "total": time.perf_counter() - start}
-        return BatchShieldOutput(W - corrections, corrections.copy(), certs, timings)
+        return BatchShieldOutput(U_nom - corrections, corrections.copy(), certs, timings)
 
     @staticmethod
     def _check_states(rows: BatchRows, certs: CertificateArrays,
@@ -822,11 +822,11 @@ class SafetyShield:
             If an array has the wrong shape or a non-finite entry (the agent is named).
         """
         n = self.model.n_agents
-        P, V, W = validated_state(n, positions=positions, velocities=velocities,
+        P, V, U_nom = validated_state(n, positions=positions, velocities=velocities,
                                   u_nominal=u_nominal)
-        for name, arr in (("positions", P), ("velocities", V), ("u_nominal", W)):
+        for name, arr in (("positions", P), ("velocities", V), ("u_nominal", U_nom)):
             if arr.shape != (n, 2):
                 raise ConfigError(f"{name} must have shape ({n}, 2), got {arr.shape}")
-        out = self.batch.certify(P[None], V[None], W[None], warn_skip=2)
+        out = self.batch.certify(P[None], V[None], U_nom[None], warn_skip=2)
         return ShieldOutput(out.u_applied[0], out.corrections[0],
                             out.certificates.certificates(0), out.timings)
