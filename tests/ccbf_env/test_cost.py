@@ -90,3 +90,22 @@ def test_step_costs_equal_every_distance_taken_by_hand(k: int, n: int) -> None:
     expected = (unsafe | (contacts > 0)).astype(int)
     assert 0 < expected.sum() < expected.size
     np.testing.assert_array_equal(step_costs(contacts, positions, obstacles, 1.0), expected)
+
+
+def test_the_dense_path_agrees_with_the_k_d_trees() -> None:
+    """Small batches take one array pass of squared distances, large ones the k-d trees of
+    robot_violations: the same robots, on random states with many gaps near the threshold."""
+    rng = np.random.default_rng(3)
+    obstacles = np.column_stack([rng.uniform(0, 6, (5, 2)), rng.uniform(0.3, 1.0, 5)])
+    positions = rng.uniform(0, 6, (40, 4, 2))
+    # Put some robots exactly at a safety distance plus or minus less than the tolerance.
+    for k in range(0, 40, 4):
+        direction = rng.normal(size=2)
+        direction /= np.linalg.norm(direction)
+        shift = rng.choice([-2, -0.5, 0.5, 2]) * SAFETY_TOLERANCE
+        positions[k, 0] = obstacles[k % 5, :2] + (obstacles[k % 5, 2] + shift) * direction
+        positions[k, 1] = positions[k, 2] + (1.0 + shift) * direction
+    dense = step_costs(np.zeros((40, 4), int), positions, obstacles, 1.0)
+    trees = np.stack([robot_violations(p, obstacles, 1.0) for p in positions]).astype(int)
+    np.testing.assert_array_equal(dense, trees)
+    assert 0 < dense.sum() < dense.size
