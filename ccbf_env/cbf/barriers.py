@@ -233,19 +233,47 @@ def braking_rows(d: FloatArray, v: FloatArray, a_bar: FloatArray, r: FloatArray,
         row  : K n.u <= c + K [(|v|^2 - c^2) / D + n.a_bar] + alpha_b h_b.
 
     A body at the obstacle's centre (D = 0) gets the finite row 0 <= alpha_b h_b < 0:
-    infeasible, never NaN.
+    infeasible, never NaN. One compiled pass over the rows (:func:`softplus` and
+    :func:`logistic` are its numpy reference).
     """
-    dist = np.sqrt(_dot(d, d))
-    apart = dist > 1e-12
-    safe_dist = np.where(apart, dist, 1.0)
-    n = np.where(apart[:, None], d / safe_dist[:, None], 0.0)
-    c = _dot(n, v)
-    s = softplus(-c, sharpness)
-    gain = s * logistic(-sharpness * c) / a_b
-    h_b = dist - r - s * s / (2.0 * a_b)
-    curvature = np.where(apart, (_dot(v, v) - c * c) / safe_dist, 0.0)
-    rhs = c + gain * (curvature + _dot(n, a_bar)) + alpha_b * h_b
-    return BrakingTerms(h_b, gain[:, None] * n, rhs)
+    rows = d.shape[0]
+    G, rhs, h = np.empty((rows, 2)), np.empty(rows), np.empty(rows)
+    _braking_rows(np.asarray(d, np.float64), np.asarray(v, np.float64),
+                  np.asarray(a_bar, np.float64), np.broadcast_to(np.asarray(r, np.float64),
+                                                                 (rows,)),
+                  np.broadcast_to(np.asarray(a_b, np.float64), (rows,)), float(alpha_b),
+                  float(sharpness), G, rhs, h)
+    return BrakingTerms(h, G, rhs)
+
+
+@compiled
+def _braking_rows(d: FloatArray, v: FloatArray, a_bar: FloatArray, r: FloatArray,
+                  a_b: FloatArray, alpha_b: float, sharpness: float, G: FloatArray,
+                  rhs: FloatArray, h: FloatArray) -> None:
+    # The formulas of braking_rows, one row at a time; softplus as numpy's logaddexp(0, t)
+    # computes it, logistic in its tanh form.
+    for e in range(d.shape[0]):
+        dx, dy, vx, vy = d[e, 0], d[e, 1], v[e, 0], v[e, 1]
+        dist = np.sqrt(dx * dx + dy * dy)
+        nx = ny = curvature = 0.0
+        if dist > 1e-12:
+            nx, ny = dx / dist, dy / dist
+        c = nx * vx + ny * vy
+        if dist > 1e-12:
+            curvature = (vx * vx + vy * vy - c * c) / dist
+        t = -sharpness * c
+        if t == 0.0:
+            lse = np.log(2.0)
+        elif t > 0.0:
+            lse = t + np.log1p(np.exp(-t))
+        else:
+            lse = np.log1p(np.exp(t))
+        soft = lse / sharpness
+        gain = soft * (0.5 * (1.0 + np.tanh(0.5 * t))) / a_b[e]
+        h_b = dist - r[e] - soft * soft / (2.0 * a_b[e])
+        G[e, 0], G[e, 1] = gain * nx, gain * ny
+        rhs[e] = c + gain * (curvature + (nx * a_bar[e, 0] + ny * a_bar[e, 1])) + alpha_b * h_b
+        h[e] = h_b
 
 
 def sensing_speed_rows(v: FloatArray, a_bar: FloatArray, a_b: FloatArray,

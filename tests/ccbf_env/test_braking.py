@@ -269,3 +269,33 @@ def test_the_distributed_shield_keeps_the_stop_row_like_the_centralized_one():
         assert m["violation_steps"] == 0 and m["contacts"] == 0
     assert np.all(dist_final[1:, 0] < 6.0 - 0.5)  # the followers stop before the posts (x = 6)
     np.testing.assert_allclose(dist_final, central_final, atol=0.2)
+
+
+def test_the_compiled_rows_are_the_numpy_formulas():
+    """braking_rows' compiled pass gives docs/math.md §10's formulas as numpy computes them
+    (softplus and logistic), on random bodies: closing fast, receding fast, at rest, and one on
+    the obstacle's centre."""
+    rng = np.random.default_rng(5)
+    rows = 400
+    d = rng.normal(scale=3.0, size=(rows, 2))
+    d[0] = 0.0
+    v = rng.normal(scale=10.0, size=(rows, 2))
+    v[1] = 0.0
+    v[2] = -40.0 * d[2] / np.linalg.norm(d[2])
+    v[3] = 40.0 * d[3] / np.linalg.norm(d[3])
+    a_bar = rng.normal(scale=20.0, size=(rows, 2))
+    r, a_b = rng.uniform(0.2, 1.5, rows), rng.uniform(1.0, 30.0, rows)
+    got = braking_rows(d, v, a_bar, r, a_b, 1.7)
+    dist = np.linalg.norm(d, axis=1)
+    apart = dist > 1e-12
+    n = np.where(apart[:, None], d / np.where(apart, dist, 1.0)[:, None], 0.0)
+    c = (n * v).sum(axis=1)
+    s = softplus(-c, BRAKING_SHARPNESS)
+    gain = s * logistic(-BRAKING_SHARPNESS * c) / a_b
+    h_b = dist - r - s * s / (2 * a_b)
+    curvature = np.where(apart, ((v * v).sum(axis=1) - c * c) / np.where(apart, dist, 1.0), 0)
+    rhs = c + gain * (curvature + (n * a_bar).sum(axis=1)) + 1.7 * h_b
+    np.testing.assert_allclose(got.h, h_b, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(got.G, gain[:, None] * n, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(got.rhs, rhs, rtol=1e-13, atol=1e-12)
+    assert np.isfinite(got.rhs).all() and (got.G[0] == 0).all()
