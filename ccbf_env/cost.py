@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from ccbf_env.cbf.compiled import compiled
 from ccbf_env.cbf.sensing import DENSE_MAX_PAIRS
 
 SAFETY_TOLERANCE = 1e-3  # m: a distance below the safety distance minus this is a violation
@@ -52,17 +53,34 @@ def step_costs(contacts: NDArray[np.integer], positions: NDArray[np.float64],
     (..., N)) are not zero or it ends the period (``positions``, (..., N, 2)) in violation.
 
     Small batches (up to ``DENSE_MAX_PAIRS`` robot-object pairs in all) take every distance in
-    one array pass, larger ones :func:`robot_violations` per formation."""
+    one compiled pass, larger ones :func:`robot_violations` per formation."""
     positions = np.asarray(positions, dtype=np.float64)
     flat = positions.reshape(-1, *positions.shape[-2:])
     k, n = flat.shape[:2]
     if k * n * (n + obstacles.shape[0]) <= DENSE_MAX_PAIRS:
-        gaps = np.linalg.norm(flat[:, :, None] - flat[:, None], axis=-1) - agent_safety_distance
-        gaps[:, np.arange(n), np.arange(n)] = np.inf
-        if obstacles.shape[0]:
-            to_obstacles = np.linalg.norm(flat[:, :, None] - obstacles[:, :2], axis=-1)
-            gaps = np.concatenate([gaps, to_obstacles - obstacles[:, 2]], axis=2)
-        unsafe = (gaps < -SAFETY_TOLERANCE).any(axis=2)
+        unsafe = np.zeros((k, n), dtype=np.bool_)
+        _dense_violations(np.ascontiguousarray(flat), np.asarray(obstacles, np.float64),
+                          float(agent_safety_distance), SAFETY_TOLERANCE, unsafe)
     else:
         unsafe = np.stack([robot_violations(p, obstacles, agent_safety_distance) for p in flat])
     return (unsafe.reshape(positions.shape[:-1]) | (np.asarray(contacts) > 0)).astype(np.int64)
+
+
+@compiled
+def _dense_violations(positions: NDArray[np.float64], obstacles: NDArray[np.float64],
+                      agent_safety_distance: float, tolerance: float,
+                      unsafe: NDArray[np.bool_]) -> None:
+    # Every robot-robot and robot-obstacle gap of (K, N, 2) positions, as robot_violations
+    # takes them: |p_i - p_j| - distance < -tolerance.
+    for k in range(positions.shape[0]):
+        for i in range(positions.shape[1]):
+            px, py = positions[k, i, 0], positions[k, i, 1]
+            for j in range(positions.shape[1]):
+                if j != i:
+                    dx, dy = px - positions[k, j, 0], py - positions[k, j, 1]
+                    if np.sqrt(dx * dx + dy * dy) - agent_safety_distance < -tolerance:
+                        unsafe[k, i] = True
+            for o in range(obstacles.shape[0]):
+                dx, dy = px - obstacles[o, 0], py - obstacles[o, 1]
+                if np.sqrt(dx * dx + dy * dy) - obstacles[o, 2] < -tolerance:
+                    unsafe[k, i] = True
