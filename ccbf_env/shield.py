@@ -44,7 +44,7 @@ from __future__ import annotations
 import time
 import warnings
 from dataclasses import dataclass, field, fields
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 from numpy.typing import NDArray
@@ -61,8 +61,7 @@ from ccbf_env.errors import ConfigError, ShieldWarning
 FloatArray = NDArray[np.float64]
 
 ShieldMode = Literal["none", "independent", "centralized", "collaborative", "distributed"]
-SHIELD_MODES: tuple[str, ...] = ("none", "independent", "centralized", "collaborative",
-                                 "distributed")
+SHIELD_MODES: tuple[str, ...] = get_args(ShieldMode)
 
 
 @dataclass

@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from functools import cache
 from math import inf
 from numbers import Real
-from typing import Any, Literal
+from typing import Any, Literal, get_args, get_origin, get_type_hints
 
 from ccbf_env.errors import ConfigError
 
@@ -23,6 +24,14 @@ SOLVERS = ("daqp", "qpsolvers-daqp", "quadprog", "piqp")
 MAX_SAFETY_MARGIN = 100.0
 #: Largest round cap of the negotiation and of ADMM: each round stores every robot's messages.
 MAX_ROUNDS = 10_000
+
+
+@cache
+def literal_choices(cls: type) -> dict[str, tuple[Any, ...]]:
+    """Field name -> the allowed values, for every ``Literal``-typed field of the dataclass
+    ``cls``: the choices are written once, in the annotation."""
+    return {name: get_args(hint) for name, hint in get_type_hints(cls).items()
+            if get_origin(hint) is Literal}
 
 
 def _is_number(value: Any) -> bool:
@@ -137,16 +146,7 @@ class ShieldConfig:
     sensing_speed_row: bool = True
 
     def __post_init__(self) -> None:
-        choices = {
-            "neighbor_accel_scaling": ("kinematic_tau", "paper_inverse_tau"),
-            "capability_lp": ("recommended", "paper_literal"),
-            "deficit": ("whole", "negative_part"),
-            "deficit_split": ("mean", "per_row"),
-            "box": ("additive", "total"),
-            "final_fallback": ("box_only", "least_violation"),
-            "solver": SOLVERS,
-        }
-        for name, allowed in choices.items():
+        for name, allowed in {**literal_choices(ShieldConfig), "solver": SOLVERS}.items():
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
         backend = "daqp" if self.solver == "qpsolvers-daqp" else self.solver

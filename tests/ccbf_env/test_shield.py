@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import daqp
 import numpy as np
@@ -400,3 +401,22 @@ def test_a_deficit_with_no_neighbour_to_ask_is_not_certified():
     assert cert.feasible and cert.fallback is None and cert.gamma < 0
     assert not cert.certified and cert.failure == "neighbor"
     assert cert.message == "a deficit and no formation neighbour to ask"
+
+
+def test_every_choice_field_refuses_a_value_outside_its_annotation() -> None:
+    """The choices of ShieldConfig's Literal fields, and the shield modes, are read from their
+    annotations: each field refuses another value and names its choices."""
+    from typing import get_args
+
+    from ccbf_env.cbf.config import literal_choices
+    from ccbf_env.shield import SHIELD_MODES, ShieldMode
+
+    choices = literal_choices(ShieldConfig)
+    assert {"box", "deficit", "deficit_split", "capability_lp", "final_fallback",
+            "neighbor_accel_scaling"} <= set(choices)
+    for name, allowed in choices.items():
+        for value in allowed:
+            ShieldConfig(**{name: value})
+        with pytest.raises(ConfigError, match=f"{name} must be one of {re.escape(str(allowed))}"):
+            ShieldConfig(**{name: "magic"})
+    assert SHIELD_MODES == get_args(ShieldMode) and "collaborative" in SHIELD_MODES
