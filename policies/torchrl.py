@@ -66,7 +66,8 @@ def load_torchrl_policy(path: str | Path, group: str = "agent") -> TorchRLPolicy
     Raises
     ------
     DependencyNotInstalled
-        If torch, TensorDict or TorchRL is missing.
+        If torch, TensorDict or TorchRL is missing, or a package whose classes the saved
+        module holds (BenchMARL for a BenchMARL run's policy).
     ConfigError
         If ``path`` does not exist.
     """
@@ -78,4 +79,9 @@ def load_torchrl_policy(path: str | Path, group: str = "agent") -> TorchRLPolicy
                                  "benchmarl") from exc
     if not Path(path).is_file():
         raise ConfigError(f"no TorchRL policy at {str(path)!r}")
-    return TorchRLPolicy(torch.load(path, weights_only=False, map_location="cpu"), group)
+    try:
+        module = torch.load(path, weights_only=False, map_location="cpu")
+    except ModuleNotFoundError as exc:  # a class of the saved module, e.g. BenchMARL's MLP
+        raise missing_dependency(f"loading the TorchRL policy {str(path)!r} needs {exc.name}",
+                                 "benchmarl") from exc
+    return TorchRLPolicy(module, group)

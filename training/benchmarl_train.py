@@ -173,7 +173,8 @@ def train_benchmarl(config: TrainConfig, out: str | Path) -> dict[str, Any]:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ShieldWarning)
         warnings.filterwarnings("ignore", category=DeprecationWarning)
-        # Said after every batch in which no episode ended: the records above say it once.
+        # BenchMARL warns after every batch in which no episode ended (most batches of 500-step
+        # episodes); the training records count the episodes that did.
         warnings.filterwarnings("ignore", message="No episode terminated this iteration")
         experiment = Experiment(task=task, algorithm_config=ALGORITHMS[config.algo]
                                 .get_from_yaml(), model_config=model,

@@ -129,3 +129,36 @@ def test_no_correction_feedback_masks_what_the_task_observes(benchmarl: Any) -> 
             np.testing.assert_array_equal(np.delete(hidden[agent], corrections),
                                           np.delete(shown[agent], corrections))
     assert seen > 0.0  # the shield corrected, and the plain task showed it
+
+
+def test_a_missing_policy_file_is_a_config_error(tmp_path: Path) -> None:
+    pytest.importorskip("torchrl")
+    from ccbf_env import ConfigError
+    from policies import load_torchrl_policy
+
+    with pytest.raises(ConfigError, match="no TorchRL policy"):
+        load_torchrl_policy(tmp_path / "nothing.pt")
+
+
+def test_a_policy_whose_classes_are_missing_names_the_package(tmp_path: Path,
+                                                              monkeypatch: Any) -> None:
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("torchrl")
+    import sys
+    import types
+
+    from ccbf_env import DependencyNotInstalled
+    from policies import load_torchrl_policy
+
+    package = types.ModuleType("gone_package")
+
+    class Net(torch.nn.Module):
+        pass
+
+    Net.__module__, Net.__qualname__ = package.__name__, "Net"
+    package.Net = Net
+    monkeypatch.setitem(sys.modules, "gone_package", package)
+    torch.save(Net(), tmp_path / "policy.pt")
+    monkeypatch.delitem(sys.modules, "gone_package")
+    with pytest.raises(DependencyNotInstalled, match="needs gone_package.*benchmarl"):
+        load_torchrl_policy(tmp_path / "policy.pt")
