@@ -30,8 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch", action="append", type=integer(1), dest="batch_sizes",
                         metavar="K",
                         help="batch size of the batched cases (repeatable; default "
-                             f"{', '.join(map(str, bench.BATCH_SIZES))}; needs the batched "
-                             "core)")
+                             f"{', '.join(map(str, bench.BATCH_SIZES))})")
 
 
 def command(args: argparse.Namespace) -> int:
