@@ -12,6 +12,7 @@ import gymnasium
 import numpy as np
 import pytest
 
+from ccbf_app import bench as bench_cmd
 from ccbf_app.cli import main
 from ccbf_env import batch, bench, shield
 from ccbf_env.cbf import constraints
@@ -51,10 +52,10 @@ def test_run_case_reports_the_split_of_a_step(monkeypatch):
     assert row["steps_per_s_min"] <= 1e6 / row["step_us"] <= row["steps_per_s_max"]
 
 
-def test_bench_command_writes_json_markdown_and_plot(tmp_path, monkeypatch):
-    monkeypatch.setattr(bench, "cases", lambda quick: [("paper", None)])
-    monkeypatch.setattr(bench, "_steps_for", lambda n, quick: (4, 2, 1))
-    monkeypatch.setattr(bench, "batch_cases", lambda shields=None, sizes=None: [])
+def test_bench_command_writes_json_markdown_and_plot(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(bench_cmd, "cases", lambda quick: [("paper", None)])
+    monkeypatch.setattr(bench_cmd, "_steps_for", lambda n, quick: (4, 2, 1))
+    monkeypatch.setattr(bench_cmd, "batch_cases", lambda shields=None, sizes=None: [])
     assert main(["bench", "--quick", "--out", str(tmp_path), "--shield", "none",
                  "--shield", "independent"]) == 0
     data = json.loads((tmp_path / "bench.json").read_text())
@@ -62,27 +63,28 @@ def test_bench_command_writes_json_markdown_and_plot(tmp_path, monkeypatch):
     assert [c["shield"] for c in data["cases"]] == ["none", "independent"]
     assert "| paper | 3 | independent |" in (tmp_path / "bench.md").read_text()
     assert (tmp_path / "bench_scaling.png").read_bytes()[:4] == b"\x89PNG"
+    assert f"to {tmp_path}/bench.json, bench.md, bench_scaling.png" in capsys.readouterr().out
 
 
 def test_default_cases_cap_the_costly_modes_and_reach_1000_robots():
-    default = bench.bench_cases(quick=False)
-    for mode, cap in bench.MAX_N.items():
+    default = bench_cmd.bench_cases(quick=False)
+    for mode, cap in bench_cmd.MAX_N.items():
         sizes = {n for _, n, shield in default if shield == mode}
         assert sizes and max(n or 3 for n in sizes) == cap
     assert ("random", 100, "centralized") in default
     assert ("random", 1000, "collaborative") in default and ("random", 1000, "none") in default
-    named = bench.bench_cases(quick=False, shields=("distributed",))
+    named = bench_cmd.bench_cases(quick=False, shields=("distributed",))
     assert ("random", 100, "distributed") in named
 
 
 def _tiny(monkeypatch, peers=(), batch=False):
     """A run of one paper case per shield named, short blocks, the given peer cases."""
-    monkeypatch.setattr(bench, "cases", lambda quick: [("paper", None)])
-    monkeypatch.setattr(bench, "_steps_for", lambda n, quick: (4, 2, 1))
-    monkeypatch.setattr(bench, "_batch_steps_for", lambda k, quick: (3, 2, 1))
-    monkeypatch.setattr(bench, "PEER_CASES", tuple(peers))
+    monkeypatch.setattr(bench_cmd, "cases", lambda quick: [("paper", None)])
+    monkeypatch.setattr(bench_cmd, "_steps_for", lambda n, quick: (4, 2, 1))
+    monkeypatch.setattr(bench_cmd, "_batch_steps_for", lambda k, quick: (3, 2, 1))
+    monkeypatch.setattr(bench_cmd, "PEER_CASES", tuple(peers))
     if not batch:
-        monkeypatch.setattr(bench, "batch_cases", lambda shields=None, sizes=None: [])
+        monkeypatch.setattr(bench_cmd, "batch_cases", lambda shields=None, sizes=None: [])
 
 
 ROW_KEYS = {"env", "scenario", "n_agents", "shield", "batch", "steps_per_s_median",
@@ -92,7 +94,7 @@ ROW_KEYS = {"env", "scenario", "n_agents", "shield", "batch", "steps_per_s_media
 
 def test_every_row_has_the_same_columns_and_agent_steps(tmp_path, monkeypatch):
     _tiny(monkeypatch)
-    rows = bench.run_bench(tmp_path, quick=True, shields=("none",), progress=False)
+    rows = bench_cmd.run_bench(tmp_path, quick=True, shields=("none",), progress=False)
     data = json.loads((tmp_path / "bench.json").read_text())
     assert data["cases"] == rows and data["batch_speedups"] == []
     (row,) = rows
@@ -107,7 +109,7 @@ def _hide_peers(monkeypatch, *packages):
 
 
 def test_peers_without_mpe2_and_vmas_name_the_extra_and_exit_2(tmp_path, monkeypatch, capsys):
-    _tiny(monkeypatch, peers=bench.PEER_CASES)
+    _tiny(monkeypatch, peers=bench_cmd.PEER_CASES)
     _hide_peers(monkeypatch, "mpe2", "vmas")
     assert main(["bench", "--peers", "--quick", "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
@@ -118,8 +120,8 @@ def test_peers_without_mpe2_and_vmas_name_the_extra_and_exit_2(tmp_path, monkeyp
 
 def test_peers_run_what_is_installed_and_say_what_was_skipped(tmp_path, monkeypatch, capsys):
     pytest.importorskip("mpe2")
-    _tiny(monkeypatch, peers=[bench.PeerCase("mpe2", "simple_spread_v4"),
-                              bench.PeerCase("vmas", "navigation")])
+    _tiny(monkeypatch, peers=[bench_cmd.PeerCase("mpe2", "simple_spread_v4"),
+                              bench_cmd.PeerCase("vmas", "navigation")])
     _hide_peers(monkeypatch, "vmas")
     assert main(["bench", "--peers", "--quick", "--out", str(tmp_path), "--shield", "none"]) == 0
     out = capsys.readouterr().out
@@ -129,26 +131,27 @@ def test_peers_run_what_is_installed_and_say_what_was_skipped(tmp_path, monkeypa
                                                          ("mpe2", "simple_spread_v4")]
 
 
-@pytest.mark.parametrize("case", bench.PEER_CASES[:3] + (bench.PeerCase("vmas", "navigation", 4),),
+@pytest.mark.parametrize("case", bench_cmd.PEER_CASES[:3]
+                         + (bench_cmd.PeerCase("vmas", "navigation", 4),),
                          ids=lambda c: f"{c.package}-{c.scenario}-{c.batch}")
 def test_a_peer_case_fills_the_shared_columns_and_leaves_the_split_blank(case):
     pytest.importorskip(case.package)
-    row = bench.run_peer_case(case, steps=3, repeats=2, warmup=1)
+    row = bench_cmd.run_peer_case(case, steps=3, repeats=2, warmup=1)
     assert ROW_KEYS <= set(row)
     assert (row["env"], row["n_agents"], row["batch"], row["shield"]) == (
-        case.package, bench.PEER_N, case.batch, None)
+        case.package, bench_cmd.PEER_N, case.batch, None)
     assert all(row[key] is None for key in bench.SPLIT)
-    assert row.get("torch_threads") == (bench.VMAS_TORCH_THREADS if case.package == "vmas"
+    assert row.get("torch_threads") == (bench_cmd.VMAS_TORCH_THREADS if case.package == "vmas"
                                         else None)
     assert row["agent_steps_per_s"] == pytest.approx(
-        row["steps_per_s_median"] * bench.PEER_N * case.batch)
+        row["steps_per_s_median"] * bench_cmd.PEER_N * case.batch)
 
 
 def test_peer_rows_share_the_table_and_the_plot(tmp_path, monkeypatch):
     pytest.importorskip("vmas")
-    _tiny(monkeypatch, peers=[bench.PeerCase("vmas", "navigation"),
-                              bench.PeerCase("vmas", "navigation", 4)])
-    bench.run_bench(tmp_path, quick=True, shields=("none",), progress=False, peers=True)
+    _tiny(monkeypatch, peers=[bench_cmd.PeerCase("vmas", "navigation"),
+                              bench_cmd.PeerCase("vmas", "navigation", 4)])
+    bench_cmd.run_bench(tmp_path, quick=True, shields=("none",), progress=False, peers=True)
     data = json.loads((tmp_path / "bench.json").read_text())
     assert {"vmas", "torch"} <= set(data["machine"])
     (speedup,) = data["batch_speedups"]
@@ -160,7 +163,7 @@ def test_peer_rows_share_the_table_and_the_plot(tmp_path, monkeypatch):
 
 def test_batched_cases_are_rows_with_their_batch_size(tmp_path, monkeypatch):
     _tiny(monkeypatch, batch=True)
-    assert bench.batch_cases() == [("paper", sh, k) for sh in ("none", "collaborative")
+    assert bench_cmd.batch_cases() == [("paper", sh, k) for sh in ("none", "collaborative")
                                    for k in (1, 64)]
     assert main(["bench", "--quick", "--out", str(tmp_path), "--shield", "collaborative",
                  "--batch", "1", "--batch", "3"]) == 0
@@ -197,9 +200,12 @@ def test_a_batched_case_pulls_every_leader(monkeypatch):
 
 
 def test_only_the_bench_imports_the_peers_and_only_inside_functions():
+    """The library never imports MPE2, VMAS or torch; the ``ccbf bench`` command only inside
+    the functions of its ``--peers`` cases."""
     peers = {"mpe2", "vmas", "torch"}
     found: dict[str, list[bool]] = {}  # module -> whether each peer import is at module level
-    for path in sorted(Path(bench.__file__).parent.rglob("*.py")):
+    packages = (Path(bench.__file__).parent, Path(bench_cmd.__file__).parent)
+    for path in sorted(p for package in packages for p in package.rglob("*.py")):
         tree = ast.parse(path.read_text(encoding="utf-8"))
         for node in ast.walk(tree):
             if isinstance(node, ast.Import):
@@ -209,8 +215,9 @@ def test_only_the_bench_imports_the_peers_and_only_inside_functions():
             else:
                 continue
             if any(name.split(".")[0] in peers for name in names):
-                found.setdefault(path.name, []).append(node in tree.body)
-    assert set(found) == {"bench.py"} and not any(found["bench.py"])
+                found.setdefault(f"{path.parent.name}/{path.name}", []).append(
+                    node in tree.body)
+    assert set(found) == {"ccbf_app/bench.py"} and not any(found["ccbf_app/bench.py"])
 
 
 def test_scaling_ratios_compare_the_largest_field_with_n_100():
@@ -218,6 +225,6 @@ def test_scaling_ratios_compare_the_largest_field_with_n_100():
              "step_us": us} for n, us in ((10, 50.0), (100, 200.0), (1000, 1000.0))]
     rows.append({"env": "ccbf", "scenario": "paper", "shield": "none", "n_agents": 3,
                  "step_us": 1.0})
-    assert bench.scaling_ratios(rows) == [
+    assert bench_cmd.scaling_ratios(rows) == [
         {"shield": "none", "n_small": 100, "n_large": 1000, "ratio": 5.0}]
-    assert bench.scaling_ratios(rows[:1]) == []
+    assert bench_cmd.scaling_ratios(rows[:1]) == []
