@@ -92,6 +92,13 @@ def test_no_correction_feedback_zeroes_the_penalty() -> None:
     ({"eval_in_background": "yes"}, "eval_in_background must be true, false or null"),
     ({"eval_in_background": 1}, "eval_in_background must be true, false or null"),
     ({"eval_in_background": True, "backend": "rllib"}, "eval_in_background needs backend"),
+    ({"backend": "benchmarl"}, "backend 'benchmarl' trains mappo, ippo, masac"),
+    ({"algo": "mappo"}, "got algo 'mappo' with backend 'sb3'"),
+    ({"algo": "mappo", "backend": "benchmarl", "env": "ccbf_env/LeaderFormation-v0"},
+     "backend 'benchmarl' trains on ccbf_env/formation-v0"),
+    ({"algo": "ippo", "backend": "benchmarl", "env_runners": 2}, "need backend 'rllib'"),
+    ({"algo": "masac", "backend": "benchmarl", "eval_in_background": True},
+     "eval_in_background needs backend 'sb3'"),
 ])
 def test_bad_config_names_the_setting(settings: dict[str, Any], word: str) -> None:
     with pytest.raises(ConfigError, match=word):
