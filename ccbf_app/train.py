@@ -49,7 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="ppo (sb3, rllib); ppo_lagrangian: PPO with the cost penalised by "
                              "a Lagrange multiplier (sb3; the constrained-RL baseline, usually "
                              "with --shield none); mappo, ippo, masac (benchmarl) (default: "
-                             "ppo)")
+                             "ppo; mappo with --backend benchmarl)")
     parser.add_argument("--backend", choices=TRAIN_BACKENDS, default=None,
                         help="sb3: stable-baselines3 in this process; rllib: Ray RLlib, the "
                              "shield inside every env runner (needs the ray extra: "

@@ -311,9 +311,12 @@ def load_config_file(path: str | Path) -> dict[str, Any]:
 
 
 def resolve_train_config(config_file: str | Path | None = None, **flags: Any) -> TrainConfig:
-    """Defaults, then ``config_file``, then the ``flags`` that are not None."""
+    """Defaults, then ``config_file``, then the ``flags`` that are not None; with backend
+    ``benchmarl`` and no algorithm named, ``mappo``."""
     settings = load_config_file(config_file) if config_file is not None else {}
     settings.update({key: value for key, value in flags.items() if value is not None})
+    if settings.get("backend") == "benchmarl":
+        settings.setdefault("algo", "mappo")
     try:
         return TrainConfig(**settings)
     except TypeError as exc:

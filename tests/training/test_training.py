@@ -80,6 +80,12 @@ def test_the_default_task_goes_with_its_scenario() -> None:
         TrainConfig(scenario_kwargs=[("n_agents", 3)])  # type: ignore[arg-type]
 
 
+def test_the_benchmarl_backend_defaults_to_mappo() -> None:
+    assert resolve_train_config(backend="benchmarl").algo == "mappo"
+    assert resolve_train_config(backend="benchmarl", algo="ippo").algo == "ippo"
+    assert resolve_train_config().algo == "ppo"
+
+
 def test_no_correction_feedback_zeroes_the_penalty() -> None:
     config = TrainConfig(reward={"correction_weight": 3.0}, correction_feedback=False)
     assert config.env_kwargs["correction_weight"] == 0.0
