@@ -1,22 +1,23 @@
 """The training comparison of docs/training.md: learned and hand-written policies, trained and
 deployed with and without the shield, on seen and unseen fields.
 
-    python -m training.compare --out runs/compare          # about 30 minutes on 2 cores
+    python -m training.compare --out runs/compare          # about 35 minutes on 2 cores
     python -m training.compare --quick --out /tmp/compare  # the pipeline in seconds
 
 It trains on the default task (:data:`training.config.TRAIN_SCENARIO` with
 :data:`training.config.TRAIN_SCENARIO_KWARGS`) every learned row that ``--out`` lacks a
 saved model for (``model.zip``, or ``policy.pt`` for BenchMARL):
 
-==================  =========================================================================
-``ppo``             SB3 PPO through the default (collaborative) shield, ``ccbf train``'s
-                    defaults
-``ppo_unshielded``  the same PPO without any shield (contacts cost ``contact_penalty``)
-``ppo_lagrangian``  PPO-Lagrangian without any shield (:mod:`training.lagrangian`)
-``mappo``           BenchMARL's MAPPO through the default shield (the ``benchmarl`` extra;
-                    skipped, and said so, without it)
-``ippo``            BenchMARL's IPPO through the default shield (likewise)
-==================  =========================================================================
+====================  =======================================================================
+``ppo``               SB3 PPO through the default (collaborative) shield, ``ccbf train``'s
+                      defaults
+``ppo_unshielded``    the same PPO without any shield (contacts cost ``contact_penalty``)
+``ppo_lagrangian``    PPO-Lagrangian without any shield (:mod:`training.lagrangian`)
+``mappo``             BenchMARL's MAPPO through the default shield (the ``benchmarl`` extra;
+                      skipped, and said so, without it)
+``mappo_unshielded``  the same MAPPO without any shield (likewise)
+``ippo``              BenchMARL's IPPO through the default shield (likewise)
+====================  =======================================================================
 
 Then it deploys each, and the hand-written ``goal_seeking`` and ``consensus`` policies, with
 ``shield="none"`` and the default collaborative shield, through ``ccbf eval``'s runner
@@ -46,6 +47,7 @@ LEARNED: dict[str, dict[str, Any]] = {
     "ppo_unshielded": {"shield": "none"},
     "ppo_lagrangian": {"algo": "ppo_lagrangian", "shield": "none"},
     "mappo": {"backend": "benchmarl", "algo": "mappo"},
+    "mappo_unshielded": {"backend": "benchmarl", "algo": "mappo", "shield": "none"},
     "ippo": {"backend": "benchmarl", "algo": "ippo"},
 }
 #: What each backend saves, and the ``ccbf eval`` policy that loads it.
