@@ -247,20 +247,28 @@ def braking_rows(d: FloatArray, v: FloatArray, a_bar: FloatArray, r: FloatArray,
 
 
 @compiled
+def _along(dx: float, dy: float, vx: float, vy: float) -> tuple[float, float, float, float,
+                                                                  float]:
+    """For an offset d = (dx, dy) and a velocity v: D = |d|, the unit n = d / D, c = n.v and the
+    curvature term (|v|^2 - c^2) / D; at D = 0, n = 0 and no curvature term (finite rows)."""
+    dist = np.sqrt(dx * dx + dy * dy)
+    nx = ny = curvature = 0.0
+    if dist > 1e-12:
+        nx, ny = dx / dist, dy / dist
+    c = nx * vx + ny * vy
+    if dist > 1e-12:
+        curvature = (vx * vx + vy * vy - c * c) / dist
+    return dist, nx, ny, c, curvature
+
+
+@compiled
 def _braking_rows(d: FloatArray, v: FloatArray, a_bar: FloatArray, r: FloatArray,
                   a_b: FloatArray, alpha_b: float, sharpness: float, G: FloatArray,
                   rhs: FloatArray, h: FloatArray) -> None:
     # The formulas of braking_rows, one row at a time; softplus as numpy's logaddexp(0, t)
     # computes it, logistic in its tanh form.
     for e in range(d.shape[0]):
-        dx, dy, vx, vy = d[e, 0], d[e, 1], v[e, 0], v[e, 1]
-        dist = np.sqrt(dx * dx + dy * dy)
-        nx = ny = curvature = 0.0
-        if dist > 1e-12:
-            nx, ny = dx / dist, dy / dist
-        c = nx * vx + ny * vy
-        if dist > 1e-12:
-            curvature = (vx * vx + vy * vy - c * c) / dist
+        dist, nx, ny, c, curvature = _along(d[e, 0], d[e, 1], v[e, 0], v[e, 1])
         t = -sharpness * c
         if t == 0.0:
             lse = np.log(2.0)
@@ -346,14 +354,7 @@ def _pair_braking_rows(d: FloatArray, w: FloatArray, a_bar: FloatArray, r: Float
     # The formulas of pair_braking_rows, one row at a time; a robot on its partner's centre
     # (D = 0) gets e = 0 and no tangential term: the finite row 0 <= slack.
     for e in range(d.shape[0]):
-        dx, dy, wx, wy = d[e, 0], d[e, 1], w[e, 0], w[e, 1]
-        dist = np.sqrt(dx * dx + dy * dy)
-        ex = ey = tangential = 0.0
-        if dist > 1e-12:
-            ex, ey = dx / dist, dy / dist
-        c = ex * wx + ey * wy
-        if dist > 1e-12:
-            tangential = (wx * wx + wy * wy - c * c) / dist
+        dist, ex, ey, c, tangential = _along(d[e, 0], d[e, 1], w[e, 0], w[e, 1])
         total = a_own[e] + a_other[e]
         root = np.sqrt(2.0 * total * max(dist - r[e], PAIR_MIN_GAP))
         h_p = root + c
