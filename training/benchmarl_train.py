@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 import benchmarl
+import numpy as np
 import torch
 from benchmarl.algorithms import IppoConfig, MappoConfig, MasacConfig
 from benchmarl.experiment import Experiment, ExperimentConfig
@@ -118,17 +119,21 @@ class SafetyRecorder(Callback):
         rewards = following[GROUP, "reward"][..., 0, 0].numpy()  # shared by the robots
         done = following["done"].reshape(copies, steps).numpy()
         terminated = following["terminated"].reshape(copies, steps).numpy()
+        def by_step(key: str) -> Any:  # (steps * copies, ...) in step-major order
+            value = info[key].transpose(0, 1).numpy()
+            return value.reshape(steps * copies, *value.shape[2:])
+
+        # One array pass over every (step, copy) of the batch, each a formation.
+        safety = safety_dicts(batch_safety(
+            self.scenario, by_step("position").astype(np.float64),
+            by_step("contacts").sum(-1), by_step("certificate_certified").astype(bool),
+            by_step("certificate_correction").astype(np.float64), by_step("cost")))
         for t in range(steps):
-            safety = safety_dicts(batch_safety(
-                self.scenario, info["position"][:, t].double().numpy(),
-                info["contacts"][:, t].sum(-1).numpy(),
-                info["certificate_certified"][:, t].numpy().astype(bool),
-                info["certificate_correction"][:, t].double().numpy(),
-                info["cost"][:, t].numpy()))
             for c in range(copies):
+                step = safety[t * copies + c]
                 recorder = self.running.setdefault(c, EpisodeRecorder())
-                recorder.step(safety[c], float(rewards[c, t]))
-                self.totals.update(safety[c])
+                recorder.step(step, float(rewards[c, t]))
+                self.totals.update(step)
                 if done[c, t]:
                     record = recorder.record(finished=bool(terminated[c, t]))
                     record["timesteps"] = self.agent_steps + (t + 1) * copies * self.n_agents

@@ -120,28 +120,26 @@ def comparison_jobs(models: dict[str, str], seeds: int, quick: bool) -> list[Job
     return jobs
 
 
-def comparison_table(rows: Sequence[dict[str, Any]], models: dict[str, str]) -> str:
-    """The Markdown table: one line per (policy, deployed shield), seen and unseen columns."""
+def comparison_table(groups: Sequence[dict[str, Any]], models: dict[str, str]) -> str:
+    """The Markdown table of ``ccbf eval``'s groups (:func:`evaluation.report.aggregate`): one
+    line per (policy, deployed shield), the seen and the unseen field's columns."""
     names = {spec: name for name, spec in models.items()}
     trained = {name: TrainConfig(**settings).shield for name, settings in LEARNED.items()}
-    fields = sorted({row["scenario"] for row in rows}, key=lambda s: ":seed=" not in s)
+    by_key = {(g["policy"], g["shield"], g["scenario"]): g for g in groups}
+    fields = sorted({g["scenario"] for g in groups}, key=lambda s: ":seed=" not in s)
     header = ["policy", "trained with", "deployed with"]
     for where in ("seen", "unseen"):
         header += [f"{where} {word}" for word in ("safe", "finish", "success", "contacts",
                                                   "cost")]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    policies = list(dict.fromkeys(row["policy"] for row in rows))
-    for policy in policies:
+    for policy in dict.fromkeys(g["policy"] for g in groups):
         name = names.get(policy, policy)
         for shield in DEPLOYED:
             cells = [f"`{name}`", f"`{trained[name]}`" if name in trained else "-", f"`{shield}`"]
             for scenario in fields:
-                members = [r for r in rows if (r["policy"], r["shield"], r["scenario"])
-                           == (policy, shield, scenario)]
-                for flag in RATES.values():
-                    cells.append(f"{100 * sum(bool(m[flag]) for m in members) / len(members):.0f}%")
-                cells.append(f"{sum(m['contacts'] for m in members) / len(members):.1f}")
-                cells.append(f"{sum(m['cost'] for m in members) / len(members):.1f}")
+                group = by_key[policy, shield, scenario]
+                cells += [f"{100 * group[rate]:.0f}%" for rate in RATES]
+                cells += [f"{group['contacts_mean']:.1f}", f"{group['cost_mean']:.1f}"]
             lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -173,7 +171,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                                        else sys.argv[1:])})
     except ConfigError as exc:
         parser.error(str(exc))
-    table = comparison_table(results["episodes"], models)
+    table = comparison_table(results["groups"], models)
     (args.out / "comparison.md").write_text(table + "\n")
     print(table)
     print(f"\n{len(jobs)} episodes; wrote comparison.md and eval/ in {args.out}")

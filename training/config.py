@@ -94,7 +94,6 @@ class LagrangianConfig:
         return cls(**settings)
 
 
-
 @dataclass
 class TrainConfig:
     """Everything a training run depends on.

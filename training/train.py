@@ -126,12 +126,11 @@ def train(config: TrainConfig, out: str | Path,
     out.mkdir(parents=True, exist_ok=True)
     save_config(config, out / "config.json")
     env = make_vec_env(config, config.n_envs)
-    callbacks: list[BaseCallback] = []
+    multiplier: LagrangeMultiplierCallback | None = None
     if config.algo == "ppo_lagrangian":
         lagrangian = config.lagrangian_config
         env = CostPenalty(env, lagrangian.multiplier_init)
         multiplier = LagrangeMultiplierCallback(env, lagrangian)
-        callbacks.append(multiplier)
     model = build_model(config, env, tensorboard_log=str(out / "tb"))
     recorder = TrainingSafetyRecorder()
     eval_env, eval_policy = model_policy(config, model)
@@ -139,7 +138,8 @@ def train(config: TrainConfig, out: str | Path,
                                    seed=config.seed + EVAL_SEED_OFFSET,
                                    masked=not config.correction_feedback,
                                    background=eval_in_background(config, model.device))
-    callbacks += [recorder, evaluator, *extra_callbacks]
+    callbacks: list[BaseCallback] = [*([] if multiplier is None else [multiplier]), recorder,
+                                     evaluator, *extra_callbacks]
     if config.checkpoint_freq:
         callbacks.append(CheckpointCallback(max(config.checkpoint_freq // env.num_envs, 1),
                                             str(out / "checkpoints"), name_prefix="model"))
@@ -163,8 +163,7 @@ def train(config: TrainConfig, out: str | Path,
                          totals=recorder.totals, episodes=recorder.episodes,
                          history=evaluator.history, wall_s=wall_s, slots=env.num_envs,
                          library={"stable_baselines3": stable_baselines3.__version__},
-                         extra=({"lagrangian": multiplier.history}
-                                if config.algo == "ppo_lagrangian" else None),
+                         extra=None if multiplier is None else {"lagrangian": multiplier.history},
                          algorithm=ALGORITHM_NAMES[config.algo])
 
 
