@@ -53,7 +53,8 @@ from ccbf_env.cbf.centralized import centralized_commands
 from ccbf_env.cbf.config import PRESETS, ShieldConfig
 from ccbf_env.cbf.constraints import STATE_FAILURES, BatchRows, ConstraintBuilder, StepProblems
 from ccbf_env.cbf.distributed import WarmStart, distributed_commands
-from ccbf_env.cbf.negotiation import FinalCommand, negotiate
+from ccbf_env.cbf.final import FinalCommand
+from ccbf_env.cbf.negotiation import negotiate
 from ccbf_env.cbf.params import FormationSetting
 from ccbf_env.cbf.screen import opening_capabilities, own_rows_commands
 from ccbf_env.errors import ConfigError, ShieldWarning
@@ -667,7 +668,7 @@ class ShieldBatch:
         """The independent and collaborative modes in ``formations``: robot by robot from the
         batch's rows (:mod:`ccbf_env.cbf.screen`), the full negotiation only in formations
         where a robot has a deficit. The same commands and certificates as
-        :func:`~ccbf_env.cbf.negotiation.own_rows_command` per robot and
+        :func:`~ccbf_env.cbf.final.own_rows_command` per robot and
         :func:`collaborative_outcome` per formation, but for ``gamma``: None where the robot's
         own QP point shows that it has no deficit (:func:`opening_capabilities`)."""
         n, mass, cfg = self.model.n_agents, self.model.mass, self.config

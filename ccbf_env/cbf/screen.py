@@ -7,7 +7,7 @@ there). These functions do exactly that for a list of robots of a :class:`BatchR
 indices ``k * N + i``), with the same solver calls on the same arrays as a robot's
 :class:`~ccbf_env.cbf.constraints.LocalProblem` would make, so the commands are bit for bit
 those of :func:`~ccbf_env.cbf.negotiation.negotiate` and
-:func:`~ccbf_env.cbf.negotiation.own_rows_command`, without building problems, agents or
+:func:`~ccbf_env.cbf.final.own_rows_command`, without building problems, agents or
 message buses. One LP is skipped where the negotiation would solve it: a robot whose own QP
 point already keeps every capability row has gamma* >= 0 (no deficit, ``gamma`` None).
 Formations where some robot has a deficit run the full negotiation.
@@ -20,13 +20,8 @@ from numpy.typing import NDArray
 
 from ccbf_env.cbf.config import ShieldConfig
 from ccbf_env.cbf.constraints import BatchRows
-from ccbf_env.cbf.negotiation import (
-    ROW_TOL,
-    FinalCommand,
-    capability_lps,
-    has_deficit,
-    qp_with_fallback,
-)
+from ccbf_env.cbf.final import ROW_TOL, FinalCommand, qp_with_fallback
+from ccbf_env.cbf.negotiation import capability_lps, has_deficit
 from ccbf_env.cbf.qp import min_norm_points
 
 FloatArray = NDArray[np.float64]

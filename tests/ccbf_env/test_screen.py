@@ -8,13 +8,8 @@ import pytest
 
 from ccbf_env import ShieldConfig
 from ccbf_env.cbf.constraints import ConstraintBuilder
-from ccbf_env.cbf.negotiation import (
-    ROW_TOL,
-    NegotiatingAgent,
-    has_deficit,
-    own_rows_command,
-    satisfies,
-)
+from ccbf_env.cbf.final import ROW_TOL, own_rows_command, satisfies
+from ccbf_env.cbf.negotiation import NegotiatingAgent, has_deficit
 from ccbf_env.cbf.screen import opening_capabilities, own_rows_commands
 from ccbf_env.env import make_core
 from ccbf_env.scenarios import make_scenario

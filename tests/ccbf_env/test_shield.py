@@ -340,6 +340,7 @@ def test_switch_damping_convention():
 
 def test_requesters_lose_their_certificate_when_a_responder_falls_back(monkeypatch):
     from ccbf_env.cbf import negotiation
+    from ccbf_env.cbf.final import FinalCommand
 
     scen = make_scenario("tow_help")
     P, V, u_nom = first_negotiating_state(scen)
@@ -347,7 +348,7 @@ def test_requesters_lose_their_certificate_when_a_responder_falls_back(monkeypat
 
     def responder_fails(agent):
         if agent.commitments:  # pretend every responder had to drop its commitments
-            return negotiation.FinalCommand(np.zeros(2), False, "drop_neighbor_constraints")
+            return FinalCommand(np.zeros(2), False, "drop_neighbor_constraints")
         return real(agent)
 
     monkeypatch.setattr(negotiation.NegotiatingAgent, "final_command", responder_fails)
