@@ -38,9 +38,9 @@ import numpy as np
 
 from ccbf_app.cli import integer
 from ccbf_env.bench import other_row, run_batched_case, run_case, time_blocks
+from ccbf_env.cbf.config import SHIELD_MODES
 from ccbf_env.errors import missing_dependency
 from ccbf_env.plotting import new_figure
-from ccbf_env.shield import SHIELD_MODES
 
 FULL_SIZES = (3, 10, 30, 100, 1000)
 QUICK_SIZES = (3, 10)

@@ -4,17 +4,17 @@ policy x seed); see that module for the specifications, the seeds and the backen
 from __future__ import annotations
 
 import argparse
-from collections.abc import Iterator, Sequence
+from collections.abc import Collection, Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any
 
 from ccbf_app.cli import integer
-from ccbf_env.cbf.config import PRESETS
+from ccbf_env.cbf.config import PRESETS, SHIELD_MODES
 from ccbf_env.errors import ConfigError
 from ccbf_env.formation_v0 import parallel_env
+from ccbf_env.modes import MODES
 from ccbf_env.provenance import display_path
 from ccbf_env.scenarios import SCENARIOS
-from ccbf_env.shield import SHIELD_MODES
 from evaluation.evaluate import (
     EVAL_BACKENDS,
     EVAL_OUT,
@@ -36,9 +36,10 @@ DEFAULTS = {"scenarios": "paper", "shields": ",".join(SHIELD_MODES), "policies":
 """The spec lists of ``--scenarios``, ``--shields`` and ``--policies`` when none is given."""
 
 
-SPEC_NAMES: dict[str, list[str]] = {"scenario": sorted(SCENARIOS), "shield": list(SHIELD_MODES),
-                                    "policy": sorted(POLICIES)}
-"""What a spec names -> the names it may take."""
+SPEC_NAMES: dict[str, Collection[str]] = {"scenario": SCENARIOS, "shield": MODES,
+                                          "policy": POLICIES}
+"""What a spec names -> the names it may take (the live tables: a mode registered later
+counts)."""
 SPEC_OPTIONS = (("--scenarios", "scenario"), ("--shields", "shield"), ("--policies", "policy"))
 """The spec-list options of ``ccbf eval`` and what their specs name, in block order."""
 
@@ -49,8 +50,9 @@ def check_names(specs: Sequence[Spec], option: str, what: str) -> None:
     about the option, not about one scenario x shield x policy combination."""
     for spec in specs:
         if spec.name not in SPEC_NAMES[what]:
-            raise ConfigError(f"{option}: unknown {what} {spec.name!r}; choose from "
-                              f"{SPEC_NAMES[what]}")
+            names = SPEC_NAMES[what]
+            choices = list(names) if what == "shield" else sorted(names)
+            raise ConfigError(f"{option}: unknown {what} {spec.name!r}; choose from {choices}")
 
 
 NO_SHIELD = parse_spec("none")

@@ -20,7 +20,7 @@ from ccbf_app.evaluate import parse_scenario_option
 from ccbf_env import PETTINGZOO_ID
 from ccbf_env.env import FormationEnv
 from ccbf_env.errors import INSTALL_COMMANDS, missing_dependency
-from ccbf_env.shield import SHIELD_MODES
+from ccbf_env.modes import MODES
 from evaluation.ray_backend import add_ray_address_argument
 from training.config import (
     ALGOS,
@@ -64,8 +64,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "eval (paper, random:N=5, tow_help:shape=line; default: the learnable "
                              f"task, {TRAIN_SCENARIO} with {TRAIN_SCENARIO_KWARGS['n_agents']} "
                              "robots, docs/training.md)")
-    parser.add_argument("--shield", choices=SHIELD_MODES, default=None, metavar="MODE",
-                        help="shield mode during training, among " + ", ".join(SHIELD_MODES)
+    parser.add_argument("--shield", choices=tuple(MODES), default=None, metavar="MODE",
+                        help="shield mode during training, among " + ", ".join(MODES)
                         + f" (default: {DEFAULT.shield})")
     parser.add_argument("--timesteps", type=integer(1), default=None, metavar="N",
                         help="agent-steps to train for, rounded up to whole PPO rollouts of "

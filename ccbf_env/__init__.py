@@ -17,8 +17,9 @@ from __future__ import annotations
 import gymnasium
 import pettingzoo
 
-from ccbf_env.cbf.config import ShieldConfig
+from ccbf_env.cbf.config import SHIELD_MODES, ShieldConfig
 from ccbf_env.cbf.params import BarrierParams, FormationModel, ShieldSetting
+from ccbf_env.certificates import Certificate
 from ccbf_env.env import FormationEnv
 from ccbf_env.errors import (
     ActionError,
@@ -29,7 +30,7 @@ from ccbf_env.errors import (
 )
 from ccbf_env.formation_v0 import parallel_env
 from ccbf_env.scenarios import SCENARIOS, Scenario, make_scenario
-from ccbf_env.shield import SHIELD_MODES, Certificate, SafetyShield, ShieldOutput
+from ccbf_env.shield import SafetyShield, ShieldOutput
 
 __version__ = "0.1.0"
 

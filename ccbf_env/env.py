@@ -29,19 +29,17 @@ from ccbf_env.batch import (  # noqa: F401  (re-exported: the env's public names
     stacked_actions,
 )
 from ccbf_env.cbf.config import ShieldConfig
-from ccbf_env.errors import ActionError, ConfigError
-from ccbf_env.scenarios import Scenario, make_scenario
-from ccbf_env.shield import (  # noqa: F401  (re-exported: the flat-info codes)
+from ccbf_env.certificates import (  # noqa: F401  (re-exported: the flat-info codes)
     FLAT_CODES,
     FLAT_DROPPED,
     FLAT_OPTIONAL,
     UNKNOWN_CODE,
     Certificate,
     CertificateArrays,
-    CustomShieldBatch,
-    SafetyShield,
-    ShieldBatch,
 )
+from ccbf_env.errors import ActionError, ConfigError
+from ccbf_env.scenarios import Scenario, make_scenario
+from ccbf_env.shield import CustomShieldBatch, SafetyShield, ShieldBatch
 from ccbf_env.sim import FormationWorld
 
 FloatArray = NDArray[np.float64]
@@ -61,30 +59,6 @@ def make_core(n_formations: int, scenario: str | Scenario = "paper",
     scen = make_scenario(scenario, **kwargs)
     return FormationBatch(scen, ShieldBatch(scen, shield, shield_config, n_formations),
                           n_obs_neighbors, n_obs_obstacles, init_noise, weights)
-
-
-def flat_info(info: dict[str, Any]) -> dict[str, Any]:
-    """One agent's info in the form of ``info_format="flat"``, from its nested form.
-
-    Every leaf is a bool, an int, a finite float or a float64 array, under a flat key: the
-    certificate's fields become ``certificate_<field>`` (``certificate_certified``,
-    ``certificate_rounds``, ``certificate_correction``, ...). Its string fields become their code
-    in :data:`FLAT_CODES`; a field of :data:`FLAT_OPTIONAL` (``gamma`` without an LP, ``min_h``
-    without a sensed row) is 0.0 where it is None, with ``certificate_has_<field>`` False; the
-    fields of :data:`FLAT_DROPPED` are left out.
-    """
-    flat = {key: value for key, value in info.items() if key != "certificate"}
-    for name, value in info["certificate"].items():
-        if name in FLAT_DROPPED:
-            continue
-        if name in FLAT_CODES:
-            codes = FLAT_CODES[name]
-            value = codes.index(value) if value in codes else UNKNOWN_CODE
-        elif name in FLAT_OPTIONAL:
-            flat[f"certificate_has_{name}"] = value is not None
-            value = 0.0 if value is None else value
-        flat[f"certificate_{name}"] = value
-    return flat
 
 
 class FormationEnv(ParallelEnv, EzPickle):
@@ -169,11 +143,11 @@ class FormationEnv(ParallelEnv, EzPickle):
     nothing needs wrapping to time a step; empty at reset.
 
     With ``info_format="flat"`` each agent's info holds only numeric, bool and array leaves under
-    flat keys (:func:`flat_info`): the certificate's fields become ``certificate_certified``,
-    ``certificate_rounds``, ..., its strings integer codes (:data:`FLAT_CODES`), a None gamma or
-    min_h 0.0 with ``certificate_has_gamma`` / ``certificate_has_min_h`` False, and the free-text
-    ``message`` is left out. Libraries that turn infos into tensors (TorchRL's
-    ``PettingZooWrapper``) need this form; see ``docs/ecosystem.md``.
+    flat keys (:meth:`CertificateArrays.flat_rows`): the certificate's fields become
+    ``certificate_certified``, ``certificate_rounds``, ..., its strings integer codes
+    (:data:`FLAT_CODES`), a None gamma or min_h 0.0 with ``certificate_has_gamma`` /
+    ``certificate_has_min_h`` False, and the free-text ``message`` is left out. Libraries that turn
+    infos into tensors (TorchRL's ``PettingZooWrapper``) need this form; see ``docs/ecosystem.md``.
 
     ## Starting State
 
@@ -363,7 +337,7 @@ class FormationEnv(ParallelEnv, EzPickle):
         self.core.reset(0, seed)
         self.agents = self.possible_agents[:]
         observations = self._observations()
-        infos = self._infos(CertificateArrays.unfiltered((1, self.scenario.n_agents)).dicts(0))
+        infos = self._infos(CertificateArrays.unfiltered((1, self.scenario.n_agents)))
         if self.render_mode == "human":
             self.render()
         return observations, infos
@@ -388,7 +362,7 @@ class FormationEnv(ParallelEnv, EzPickle):
         reward = float(result.rewards[0])
         reached, truncated = bool(result.terminated[0]), bool(result.truncated[0])
         observations = self._observations()
-        infos = self._infos(result.shield.certificates.dicts(0))
+        infos = self._infos(result.shield.certificates)
         rewards = dict.fromkeys(self.agents, reward)
         terminations = dict.fromkeys(self.agents, reached)
         truncations = dict.fromkeys(self.agents, truncated)
@@ -445,13 +419,15 @@ class FormationEnv(ParallelEnv, EzPickle):
         obs = self.core.observations()[0]
         return dict(zip(self.possible_agents, obs, strict=True))
 
-    def _infos(self, certificates: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    def _infos(self, certificates: CertificateArrays) -> dict[str, dict[str, Any]]:
         core = self.core
         positions, velocities = core.physics.state[:, 0].copy()  # new arrays each step
+        flat = self.info_format == "flat"
         rows = zip(self.possible_agents, positions, velocities, core.u_nominal[0].copy(),
                    core.u_applied[0].copy(), self.sim.contacts_this_step.tolist(),
-                   core.costs()[0].tolist(), certificates, strict=True)
-        infos = {
+                   core.costs()[0].tolist(),
+                   certificates.flat_rows(0) if flat else certificates.dicts(0), strict=True)
+        return {
             agent: {
                 "position": position,
                 "velocity": velocity,
@@ -459,11 +435,8 @@ class FormationEnv(ParallelEnv, EzPickle):
                 "u_applied": u_applied,
                 "contacts": contacts,
                 "cost": cost,
-                "certificate": certificate,
+                **(certificate if flat else {"certificate": certificate}),
             }
             for agent, position, velocity, u_nominal, u_applied, contacts, cost, certificate
             in rows
         }
-        if self.info_format == "flat":
-            return {agent: flat_info(info) for agent, info in infos.items()}
-        return infos

@@ -19,13 +19,13 @@ unfiltered baseline) is passed. They are registered on ``import ccbf_env``:
 (:mod:`ccbf_env.vector_envs`). The reward is the shared reward of the parallel env; the
 episode ends when it ends (goal: terminated; ``max_cycles``: truncated). ``info`` holds,
 stacked over robots in agent order:
-``position`` (N, 2) [m], ``velocity`` (N, 2) [m/s], ``u_nominal`` (N, 2) [N], ``u_applied``
-(N, 2) [N], ``contacts`` and ``cost`` (N,) int (:mod:`ccbf_env.cost`) and ``certificates`` (a
-list of N certificate dicts). With
-``info_format="flat"`` it holds the flat keys of :func:`ccbf_env.env.flat_info` instead, each
-stacked into an (N, ...) array (``certificate_certified`` (N,) bool, ``certificate_correction``
-(N, 2), ...). ``contacts_total`` counts the episode's contacts, as on the parallel env (through
-wrappers: ``env.unwrapped.contacts_total`` or ``env.get_wrapper_attr("contacts_total")``).
+``position`` (N, 2) [m], ``velocity`` (N, 2) [m/s], ``u_nominal`` (N, 2) [N], ``u_applied`` (N, 2)
+[N], ``contacts`` and ``cost`` (N,) int (:mod:`ccbf_env.cost`) and ``certificates`` (a list of N
+certificate dicts). With ``info_format="flat"`` it holds the flat keys of
+:meth:`ccbf_env.certificates.CertificateArrays.flat_rows` instead, each stacked into an (N, ...)
+array (``certificate_certified`` (N,) bool, ``certificate_correction`` (N, 2), ...).
+``contacts_total`` counts the episode's contacts, as on the parallel env (through wrappers:
+``env.unwrapped.contacts_total`` or ``env.get_wrapper_attr("contacts_total")``).
 
 >>> import gymnasium, ccbf_env
 >>> env = gymnasium.make("ccbf_env/LeaderFormation-v0", shield="none")

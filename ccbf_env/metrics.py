@@ -25,10 +25,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ccbf_env.certificates import FLAT_CODES
 from ccbf_env.cost import SAFETY_TOLERANCE
 from ccbf_env.runner import EpisodeRecord
 from ccbf_env.scenarios import Scenario
-from ccbf_env.shield import FLAT_CODES
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]

@@ -35,9 +35,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ccbf_env.batch import FormationBatch
+from ccbf_env.certificates import FLAT_CODES, flat_code
 from ccbf_env.errors import ActionError
 from ccbf_env.scenarios import Scenario
-from ccbf_env.shield import FLAT_CODES, flat_code
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]

@@ -14,9 +14,10 @@ commas (values are read as int, float, ``true``/``false``, else text):
 
 - scenario: a name of ``ccbf_env.SCENARIOS``; keys are scenario overrides (``N`` is short for
   ``n_agents``: ``random:N=5``) or env arguments (``max_cycles``, ``init_noise``, ...).
-- shield: a mode of ``ccbf_env.SHIELD_MODES``; ``config=PRESET`` starts from a preset
-  (``paper_literal``), ``tau=T`` sets the look-ahead (a scenario field, docs/math.md §8.5), any
-  other key is a :class:`ccbf_env.ShieldConfig` field:
+- shield: a mode of ``ccbf_env.modes.MODES`` (the bundled ``SHIELD_MODES`` and any registered);
+  ``config=PRESET`` starts from a preset (``paper_literal``), ``tau=T`` sets the look-ahead
+  (a scenario field, docs/math.md §8.5), any other key is a :class:`ccbf_env.ShieldConfig`
+  field:
   ``collaborative:neighbor_accel_scaling=paper_inverse_tau`` is the paper's 1/tau.
   ``--shield-config PRESET`` adds ``config=PRESET`` to every shield spec but ``none`` that
   names no preset (``ccbf eval --suite full --shield-config input_aware``).
@@ -63,16 +64,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ccbf_env.cbf.config import PRESETS, ShieldConfig
+from ccbf_env.cbf.config import PRESETS, SHIELD_MODES, ShieldConfig
 from ccbf_env.env import make_core
 from ccbf_env.errors import ConfigError, ShieldWarning
 from ccbf_env.formation_v0 import parallel_env
 from ccbf_env.metrics import episode_metrics
+from ccbf_env.modes import MODES, Mode, get_mode, register_mode
 from ccbf_env.progress import Progress
 from ccbf_env.provenance import run_metadata, scenario_parameters, shield_parameters
 from ccbf_env.runner import EpisodeRecord, run_episode, run_episodes
 from ccbf_env.scenarios import SCENARIOS
-from ccbf_env.shield import SHIELD_MODES, resolve_config
+from ccbf_env.shield import resolve_config
 from evaluation.report import aggregate, check_plotting, shield_summary, write_markdown, write_plots
 from policies import POLICIES, make_policy
 
@@ -174,8 +176,7 @@ def env_kwargs(scenario: Spec, shield: Spec, seed: int) -> dict[str, Any]:
     """
     if scenario.name not in SCENARIOS:
         raise ConfigError(f"unknown scenario {scenario.name!r}; choose from {sorted(SCENARIOS)}")
-    if shield.name not in SHIELD_MODES:
-        raise ConfigError(f"unknown shield {shield.name!r}; choose from {list(SHIELD_MODES)}")
+    get_mode(shield.name)
     overrides = dict(scenario.params)
     if scenario.name in GENERATED:
         overrides.setdefault("seed", seed)
@@ -344,7 +345,11 @@ def run_jobs(jobs: Sequence[Job], workers: int = 1, progress: bool = True,
                 bar.update(len(piece))
         else:
             context = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+            # Modes registered in this process are registered in each worker too.
+            registered = [mode for name, mode in MODES.items() if name not in SHIELD_MODES]
+            with ProcessPoolExecutor(max_workers=workers, mp_context=context,
+                                     initializer=_register_modes,
+                                     initargs=(registered,)) as pool:
                 futures = {pool.submit(run, piece): piece for piece in pieces}
                 for future in as_completed(futures):
                     piece = futures[future]
@@ -352,6 +357,12 @@ def run_jobs(jobs: Sequence[Job], workers: int = 1, progress: bool = True,
                         rows[job.index] = row
                     bar.update(len(piece))
     return [row for row in rows if row is not None]
+
+
+def _register_modes(modes: Sequence[Mode]) -> None:
+    for mode in modes:
+        if mode.name not in MODES:
+            register_mode(mode)
 
 
 def _run_one(jobs: Sequence[Job]) -> list[dict[str, Any]]:

@@ -21,8 +21,8 @@ import numpy as np
 
 from ccbf_env.errors import DependencyNotInstalled
 from ccbf_env.metrics import FALLBACK_KINDS
+from ccbf_env.modes import MODES
 from ccbf_env.plotting import new_figure, require_matplotlib
-from ccbf_env.shield import SHIELD_MODES
 
 RATES = {"safe_rate": "safe", "finish_rate": "finished", "success_rate": "success"}
 NUMERIC = ("contacts", "cost", "min_distance_margin", "formation_error", "intervention",
@@ -35,6 +35,8 @@ SHIELD_COLOURS = {"none": "0.45", "independent": "tab:orange", "centralized": "t
 # collaborative hollow and large: the others show through it
 SHIELD_MARKERS = {"none": ("o", 60), "independent": ("s", 70), "centralized": ("^", 70),
                   "collaborative": ("D", 150), "distributed": ("v", 70)}
+# A mode registered outside the bundled five (ccbf_env.modes.register_mode).
+OTHER_COLOUR, OTHER_MARKER = "tab:purple", ("P", 70)
 
 # columns of the per-scenario tables: (header, key of the group, format)
 _COLUMNS: tuple[tuple[str, str, str], ...] = (
@@ -239,12 +241,12 @@ def plot_safety_vs_intervention(rows: Sequence[dict[str, Any]], path: Path) -> N
     (bare mode labels only); beside it the pooled safe rate against the pooled intervention."""
     fig = new_figure(figsize=(11, 4.2))
     left, right = fig.subplots(1, 2)
-    for mode in SHIELD_MODES:
+    for mode in MODES:
         members = [r for r in rows if r["shield"] == mode and r["min_distance_margin"] is not None]
         if not members:
             continue
-        colour = SHIELD_COLOURS[mode]
-        marker, size = SHIELD_MARKERS[mode]
+        colour = SHIELD_COLOURS.get(mode, OTHER_COLOUR)
+        marker, size = SHIELD_MARKERS.get(mode, OTHER_MARKER)
         hollow = {"facecolors": "none", "edgecolors": colour} if mode == "collaborative" \
             else {"color": colour}
         # clip_on=False: a point on the axis limits is drawn whole, not cut in half
@@ -280,9 +282,9 @@ def plot_rates(rows: Sequence[dict[str, Any]], path: Path) -> None:
     """Safe, finish and success rate (one panel each) per scenario, one bar per bare shield
     mode, pooled over the scenario's policies and seeds; "no goal" where a scenario has none.
     The legend sits above the panels, clear of the bars."""
-    mine = [r for r in rows if r["shield"] in SHIELD_MODES]
+    mine = [r for r in rows if r["shield"] in MODES]
     scenarios = list(dict.fromkeys(r["scenario"] for r in mine))
-    modes = [m for m in SHIELD_MODES if any(r["shield"] == m for r in mine)]
+    modes = [m for m in MODES if any(r["shield"] == m for r in mine)]
     fig = new_figure(figsize=(max(8.0, 1.1 * len(scenarios) + 2), 8.8))
     axes = fig.subplots(len(RATES), 1, sharex=True)
     x = np.arange(len(scenarios))
@@ -293,7 +295,7 @@ def plot_rates(rows: Sequence[dict[str, Any]], path: Path) -> None:
                                flag)[1] for s in scenarios]
             ax.bar(x + (k - (len(modes) - 1) / 2) * width,
                    [np.nan if v is None else 100 * v for v in shares], width,
-                   color=SHIELD_COLOURS[mode], label=mode)
+                   color=SHIELD_COLOURS.get(mode, OTHER_COLOUR), label=mode)
         for k, scenario in enumerate(scenarios):
             if _rate_of([r for r in mine if r["scenario"] == scenario], flag)[1] is None:
                 ax.text(k, 50, "no goal", ha="center", va="center", fontsize=8, color="0.35")
@@ -313,7 +315,7 @@ def plot_scale(rows: Sequence[dict[str, Any]], path: Path) -> bool:
     """Safe and finish rate against the robot count N, one line per bare shield mode and
     scenario family (``random``, ``dense_field``, ...), pooled over policies and seeds, for the
     families run at two or more N. Returns False (and writes nothing) when there are none."""
-    mine = [r for r in rows if r["shield"] in SHIELD_MODES]
+    mine = [r for r in rows if r["shield"] in MODES]
 
     def family(row: dict[str, Any]) -> str:
         return row["scenario"].partition(":")[0]
@@ -322,7 +324,7 @@ def plot_scale(rows: Sequence[dict[str, Any]], path: Path) -> bool:
                 if len({r["n_agents"] for r in mine if family(r) == f}) > 1]
     if not families:
         return False
-    modes = [m for m in SHIELD_MODES if any(r["shield"] == m for r in mine)]
+    modes = [m for m in MODES if any(r["shield"] == m for r in mine)]
     fig = new_figure(figsize=(9.0, 6.4))
     axes = fig.subplots(2, 1, sharex=True)
     styles = ("o-", "s--", "^:", "d-.")
@@ -334,7 +336,7 @@ def plot_scale(rows: Sequence[dict[str, Any]], path: Path) -> bool:
                 shares = [_rate_of([r for r in members if r["n_agents"] == n], flag)[1]
                           for n in points]
                 ax.plot(points, [np.nan if v is None else 100 * v for v in shares], style,
-                        color=SHIELD_COLOURS[mode], label=f"{mode}, {f}")
+                        color=SHIELD_COLOURS.get(mode, OTHER_COLOUR), label=f"{mode}, {f}")
         ax.set_ylabel(f"{'safe' if flag == 'safe' else 'finish'} rate [%]")
         ax.set_ylim(-5, 105)
         ax.grid(alpha=0.3)

@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from ccbf_env.certificates import Certificate
 from ccbf_env.formation_v0 import parallel_env
-from ccbf_env.shield import Certificate
 
 
 def _median_time(fn: Any, repeats: int = 5) -> float:

@@ -20,8 +20,8 @@ import numpy as np
 from ccbf_env import GYMNASIUM_IDS, PETTINGZOO_ID, __version__
 from ccbf_env.env import REWARD_KEYS
 from ccbf_env.errors import ConfigError, DependencyNotInstalled
+from ccbf_env.modes import MODES
 from ccbf_env.scenarios import SCENARIOS
-from ccbf_env.shield import SHIELD_MODES
 from training.background import background_available
 
 #: ``ppo``: PPO through the shield; ``ppo_lagrangian``: PPO on the reward less a Lagrange
@@ -115,7 +115,7 @@ class TrainConfig:
     scenario_kwargs : overrides passed to ``make_scenario`` (``n_agents``, ``n_obstacles``,
         ``seed``, ``goal_radius``, ``max_cycles``, ...); None: ``TRAIN_SCENARIO_KWARGS`` for
         ``TRAIN_SCENARIO``, none for another scenario.
-    shield : a mode in ``ccbf_env.SHIELD_MODES``; every action passes it during training.
+    shield : a mode in ``ccbf_env.modes.MODES``; every action passes it during training.
     shield_config : a shield preset name (``"default"``, ``"paper_literal"``) or None.
     max_cycles : episode length in control periods (None: ``scenario_kwargs``'s, else the
         scenario's).
@@ -182,7 +182,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         choices = {"algo": ALGOS, "env": ENV_IDS, "scenario": tuple(SCENARIOS),
-                   "shield": SHIELD_MODES, "backend": TRAIN_BACKENDS}
+                   "shield": tuple(MODES), "backend": TRAIN_BACKENDS}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"{name} must be one of {list(allowed)}, "

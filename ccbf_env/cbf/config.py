@@ -18,6 +18,10 @@ from typing import Any, Literal, get_args, get_origin, get_type_hints
 
 from ccbf_env.errors import ConfigError
 
+#: The bundled shield modes (docs/shield.md); ``ccbf_env.modes.MODES`` holds them and any
+#: mode registered after them.
+ShieldMode = Literal["none", "independent", "centralized", "collaborative", "distributed"]
+SHIELD_MODES: tuple[str, ...] = get_args(ShieldMode)
 SOLVERS = ("daqp", "qpsolvers-daqp", "quadprog", "piqp")
 #: Largest ``safety_margin`` [m]: beyond it every row is violated from the start, and the shield
 #: would reduce to clipping without saying so.

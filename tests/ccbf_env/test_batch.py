@@ -8,11 +8,11 @@ import pytest
 
 import ccbf_env  # noqa: F401  (registers the ids)
 from ccbf_env import ActionError, ConfigError, ShieldConfig
+from ccbf_env.cbf.config import SHIELD_MODES
 from ccbf_env.cbf.constraints import ConstraintBuilder
 from ccbf_env.env import make_core
 from ccbf_env.gym_envs import CentralFormationEnv, LeaderFormationEnv
 from ccbf_env.scenarios import make_scenario
-from ccbf_env.shield import SHIELD_MODES
 from ccbf_env.vector_envs import SAME_STEP, CentralFormationVectorEnv, LeaderFormationVectorEnv
 
 # A small random field where every shield acts within a few steps: robots start close to

@@ -17,16 +17,15 @@ from pettingzoo.test import api_test, parallel_api_test, seed_test
 
 import ccbf_env
 from ccbf_env import formation_v0
+from ccbf_env.certificates import Certificate, CertificateArrays
 from ccbf_env.env import (
     FLAT_CODES,
     FLAT_DROPPED,
     FLAT_OPTIONAL,
     UNKNOWN_CODE,
     FormationEnv,
-    flat_info,
 )
 from ccbf_env.errors import ConfigError
-from ccbf_env.shield import Certificate
 
 GYM_IDS = sorted(ccbf_env.GYMNASIUM_IDS)
 NESTED_KEYS = {"position", "velocity", "u_nominal", "u_applied", "contacts", "cost",
@@ -115,7 +114,7 @@ def test_string_and_optional_fields_are_all_handled() -> None:
     optional = {name for name, kind in types.items() if "None" in kind} - textual
     assert textual == set(FLAT_CODES) | set(FLAT_DROPPED)
     assert optional == set(FLAT_OPTIONAL)
-    assert FLAT_CODES["mode"] == ccbf_env.SHIELD_MODES
+    assert tuple(FLAT_CODES["mode"]) == ccbf_env.SHIELD_MODES
 
 
 @pytest.mark.parametrize("mode", ccbf_env.SHIELD_MODES)
@@ -128,9 +127,8 @@ def test_mode_code_is_its_index(mode: str) -> None:
 
 
 def test_unlisted_strings_get_the_unknown_code() -> None:
-    info = {"contacts": 0, "certificate": Certificate(mode="halving", termination="odd",
-                                                      fallback="my_own").to_dict()}
-    flat = flat_info(info)
+    certificate = Certificate(mode="halving", termination="odd", fallback="my_own")
+    flat = CertificateArrays.from_certificates([certificate]).flat_rows(0)[0]
     assert flat["certificate_mode"] == flat["certificate_termination"] == UNKNOWN_CODE
     assert flat["certificate_fallback"] == UNKNOWN_CODE
     assert "certificate_message" not in flat

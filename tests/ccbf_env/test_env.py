@@ -21,10 +21,11 @@ from pettingzoo.test import (
 import ccbf_env
 from ccbf_env import formation_v0
 from ccbf_env.batch import stacked_actions
+from ccbf_env.certificates import Certificate, flat_code
 from ccbf_env.env import FormationEnv, agent_observations, observation_size, rest_length_error
 from ccbf_env.errors import ActionError, ConfigError
 from ccbf_env.scenarios import Scenario, make_scenario
-from ccbf_env.shield import Certificate, ShieldOutput, flat_code
+from ccbf_env.shield import ShieldOutput
 
 INFO_KEYS = {"position", "velocity", "u_nominal", "u_applied", "contacts", "cost", "certificate"}
 SMALL = [  # (scenario, keywords) tables for the PettingZoo helpers

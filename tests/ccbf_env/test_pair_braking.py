@@ -13,12 +13,11 @@ from scipy.integrate import solve_ivp
 from ccbf_env import SafetyShield, Scenario, ShieldConfig, formation_v0, make_scenario
 from ccbf_env.cbf.barriers import pair_braking_rows, stopping_margins
 from ccbf_env.cbf.centralized import pair_rows
-from ccbf_env.cbf.config import PRESETS
+from ccbf_env.cbf.config import PRESETS, SHIELD_MODES
 from ccbf_env.cbf.constraints import ConstraintBuilder
 from ccbf_env.cbf.model import formation_acceleration
 from ccbf_env.metrics import SAFETY_TOLERANCE
 from ccbf_env.runner import run_episode
-from ccbf_env.shield import SHIELD_MODES
 from ccbf_env.sim import FormationWorld
 
 RNG = np.random.default_rng(5)

@@ -11,9 +11,11 @@ from ccbf_env.cbf.constraints import ConstraintBuilder
 from ccbf_env.cbf.final import ROW_TOL, own_rows_command, satisfies
 from ccbf_env.cbf.negotiation import NegotiatingAgent, has_deficit
 from ccbf_env.cbf.screen import opening_capabilities, own_rows_commands
+from ccbf_env.certificates import CertificateArrays
 from ccbf_env.env import make_core
+from ccbf_env.modes import Mode
 from ccbf_env.scenarios import make_scenario
-from ccbf_env.shield import CertificateArrays, ModeOutcome, ShieldBatch, collaborative_outcome
+from ccbf_env.shield import ShieldBatch
 
 K = 6
 
@@ -38,17 +40,10 @@ def _states(scenario: str, steps: int = 420, **kw):
 
 
 def _per_formation(shield: ShieldBatch):
-    """``shield`` deciding its per-robot modes formation by formation, as before the screen."""
-    def solve(rows, certs, formations):
-        for k in formations.tolist():
-            step = rows.formation(k)
-            if shield.mode == "independent":
-                outcome = ModeOutcome([own_rows_command(p, shield.config)
-                                       for p in step.problems()])
-            else:
-                outcome = collaborative_outcome(step, shield.config, shield.states[k].rng)
-            certs.write(k, outcome, shield.model.mass)
-    shield._solve_per_robot = solve
+    """``shield`` deciding its per-robot modes formation by formation (:meth:`Mode.solve` over
+    the mode's own ``decide``), as before the screen."""
+    mode = shield._mode
+    shield._mode = type("PerFormation", (type(mode),), {"solve": Mode.solve})()
     return shield
 
 

@@ -10,10 +10,9 @@ import pytest
 
 from ccbf_env import ConfigError, SafetyShield, Scenario, formation_v0
 from ccbf_env.cbf.barriers import sensing_speed_rows
-from ccbf_env.cbf.config import ShieldConfig
+from ccbf_env.cbf.config import SHIELD_MODES, ShieldConfig
 from ccbf_env.cbf.constraints import sampled_horizon, sensing_horizon
 from ccbf_env.runner import run_episode
-from ccbf_env.shield import SHIELD_MODES
 
 MODES = [mode for mode in SHIELD_MODES if mode != "none"]
 # One robot (0.5 kg, u_max 15 N) pushed at full force towards a post 40 m away that it senses

@@ -409,8 +409,7 @@ def test_every_choice_field_refuses_a_value_outside_its_annotation() -> None:
     annotations: each field refuses another value and names its choices."""
     from typing import get_args
 
-    from ccbf_env.cbf.config import literal_choices
-    from ccbf_env.shield import SHIELD_MODES, ShieldMode
+    from ccbf_env.cbf.config import SHIELD_MODES, ShieldMode, literal_choices
 
     choices = literal_choices(ShieldConfig)
     assert {"box", "deficit", "deficit_split", "capability_lp", "final_fallback",

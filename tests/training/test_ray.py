@@ -19,8 +19,8 @@ import pytest
 
 from ccbf_app.cli import main
 from ccbf_env import ActionError, ConfigError, DependencyNotInstalled
+from ccbf_env.cbf.config import SHIELD_MODES
 from ccbf_env.env import FormationEnv
-from ccbf_env.shield import SHIELD_MODES
 from evaluation.evaluate import TIMING_KEYS, expand, parse_list, run_jobs
 from policies import ConstantLeaderPolicy
 from tests.ccbf_env.test_batch import KW, STEPS, K, _config
