@@ -11,23 +11,8 @@ from gymnasium.utils import EzPickle
 from numpy.typing import NDArray
 from pettingzoo import ParallelEnv
 
-from ccbf_env.batch import (  # noqa: F401  (re-exported: the env's public names)
-    DIVERGED,
-    INIT_NOISE_ATTEMPTS,
-    REWARD_KEYS,
-    UNBOUNDED,
-    FormationBatch,
-    ObservationLayout,
-    RewardWeights,
-    agent_observations,
-    batch_observations,
-    diagnose_actions,
-    goal_distance,
-    observation_bounds,
-    observation_size,
-    rest_length_error,
-    stacked_actions,
-)
+from ccbf_env.actions import diagnose_actions, stacked_actions  # noqa: F401  (re-exported)
+from ccbf_env.batch import DIVERGED, INIT_NOISE_ATTEMPTS, FormationBatch  # noqa: F401
 from ccbf_env.cbf.config import ShieldConfig
 from ccbf_env.certificates import (  # noqa: F401  (re-exported: the flat-info codes)
     FLAT_CODES,
@@ -38,6 +23,20 @@ from ccbf_env.certificates import (  # noqa: F401  (re-exported: the flat-info c
     CertificateArrays,
 )
 from ccbf_env.errors import ActionError, ConfigError
+from ccbf_env.observations import (  # noqa: F401  (re-exported: the env's public names)
+    UNBOUNDED,
+    ObservationLayout,
+    agent_observations,
+    batch_observations,
+    observation_bounds,
+    observation_size,
+)
+from ccbf_env.rewards import (  # noqa: F401  (re-exported: the env's public names)
+    REWARD_KEYS,
+    RewardWeights,
+    goal_distance,
+    rest_length_error,
+)
 from ccbf_env.scenarios import Scenario, make_scenario
 from ccbf_env.shield import CustomShieldBatch, SafetyShield, ShieldBatch
 from ccbf_env.sim import FormationWorld

@@ -7,7 +7,7 @@ apply in them (:meth:`Mode.solve`, by default :meth:`Mode.decide` formation by f
 once, whether it accepts the configuration (:meth:`Mode.validate`).
 
 A new mode is one module and one line: subclass :class:`Mode`, write :meth:`Mode.decide` (a
-:class:`ModeOutcome` from one formation's :class:`~ccbf_env.cbf.constraints.StepProblems`) and
+:class:`ModeOutcome` from one formation's :class:`~ccbf_env.cbf.problems.StepProblems`) and
 call :func:`register_mode`. Every env, ``ccbf eval`` and the certificates then take its name
 (``tests/ccbf_env/test_modes.py`` registers such a mode and runs it through all three)::
 
@@ -32,11 +32,12 @@ from numpy.typing import NDArray
 
 from ccbf_env.cbf.centralized import centralized_commands
 from ccbf_env.cbf.config import SHIELD_MODES, ShieldConfig
-from ccbf_env.cbf.constraints import BatchRows, StepProblems
+from ccbf_env.cbf.constraints import BatchRows
 from ccbf_env.cbf.distributed import WarmStart, distributed_commands
 from ccbf_env.cbf.final import own_rows_command
 from ccbf_env.cbf.negotiation import negotiate
 from ccbf_env.cbf.params import FormationModel
+from ccbf_env.cbf.problems import StepProblems
 from ccbf_env.cbf.screen import opening_capabilities, own_rows_commands
 from ccbf_env.certificates import MODE_NAMES, CertificateArrays, ModeOutcome
 from ccbf_env.errors import ConfigError

@@ -50,10 +50,11 @@ from gymnasium.vector import VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
-from ccbf_env.batch import action_array, observation_bounds
+from ccbf_env.actions import action_array
 from ccbf_env.certificates import CertificateArrays
 from ccbf_env.env import make_core
 from ccbf_env.errors import ConfigError
+from ccbf_env.observations import observation_bounds
 
 try:  # Gymnasium >= 1.1 names the modes; 1.0 has next-step autoreset only
     from gymnasium.vector import AutoresetMode

@@ -68,12 +68,12 @@ MUTATIONS: dict[str, tuple[str, str, str]] = {
         "ccbf_env/cbf/screen.py", "rows.capability_at(points) >= 0.0",
         "rows.capability_at(points) >= -1.0"),
     "observation slots tied to the higher index": (
-        "ccbf_env/batch.py", "if keys[t] < best_key:", "if keys[t] <= best_key:"),
+        "ccbf_env/observations.py", "if keys[t] < best_key:", "if keys[t] <= best_key:"),
     "a robot on the sensing radius not sensed": (
-        "ccbf_env/batch.py", "key if key <= radius_sq and first + t != r",
+        "ccbf_env/observations.py", "key if key <= radius_sq and first + t != r",
         "key if key < radius_sq and first + t != r"),
     "an obstacle on the sensing radius not sensed": (
-        "ccbf_env/batch.py", "obstacle_keys[t] = key if key <= radius_sq",
+        "ccbf_env/observations.py", "obstacle_keys[t] = key if key <= radius_sq",
         "obstacle_keys[t] = key if key < radius_sq"),
     "coincident robots pull each other": (
         "ccbf_env/cbf/model.py", "if L > COINCIDENT_EPS else 0.0", "if L > 0.0 else 0.0"),

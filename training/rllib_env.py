@@ -39,9 +39,10 @@ from ray.rllib.env.multi_agent_env import MultiAgentEnv
 from ray.rllib.env.multi_agent_env_runner import MultiAgentEnvRunner
 from ray.rllib.env.vector.vector_multi_agent_env import VectorMultiAgentEnv
 
-from ccbf_env.batch import ObservationLayout, observation_bounds, stacked_actions
+from ccbf_env.actions import stacked_actions
 from ccbf_env.env import make_core
 from ccbf_env.errors import ActionError, ConfigError, ShieldWarning
+from ccbf_env.observations import ObservationLayout, observation_bounds
 from ccbf_env.vector_envs import sub_env_seeds
 from policies.rllib import LEADER_AGENT
 from training.safety import SAFETY_KEY, EpisodeRecorder, batch_safety, safety_dicts

@@ -57,16 +57,11 @@ from stable_baselines3.common.vec_env.base_vec_env import (
     VecEnvStepReturn,
 )
 
-from ccbf_env.batch import (
-    BatchStep,
-    ObservationLayout,
-    action_array,
-    batch_observations,
-    diagnose_actions,
-    observation_bounds,
-)
+from ccbf_env.actions import action_array, diagnose_actions
+from ccbf_env.batch import BatchStep
 from ccbf_env.env import make_core
 from ccbf_env.errors import ConfigError
+from ccbf_env.observations import ObservationLayout, batch_observations, observation_bounds
 from training.safety import SAFETY_KEY, batch_safety, safety_dicts
 
 RENDER_MODES = ("rgb_array",)

@@ -19,8 +19,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ccbf_env.cbf.config import ShieldConfig
-from ccbf_env.cbf.constraints import LocalProblem, own_rows
 from ccbf_env.cbf.final import FinalCommand, own_rows_command
+from ccbf_env.cbf.problems import LocalProblem, own_rows
 from ccbf_env.cbf.qp import min_norm_point
 
 FloatArray = NDArray[np.float64]

@@ -44,9 +44,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ccbf_env.cbf.config import ShieldConfig
-from ccbf_env.cbf.constraints import LocalProblem, StepProblems
 from ccbf_env.cbf.final import FinalCommand, own_rows_command, satisfies
 from ccbf_env.cbf.messages import MessageBus
+from ccbf_env.cbf.problems import LocalProblem, StepProblems
 from ccbf_env.cbf.qp import min_norm_point, solve_qp
 
 FloatArray = NDArray[np.float64]

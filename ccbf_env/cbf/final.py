@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ccbf_env.cbf.config import ShieldConfig
-from ccbf_env.cbf.constraints import LocalProblem
+from ccbf_env.cbf.problems import LocalProblem
 from ccbf_env.cbf.qp import least_violation_lp, min_norm_point
 
 FloatArray = NDArray[np.float64]

@@ -35,9 +35,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ccbf_env.cbf.config import ShieldConfig
-from ccbf_env.cbf.constraints import LocalProblem
 from ccbf_env.cbf.final import ROW_TOL, FinalCommand, satisfies, solve_with_fallback
 from ccbf_env.cbf.messages import MessageBus
+from ccbf_env.cbf.problems import LocalProblem
 from ccbf_env.cbf.qp import (
     QpResult,
     least_violation_lp,

@@ -5,7 +5,7 @@ QP, and the collaborative shield first checks with the capability LP that nobody
 (docs/math.md §3.3 step 1; in the paper demo's obstacle passage every negotiation ends
 there). These functions do exactly that for a list of robots of a :class:`BatchRows` (global
 indices ``k * N + i``), with the same solver calls on the same arrays as a robot's
-:class:`~ccbf_env.cbf.constraints.LocalProblem` would make, so the commands are bit for bit
+:class:`~ccbf_env.cbf.problems.LocalProblem` would make, so the commands are bit for bit
 those of :func:`~ccbf_env.cbf.negotiation.negotiate` and
 :func:`~ccbf_env.cbf.final.own_rows_command`, without building problems, agents or
 message buses. One LP is skipped where the negotiation would solve it: a robot whose own QP

@@ -230,7 +230,7 @@ def test_build_batch_rows_equal_each_formation_built_alone(name, config):
 def test_one_large_formation_senses_as_the_dense_batch_pass():
     # One formation of N = 150 takes sensing.py's k-d tree path (observations and rows); the
     # same formation twice in a batch takes the dense pass: the answers must be identical.
-    from ccbf_env.batch import batch_observations
+    from ccbf_env.observations import batch_observations
 
     scen = make_scenario("random", n_agents=150, seed=4)
     rng = np.random.default_rng(1)

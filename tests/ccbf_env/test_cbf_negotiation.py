@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from ccbf_env.cbf.config import ShieldConfig
-from ccbf_env.cbf.constraints import LocalProblem
 from ccbf_env.cbf.messages import MessageBus
 from ccbf_env.cbf.negotiation import Request, negotiate
+from ccbf_env.cbf.problems import LocalProblem
 
 BOX = (np.array([-1.0, -1.0]), np.array([1.0, 1.0]))
 

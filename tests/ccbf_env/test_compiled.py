@@ -7,14 +7,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ccbf_env.batch import (
-    RewardWeights,
-    _pairwise_sum,
-    _rewards,
-    batch_observations,
-    rest_length_errors,
-)
 from ccbf_env.cbf.model import edge_formation_acceleration, edges
+from ccbf_env.observations import batch_observations
+from ccbf_env.rewards import RewardWeights, _pairwise_sum, rest_length_errors, shared_rewards
 from ccbf_env.scenarios import make_scenario
 
 
@@ -121,7 +116,7 @@ def test_rewards_equal_the_formula(n_agents: int, has_goal: bool) -> None:
         if not has_goal:
             before, after, reached = np.full(K, 7.0), np.zeros(K), np.zeros(K, bool)
         out = np.empty(K)
-        _rewards(P, u, c, i, j, scen.rest_lengths, w.values(), scen.dt, contacts, has_goal,
+        shared_rewards(P, u, c, i, j, scen.rest_lengths, w.values(), scen.dt, contacts, has_goal,
                  before, after, reached, out)
         np.testing.assert_array_equal(out, reference_rewards(
             P, u, c, scen, w, contacts, before if has_goal else None, after, reached))
@@ -132,8 +127,8 @@ def test_rewards_equal_the_formula(n_agents: int, has_goal: bool) -> None:
 def test_env_rewards_are_the_formula_of_its_state() -> None:
     # The core's wiring of the compiled rewards: its applied commands, corrections, contacts
     # and goal distances in the formula, with non-default weights.
-    from ccbf_env.batch import goal_distances
     from ccbf_env.env import make_core
+    from ccbf_env.rewards import goal_distances
 
     w = RewardWeights(progress_weight=0.7, formation_weight=1.3, effort_weight=0.2,
                       correction_weight=0.9, contact_penalty=4, goal_bonus=10.0)

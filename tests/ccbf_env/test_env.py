@@ -20,7 +20,7 @@ from pettingzoo.test import (
 
 import ccbf_env
 from ccbf_env import formation_v0
-from ccbf_env.batch import stacked_actions
+from ccbf_env.actions import stacked_actions
 from ccbf_env.certificates import Certificate, flat_code
 from ccbf_env.env import FormationEnv, agent_observations, observation_size, rest_length_error
 from ccbf_env.errors import ActionError, ConfigError

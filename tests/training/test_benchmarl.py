@@ -110,7 +110,7 @@ def test_the_policy_gives_the_modules_deterministic_actions(benchmarl: Any,
 
 
 def test_no_correction_feedback_masks_what_the_task_observes(benchmarl: Any) -> None:
-    from ccbf_env.batch import ObservationLayout
+    from ccbf_env.observations import ObservationLayout
     from training.benchmarl_task import LeanInfos
 
     kwargs = {"scenario": "tow_help", "shield": "collaborative", "info_format": "flat"}
