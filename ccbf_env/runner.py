@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ccbf_env.batch import FormationBatch
-from ccbf_env.certificates import FLAT_CODES, flat_code
+from ccbf_env.certificates import FLAT_CODES, Certificate, CertificateArrays
 from ccbf_env.errors import ActionError
 from ccbf_env.scenarios import Scenario
 
@@ -225,54 +225,29 @@ def run_episode(env: Any, policy: AnyPolicy, seed: int | None = None,
         one is run (rendering, progress reporting).
     """
     base = env.unwrapped
-    steps = []
+    n = len(base.possible_agents)
+    columns: dict[str, list[Any]] = {name: [] for name in _COLUMNS}
+    last = None
     for step in run_steps(env, policy, seed):
-        steps.append(step)
         if on_step is not None:
             on_step(step)
-    periods = steps[1:]
-    n = len(base.possible_agents)
-
-    def column(key: str) -> list[Any]:
-        return [[info[key] for info in s.infos.values()] for s in periods]
-
-    certificates = [s.certificates for s in periods]
-
-    def per_robot(key: str) -> BoolArray:
-        return np.asarray([[c[key] for c in cs] for cs in certificates], dtype=bool).reshape(-1, n)
-
-    def largest(key: str) -> IntArray:
-        return np.asarray([max(c[key] for c in cs) for cs in certificates], dtype=np.int64)
-
-    def summed(key: str) -> IntArray:
-        return np.asarray([sum(c[key] for c in cs) for cs in certificates], dtype=np.int64)
-
-    u_nominal = np.asarray(column("u_nominal"), dtype=np.float64).reshape(-1, n, 2)
-    u_applied = np.asarray(column("u_applied"), dtype=np.float64).reshape(-1, n, 2)
-    desired = getattr(policy, "desired_distances", None)
-    last = steps[-1]
-    return EpisodeRecord(
-        scenario=base.scenario, shield=base.shield.mode, seed=seed,
-        positions=np.asarray([s.positions for s in steps], dtype=np.float64),
-        u_nominal=u_nominal, u_applied=u_applied, corrections=u_nominal - u_applied,
-        certified=per_robot("certified"), converged=per_robot("converged"),
-        fallback=np.asarray([[c["fallback"] is not None for c in cs] for cs in certificates],
-                            dtype=bool).reshape(-1, n),
-        fallback_kind=np.asarray([[flat_code("fallback", c["fallback"]) for c in cs]
-                                  for cs in certificates], dtype=np.int64).reshape(-1, n),
-        rounds=largest("rounds"), rounds_checked=largest("rounds_checked"),
-        requests=summed("requests_sent"), compromises=summed("compromises"),
-        messages_sent=summed("messages_sent"), messages_lost=summed("messages_lost"),
-        termination=np.asarray([cs[0]["termination"] for cs in certificates], dtype=str),
-        contacts=np.asarray([s.contacts for s in periods], dtype=np.int64),
-        cost=np.asarray(column("cost"), dtype=np.int64).reshape(-1, n),
-        rewards=np.asarray([s.reward for s in periods], dtype=np.float64),
-        terminated=last.terminated, truncated=last.truncated,
-        shield_ms=np.asarray([1e3 * s.shield_s for s in periods], dtype=np.float64),
-        step_ms=np.asarray([1e3 * s.step_s for s in periods], dtype=np.float64),
-        desired_distances=base.scenario.rest_lengths.copy() if desired is None
-        else np.asarray(desired, dtype=np.float64),
-    )
+        last = step
+        columns["positions"].append(step.positions[None])
+        if step.t == 0:
+            continue
+        infos = list(step.infos.values())
+        certs = CertificateArrays.from_certificates(
+            [Certificate(**info["certificate"]) for info in infos])
+        _append_step(columns, certs,
+                     np.asarray([[info["u_nominal"] for info in infos]], dtype=np.float64),
+                     np.asarray([[info["u_applied"] for info in infos]], dtype=np.float64),
+                     np.asarray([[info["cost"] for info in infos]], dtype=np.int64),
+                     [step.contacts], np.array([step.reward]), 1e3 * step.shield_s,
+                     1e3 * step.step_s)
+    assert last is not None
+    return _records(columns, base.scenario, base.shield.mode, [policy], [seed],
+                    np.array([last.t]), np.array([last.terminated]),
+                    np.array([last.truncated]), n)[0]
 
 
 def run_episodes(core: FormationBatch, policies: Sequence[AnyPolicy],
@@ -318,7 +293,7 @@ def run_episodes(core: FormationBatch, policies: Sequence[AnyPolicy],
         if reset is not None:
             reset(seed)
     observations = core.observations()
-    columns: dict[str, list[Any]] = {name: [] for name in _BATCH_COLUMNS}
+    columns: dict[str, list[Any]] = {name: [] for name in _COLUMNS}
     columns["positions"].append(core.positions.copy())
     ends = np.zeros(k_all, dtype=np.int64)
     terminated = np.zeros(k_all, dtype=bool)
@@ -345,33 +320,52 @@ def run_episodes(core: FormationBatch, policies: Sequence[AnyPolicy],
         share = 1e3 / len(running)  # [s] of the whole batch -> [ms] per formation stepped
         step_ms = share * (time.perf_counter() - start)
         t += 1
-        certs = result.shield.certificates
         columns["positions"].append(core.positions.copy())
-        columns["u_nominal"].append(core.u_nominal.copy())
-        columns["u_applied"].append(core.u_applied.copy())
-        columns["certified"].append(certs.certified.copy())
-        columns["converged"].append(certs.converged.copy())
-        columns["fallback"].append(certs.fallback > 0)  # code 0: None; UNKNOWN_CODE reads None
-        columns["fallback_kind"].append(certs.fallback.copy())
-        for name in ("rounds", "rounds_checked"):
-            columns[name].append(certs.arrays[name].max(axis=1))
-        for name, key in (("requests", "requests_sent"), ("compromises", "compromises"),
-                          ("messages_sent", "messages_sent"),
-                          ("messages_lost", "messages_lost")):
-            columns[name].append(certs.arrays[key].sum(axis=1))
-        columns["termination"].append(certs.termination[:, 0].copy())
-        columns["contacts"].append(result.contact_events.tolist())
-        columns["cost"].append(core.costs())
-        columns["rewards"].append(result.rewards.copy())
-        columns["shield_ms"].append(share * core.step_timings.get("shield_total", 0.0))
-        columns["step_ms"].append(step_ms)
+        _append_step(columns, result.shield.certificates, core.u_nominal.copy(),
+                     core.u_applied.copy(), core.costs(), result.contact_events.tolist(),
+                     result.rewards.copy(), share * core.step_timings.get("shield_total", 0.0),
+                     step_ms)
         done = active & (result.terminated | result.truncated)
         ends[done] = t
         terminated[done], truncated[done] = result.terminated[done], result.truncated[done]
         active &= ~done
 
+    return _records(columns, core.scenario, core.shield.mode, policies, seeds, ends,
+                    terminated, truncated, n)
+
+
+def _append_step(columns: dict[str, list[Any]], certs: CertificateArrays,
+                 u_nominal: FloatArray, u_applied: FloatArray, cost: IntArray,
+                 contacts: list[int], rewards: FloatArray, shield_ms: float,
+                 step_ms: float) -> None:
+    """One step's (K, ...) entries of every recorded column but the positions."""
+    columns["u_nominal"].append(u_nominal)
+    columns["u_applied"].append(u_applied)
+    columns["certified"].append(certs.certified.copy())
+    columns["converged"].append(certs.converged.copy())
+    columns["fallback"].append(certs.fallback != 0)  # code 0: None; a custom word counts
+    columns["fallback_kind"].append(certs.fallback.copy())
+    for name in ("rounds", "rounds_checked"):
+        columns[name].append(certs.arrays[name].max(axis=1))
+    for name, key in (("requests", "requests_sent"), ("compromises", "compromises"),
+                      ("messages_sent", "messages_sent"), ("messages_lost", "messages_lost")):
+        columns[name].append(certs.arrays[key].sum(axis=1))
+    columns["termination"].append([certs.dicts(k)[0]["termination"] if code < 0
+                                   else FLAT_CODES["termination"][code]
+                                   for k, code in enumerate(certs.termination[:, 0].tolist())])
+    columns["contacts"].append(contacts)
+    columns["cost"].append(cost)
+    columns["rewards"].append(rewards)
+    columns["shield_ms"].append(shield_ms)
+    columns["step_ms"].append(step_ms)
+
+
+def _records(columns: dict[str, list[Any]], scenario: Scenario, shield: str,
+             policies: Sequence[AnyPolicy], seeds: Sequence[int | None], ends: IntArray,
+             terminated: BoolArray, truncated: BoolArray, n: int) -> list[EpisodeRecord]:
+    """Formation k's :class:`EpisodeRecord` from the stacked columns, its first ``ends[k]``
+    steps."""
     stacked = {name: np.asarray(values) for name, values in columns.items()}
-    codes = FLAT_CODES["termination"]
     records = []
     for k, (policy, seed) in enumerate(zip(policies, seeds, strict=True)):
         steps = int(ends[k])
@@ -382,7 +376,7 @@ def run_episodes(core: FormationBatch, policies: Sequence[AnyPolicy],
         u_nominal, u_applied = take("u_nominal", np.float64), take("u_applied", np.float64)
         desired = getattr(policy, "desired_distances", None)
         records.append(EpisodeRecord(
-            scenario=core.scenario, shield=core.shield.mode, seed=seed,
+            scenario=scenario, shield=shield, seed=seed,
             positions=np.array(stacked["positions"][:steps + 1, k], dtype=np.float64),
             u_nominal=u_nominal, u_applied=u_applied, corrections=u_nominal - u_applied,
             certified=take("certified", bool), converged=take("converged", bool),
@@ -391,21 +385,19 @@ def run_episodes(core: FormationBatch, policies: Sequence[AnyPolicy],
             requests=take("requests", np.int64), compromises=take("compromises", np.int64),
             messages_sent=take("messages_sent", np.int64),
             messages_lost=take("messages_lost", np.int64),
-            termination=np.asarray([codes[c] if c >= 0 else None
-                                    for c in stacked["termination"][:steps, k].tolist()],
-                                   dtype=str),
+            termination=take("termination", str),
             contacts=take("contacts", np.int64), cost=take("cost", np.int64),
             rewards=take("rewards", np.float64),
             terminated=bool(terminated[k]), truncated=bool(truncated[k]),
             shield_ms=np.array(stacked["shield_ms"][:steps], dtype=np.float64),
             step_ms=np.array(stacked["step_ms"][:steps], dtype=np.float64),
-            desired_distances=core.scenario.rest_lengths.copy() if desired is None
+            desired_distances=scenario.rest_lengths.copy() if desired is None
             else np.asarray(desired, dtype=np.float64),
         ))
     return records
 
 
-_BATCH_COLUMNS = ("positions", "u_nominal", "u_applied", "certified", "converged", "fallback",
+_COLUMNS = ("positions", "u_nominal", "u_applied", "certified", "converged", "fallback",
                   "fallback_kind",
                   "rounds", "rounds_checked", "requests", "compromises", "messages_sent",
                   "messages_lost", "termination", "contacts", "cost", "rewards", "shield_ms",
