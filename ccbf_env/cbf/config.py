@@ -68,7 +68,7 @@ class ShieldConfig:
     protect_own_capability : a responder keeps the rows B_j u + q_j >= min(c_bar_j,
         sum_k c_bar_jk) hard when it tests and compromises on requests, so helping never opens
         a deficit of its own, nor deepens one (not in the paper; measured in
-        ``scripts/convergence_study.py``).
+        ``scripts/studies/convergence_study.py``).
     safety_margin : added to every safety distance inside the shield only [m] (§8.6), so the
         semi-implicit Euler physics stays above r - 1e-3.
     max_rounds : negotiation round cap R_max (authors' code: 12).

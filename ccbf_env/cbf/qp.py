@@ -28,7 +28,7 @@ two-variable problem; the results equal those of the one-problem functions (test
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -45,6 +45,11 @@ FEASIBILITY_TOL = 1e-6
 # Problems from which the batched path beats one call per problem (two-variable QPs and
 # capability LPs of ~26 rows, measured: equal at 4 QPs, 5 LPs).
 BATCH_FROM = 5
+#: Called with each epigraph LP as solved, ``(A, s, G, h, lb, ub, t_max, solver)``, and its
+#: result ``(QpResult, t)``: every capability, compromise and least-violation LP of the shield
+#: goes through :func:`_epigraph_lp` or :func:`_epigraph_lps`. Empty unless a study appends
+#: one (``scripts/studies/lp_solver_check.py`` re-solves them with HiGHS).
+LP_OBSERVERS: list[Callable[[tuple, tuple[QpResult, float]], None]] = []
 
 
 @dataclass
@@ -186,10 +191,11 @@ def _epigraph_lp(A: FloatArray, s: FloatArray, G: FloatArray, h: FloatArray, lb:
     c = np.zeros(n + 1)
     c[0] = -1.0
     res = _solve(None, c, G_lp, np.concatenate([s, h]), lb_lp, ub_lp, _lp_solver(solver))
-    if not res.found:
-        return res, float("nan")
-    assert res.x is not None
-    return QpResult("optimal", x=res.x[1:]), float(res.x[0])
+    out = (res, float("nan")) if not res.found else (QpResult("optimal", x=res.x[1:]),
+                                                      float(res.x[0]))
+    for observe in LP_OBSERVERS:
+        observe((A, s, G, h, lb, ub, t_max, solver), out)
+    return out
 
 
 def _batched(n_problems: int, backend: str) -> bool:
@@ -230,8 +236,12 @@ def _epigraph_lps(problems: Sequence[tuple[FloatArray, FloatArray, FloatArray, F
     c[0] = -1.0
     results = _solve_many(None, c, G_lp, np.concatenate(rhs), bounds, lb_lp, ub_lp,
                           _lp_solver(solver))
-    return [(QpResult("optimal", x=res.x[1:]), float(res.x[0])) if res.x is not None
+    outs = [(QpResult("optimal", x=res.x[1:]), float(res.x[0])) if res.x is not None
             else (res, float("nan")) for res in results]
+    for observe in LP_OBSERVERS:
+        for i, (problem, out) in enumerate(zip(problems, outs, strict=True)):
+            observe((*problem, lb[i], ub[i], t_max, solver), out)
+    return outs
 
 
 def min_norm_points(problems: Sequence[tuple[FloatArray, FloatArray]], lb: FloatArray,

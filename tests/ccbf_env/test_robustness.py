@@ -131,7 +131,7 @@ def _table_rows(text):
 
 
 def test_the_bad_input_table_in_the_docs_is_what_the_script_gets():
-    """docs/robustness.md's table is the output of scripts/bad_input_table.py as the code
+    """docs/robustness.md's table is the output of scripts/studies/bad_input_table.py as the code
     stands: a message that changes (the unknown-shield error listing 4 modes, then 5) must be
     regenerated."""
     root = Path(__file__).resolve().parents[2]

@@ -5,11 +5,12 @@ leader pull, reset seed 0, each scenario's 800 steps), printed as the Markdown t
 docs/shield.md. "unconverged" counts the steps whose negotiation ended with a deficit, at a
 fixed point or at the round cap.
 
-    python scripts/stress_table.py
+    python scripts/studies/stress_table.py
 """
 
 from __future__ import annotations
 
+import argparse
 import warnings
 
 from ccbf_env import formation_v0
@@ -28,14 +29,23 @@ SHIELDS = (  # (label, mode, shield_config preset)
 )
 
 
+QUICK_HELP = "a few seconds' run of every part, for the tests (not the documented numbers)"
+
+
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true",
+                        help=QUICK_HELP)
+    args = parser.parse_args()
+    scenarios, kwargs = (SCENARIOS[:1], {"max_cycles": 20}) if args.quick else (SCENARIOS, {})
     warnings.simplefilter("ignore", ShieldWarning)
     print("| scenario | shield | min margin [m] | violation steps | contacts | fallback steps | "
           "unconverged steps | requests | compromises | certified |")
     print("|---|---|---|---|---|---|---|---|---|---|")
-    for scenario in SCENARIOS:
+    for scenario in scenarios:
         for label, mode, preset in SHIELDS:
-            env = formation_v0.parallel_env(scenario=scenario, shield=mode, shield_config=preset)
+            env = formation_v0.parallel_env(scenario=scenario, shield=mode, shield_config=preset,
+                                            **kwargs)
             m = episode_metrics(run_episode(env, ConstantLeaderPolicy(env.unwrapped.scenario),
                                             seed=0))
             unconverged = m["capped_steps"] + m["stalled_steps"]

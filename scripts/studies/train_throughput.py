@@ -1,6 +1,6 @@
 """Training throughput, agent-steps/s, of the SB3 and RLlib backends with the same PPO settings.
 
-    python scripts/train_throughput.py [--iterations 3] [--rounds 3] [--out docs/bench]
+    python scripts/studies/train_throughput.py [--iterations 3] [--rounds 3] [--out docs/bench]
 
 Every configuration trains PPO on the paper scenario with the collaborative shield and the
 defaults of ``training.config`` but for the env copies and rollout length, fixed here so that
@@ -135,7 +135,13 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=3)
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--out", type=Path, default=Path("docs/bench"))
+    parser.add_argument("--quick", action="store_true",
+                        help="one iteration, one round, one env runner (for the tests; give "
+                             "--out a scratch folder)")
     args = parser.parse_args()
+    runner_counts = (1,) if args.quick else (0, 1, 2)
+    if args.quick:
+        args.iterations, args.rounds = 1, 1
     import ray
     import torch
 
@@ -146,7 +152,7 @@ def main() -> None:
     runs: dict[str, list[dict[str, float]]] = {}
     for _ in range(args.rounds):
         runs.setdefault("sb3", []).append(sb3_round(args.iterations))
-        for runners in (0, 1, 2):
+        for runners in runner_counts:
             runs.setdefault(f"rllib-{runners}", []).append(rllib_round(args.iterations, runners))
         print({name: round(r[-1]["agent_steps_per_s"]) for name, r in runs.items()}, flush=True)
     ray.shutdown()

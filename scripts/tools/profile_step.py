@@ -1,7 +1,7 @@
 """Where the time of an env step goes: cProfile of N steps, the top functions by own time.
 
-    python scripts/profile_step.py --scenario paper --shield collaborative --steps 1300
-    python scripts/profile_step.py --scenario random --n-agents 30 --steps 300
+    python scripts/tools/profile_step.py --scenario paper --shield collaborative --steps 1300
+    python scripts/tools/profile_step.py --scenario random --n-agents 30 --steps 300
 """
 
 from __future__ import annotations
@@ -38,6 +38,9 @@ def profile(scenario: str, shield: str, steps: int, n_agents: int | None, top: i
     return "\n".join([lines[0].strip()] + lines[start:])
 
 
+QUICK_HELP = "a few seconds' run of every part, for the tests (not the documented numbers)"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="paper")
@@ -45,7 +48,11 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=1300)
     ap.add_argument("--n-agents", type=int, default=None)
     ap.add_argument("--top", type=int, default=15)
+    ap.add_argument("--quick", action="store_true",
+                    help=QUICK_HELP)
     args = ap.parse_args()
+    if args.quick:
+        args.steps = 20
     warnings.simplefilter("ignore", ShieldWarning)
     print(profile(args.scenario, args.shield, args.steps, args.n_agents, args.top))
 

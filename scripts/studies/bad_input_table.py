@@ -3,7 +3,7 @@
 For actions it also checks that the env state is unchanged after a rejected step. Prints a
 markdown table (and writes it with ``--out``); the table in docs/robustness.md is its output.
 
-    python scripts/bad_input_table.py --out docs/bad_inputs.md
+    python scripts/studies/bad_input_table.py --out docs/bad_inputs.md
 """
 
 from __future__ import annotations
@@ -151,6 +151,8 @@ def table() -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=None)
+    ap.add_argument("--quick", action="store_true",
+                    help="accepted for the tests: the table takes seconds as it is")
     args = ap.parse_args()
     warnings.simplefilter("ignore", ShieldWarning)  # uncertified steps are part of the table
     text = table()

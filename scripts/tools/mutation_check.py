@@ -10,7 +10,8 @@ undo the exact-LP fix (one LP at a time, and batched); one loosens the collabora
 witness of the capability LP; the last four break the compiled observations and formation
 force (``tests/ccbf_env/test_compiled.py``).
 
-    python scripts/mutation_check.py [--only NAME ...] [--tests tests/ccbf_env/test_cbf_rows.py ...]
+    python scripts/tools/mutation_check.py [--only NAME ...] \
+        [--tests tests/ccbf_env/test_cbf_rows.py ...]
 
 Prints one Markdown row per mutation; exits 1 if any mutation survives.
 """
@@ -26,11 +27,14 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 FAST_SUITE = tuple(f"tests/ccbf_env/test_{name}.py" for name in (
     "cbf_rows", "cbf_barriers", "cbf_qp", "cbf_negotiation", "shield", "screen", "scenarios",
     "compiled"))
 CONSTRAINTS = "ccbf_env/cbf/constraints.py"
+# --quick: one mutation and the one test file that catches it.
+QUICK_MUTATION = "batched LPs back to daqp with a zero Hessian"
+QUICK_TESTS = ("tests/ccbf_env/test_cbf_qp.py",)
 # name -> (file, text, replacement)
 MUTATIONS: dict[str, tuple[str, str, str]] = {
     "robot drift zero (a_bar_i = 0 in the rows)": (
@@ -102,7 +106,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--only", nargs="*", default=None, help="mutation names (substrings)")
     parser.add_argument("--tests", nargs="*", default=list(FAST_SUITE))
+    parser.add_argument("--quick", action="store_true",
+                        help=f"only {QUICK_MUTATION!r} against {QUICK_TESTS} (for the tests)")
     args = parser.parse_args()
+    if args.quick:
+        args.only, args.tests = [QUICK_MUTATION], list(QUICK_TESTS)
     chosen = {name: m for name, m in MUTATIONS.items()
               if args.only is None or any(part in name for part in args.only)}
     with tempfile.TemporaryDirectory(prefix="ccbf-mutation-") as tmp:

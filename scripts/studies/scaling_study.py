@@ -8,8 +8,8 @@ step from the env's own ``step_timings`` (physics, shield) and, timed apart afte
 one observation pass and one infos pass (the per-agent dictionaries). The last lines give
 t(N_max) / t(N_min) per shield from the same run.
 
-    python scripts/scaling_study.py                      # N = 100, 300, 1000
-    python scripts/scaling_study.py --sizes 100 1000 --shields collaborative --blocks 7
+    python scripts/studies/scaling_study.py                      # N = 100, 300, 1000
+    python scripts/studies/scaling_study.py --sizes 100 1000 --shields collaborative --blocks 7
 
 The numbers depend on the machine and on what else runs on it: quote medians and ratios.
 """
@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from ccbf_env.certificates import Certificate
+from ccbf_env.certificates import Certificate, CertificateArrays
 from ccbf_env.formation_v0 import parallel_env
 
 
@@ -67,7 +67,7 @@ def measure(n_agents: int, shield: str, blocks: int, seconds: float,
     if hasattr(base, "_observations"):
         obs_ms = 1e3 * _median_time(base._observations)
     if hasattr(base, "_infos"):
-        certs = [Certificate(mode=shield)] * scen.n_agents
+        certs = CertificateArrays.from_certificates([Certificate(mode=shield)] * scen.n_agents)
         infos_ms = 1e3 * _median_time(lambda: base._infos(certs))
     median = statistics.median(rates)
     return {"n": n_agents, "shield": shield, "steps_per_s": median, "min": min(rates),
@@ -96,6 +96,9 @@ def to_markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+QUICK_HELP = "a few seconds' run of every part, for the tests (not the documented numbers)"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[100, 300, 1000])
@@ -103,7 +106,11 @@ def main() -> None:
     parser.add_argument("--blocks", type=int, default=5, help="timed blocks per case")
     parser.add_argument("--seconds", type=float, default=1.0, help="length of a block [s]")
     parser.add_argument("--warmup", type=int, default=5, help="steps before the blocks")
+    parser.add_argument("--quick", action="store_true",
+                        help=QUICK_HELP)
     args = parser.parse_args()
+    if args.quick:
+        args.sizes, args.blocks, args.seconds, args.warmup = [20], 1, 0.05, 1
     rows = []
     for shield in args.shields:
         for n in args.sizes:

@@ -12,7 +12,7 @@ Three tables, printed as Markdown (``--out`` also writes them to a file):
 3. cost against formation size: random fields of N = 3, 10 and 20 robots with the consensus
    policy, centralized against distributed (ms per step, rounds, messages, safety).
 
-    python scripts/distributed_study.py --states 300 --out docs/bench/distributed.md
+    python scripts/studies/distributed_study.py --states 300 --out docs/bench/distributed.md
 """
 
 from __future__ import annotations
@@ -74,24 +74,29 @@ HEADER = ("| scenario | shield | min margin [m] | violation steps | fallback ste
           "rounds/step | messages/step | shield ms/step |\n|---|---|---|---|---|---|---|---|---|\n")
 
 
-def closed_loop() -> str:
+def closed_loop(max_cycles: int | None = None) -> str:
     out = HEADER
     for scenario in STRESS:
         for shield in SHIELD_MODES:
             kwargs = {"max_cycles": 1300} if scenario == "paper" else {}
+            if max_cycles is not None:
+                kwargs["max_cycles"] = max_cycles
             out += row(scenario, shield, episode(shield, "constant_leader", scenario=scenario,
                                                  **kwargs))
     return out
 
 
-def sizes(steps: int) -> str:
+def sizes(steps: int, sizes: tuple[int, ...] = SIZES) -> str:
     out = HEADER
-    for n in SIZES:
+    for n in sizes:
         for shield in ("centralized", "collaborative", "distributed"):
             m = episode(shield, "consensus", scenario="random", n_agents=n, damping=0.2,
                         max_cycles=steps)
             out += row(f"random N={n}, {steps} steps", shield, m)
     return out
+
+
+QUICK_HELP = "a few seconds' run of every part, for the tests (not the documented numbers)"
 
 
 def main() -> None:
@@ -100,13 +105,19 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=300, help="steps of the size runs")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="also write the tables to this file")
+    parser.add_argument("--quick", action="store_true",
+                        help=QUICK_HELP)
     args = parser.parse_args()
+    if args.quick:
+        args.states, args.steps = 2, 5
     warnings.simplefilter("ignore", ShieldWarning)
     start = time.perf_counter()
     text = ("## Open loop: rounds to the centralized command (cold start)\n\n"
             + open_loop(args.states, args.seed)
-            + "\n## Closed loop: every mode, constant-leader policy\n\n" + closed_loop()
-            + "\n## Cost against formation size (consensus policy)\n\n" + sizes(args.steps)
+            + "\n## Closed loop: every mode, constant-leader policy\n\n"
+            + closed_loop(5 if args.quick else None)
+            + "\n## Cost against formation size (consensus policy)\n\n"
+            + sizes(args.steps, SIZES[:1] if args.quick else SIZES)
             + f"\n(wall time of the study: {time.perf_counter() - start:.0f} s)\n")
     print(text)
     if args.out:

@@ -1,8 +1,8 @@
 """Do two commits give the same results, bit for bit? The check behind every speed-up that
 claims to change no number (docs/performance.md).
 
-    python scripts/same_results.py REV                  # commit REV against the working tree
-    python scripts/same_results.py REV --skip rewards   # leave one recorded field out
+    python scripts/tools/same_results.py REV                  # commit REV against the working tree
+    python scripts/tools/same_results.py REV --skip rewards   # leave one recorded field out
 
 Each tree records the same rollouts in its own process (REV from a temporary git worktree):
 the batched core, 4 formations with start jitter and noisy actions, in every shield mode and
@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 STEPS = 300
 CORE_CASES: list[tuple[str, dict[str, Any], str, Any]] = [
     *((scenario, kw, mode, None)
@@ -52,7 +52,8 @@ def _config(spec: Any) -> Any:
     return ShieldConfig(**spec) if isinstance(spec, dict) else spec
 
 
-def record_core(scenario: str, kw: dict[str, Any], mode: str, config: Any) -> list[dict]:
+def record_core(scenario: str, kw: dict[str, Any], mode: str, config: Any,
+                n_steps: int) -> list[dict]:
     from ccbf_env.env import make_core
 
     core = make_core(4, scenario=scenario, shield=mode, shield_config=_config(config),
@@ -62,7 +63,7 @@ def record_core(scenario: str, kw: dict[str, Any], mode: str, config: Any) -> li
         core.reset(k, seed=k)
     rng = np.random.default_rng(1)
     steps = []
-    for _ in range(STEPS // 3 if mode == "distributed" else STEPS):
+    for _ in range(n_steps // 3 if mode == "distributed" else n_steps):
         actions = np.zeros((4, scen.n_agents, 2))
         actions[:, 0] = scen.leader_command / scen.u_max
         actions += rng.normal(0, 0.3, actions.shape)
@@ -76,14 +77,14 @@ def record_core(scenario: str, kw: dict[str, Any], mode: str, config: Any) -> li
     return steps
 
 
-def record_env(kwargs: dict[str, Any]) -> list[dict]:
+def record_env(kwargs: dict[str, Any], n_steps: int) -> list[dict]:
     from ccbf_env.formation_v0 import parallel_env
 
     env = parallel_env(**kwargs)
     rng = np.random.default_rng(7)
     observations, infos = env.reset(seed=0)
     steps = [{"observations": observations, "infos": infos}]
-    for _ in range(STEPS):
+    for _ in range(n_steps):
         if not env.agents:
             observations, infos = env.reset()
             steps.append({"observations": observations, "infos": infos})
@@ -96,13 +97,13 @@ def record_env(kwargs: dict[str, Any]) -> list[dict]:
     return steps
 
 
-def record(path: str) -> None:
+def record(path: str, n_steps: int) -> None:
     import warnings
 
     warnings.simplefilter("ignore")
-    cases = {f"core {s} {kw or ''} {m} {c or 'default'}": record_core(s, kw, m, c)
+    cases = {f"core {s} {kw or ''} {m} {c or 'default'}": record_core(s, kw, m, c, n_steps)
              for s, kw, m, c in CORE_CASES}
-    cases.update({f"env {name}": record_env(kwargs) for name, kwargs in ENV_CASES})
+    cases.update({f"env {name}": record_env(kwargs, n_steps) for name, kwargs in ENV_CASES})
     Path(path).write_bytes(pickle.dumps(cases))
 
 
@@ -145,26 +146,35 @@ def main() -> int:
     parser.add_argument("rev", nargs="?", help="the commit to compare the working tree with")
     parser.add_argument("--skip", nargs="*", default=[], help="recorded fields to leave out")
     parser.add_argument("--record", help=argparse.SUPPRESS)  # one tree's recording (internal)
+    parser.add_argument("--steps", type=int, default=STEPS, help=argparse.SUPPRESS)
+    parser.add_argument("--quick", action="store_true",
+                        help="the working tree against itself, 6 steps a case: two processes "
+                             "give the same results (for the tests)")
     args = parser.parse_args()
     if args.record:
-        record(args.record)
+        record(args.record, args.steps)
         return 0
-    if not args.rev:
+    if args.quick:
+        args.rev, args.steps = "the working tree", 6
+    elif not args.rev:
         parser.error("give the commit to compare with (e.g. HEAD~1)")
     with tempfile.TemporaryDirectory(prefix="ccbf-same-") as tmp:
-        old_tree = Path(tmp) / "tree"
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(old_tree),
-                        args.rev], check=True, capture_output=True)
+        old_tree = ROOT if args.quick else Path(tmp) / "tree"
+        if not args.quick:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach",
+                            str(old_tree), args.rev], check=True, capture_output=True)
         try:
             recordings = {}
             for name, tree in (("old", old_tree), ("new", ROOT)):
                 out = Path(tmp) / f"{name}.pkl"
-                subprocess.run([sys.executable, __file__, "--record", str(out)], check=True,
+                subprocess.run([sys.executable, __file__, "--record", str(out), "--steps",
+                                str(args.steps)], check=True,
                                env={**os.environ, "PYTHONPATH": str(tree)}, cwd=tree)
                 recordings[name] = pickle.loads(out.read_bytes())
         finally:
-            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force",
-                            str(old_tree)], check=True, capture_output=True)
+            if not args.quick:
+                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force",
+                                str(old_tree)], check=True, capture_output=True)
     skip, differing = set(args.skip), 0
     for case, old in recordings["old"].items():
         new = recordings["new"].get(case)

@@ -6,7 +6,7 @@ problem with the coupled second-order rows is feasible, and reports for each shi
 configuration how the negotiation ends (converged, stalled at a fixed point, or at the round
 cap) and in how many rounds. Writes a markdown table to stdout (and ``--out``).
 
-    python scripts/convergence_study.py --states 500
+    python scripts/studies/convergence_study.py --states 500
 """
 
 from __future__ import annotations
@@ -39,6 +39,10 @@ CONFIGS = {
 }
 
 
+# A configuration whose states never need a negotiation ends after this many samples per state.
+SAMPLES_PER_STATE = 200
+
+
 def study(n_states: int, seed: int, max_rounds: int, speed: float = 3.0,
           max_stiffness: float = 30.0, only: str | None = None) -> list[dict]:
     rows = []
@@ -49,7 +53,7 @@ def study(n_states: int, seed: int, max_rounds: int, speed: float = 3.0,
         rng = np.random.default_rng(seed)
         rounds, converged, stalled, kept, sampled = [], 0, 0, 0, 0
         t0 = time.perf_counter()
-        while kept < n_states:
+        while kept < n_states and sampled < SAMPLES_PER_STATE * n_states:
             sampled += 1
             scen, u_nom = scattered_state(rng, speed=speed, max_stiffness=max_stiffness)
             P, V = scen.initial_positions, scen.initial_velocities
@@ -65,7 +69,7 @@ def study(n_states: int, seed: int, max_rounds: int, speed: float = 3.0,
                 rounds.append(res.rounds)
         rows.append(dict(config=label, states=kept, sampled=sampled, converged=converged,
                          stalled=stalled,
-                         rate=converged / kept, median_rounds=float(np.median(rounds)) if rounds
+                         rate=converged / kept if kept else float("nan"), median_rounds=float(np.median(rounds)) if rounds
                          else float("nan"), max_rounds=max(rounds) if rounds else 0,
                          wall_s=time.perf_counter() - t0))
     return rows
@@ -83,6 +87,9 @@ def to_markdown(rows: list[dict], max_rounds: int) -> str:
     return "\n".join(lines)
 
 
+QUICK_HELP = "a few seconds' run of every part, for the tests (not the documented numbers)"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--states", type=int, default=500)
@@ -93,7 +100,11 @@ def main() -> None:
     ap.add_argument("--only", default=None,
                     help="comma-separated: run the configurations whose label has one of these")
     ap.add_argument("--out", default=None, help="also write the table to this file")
+    ap.add_argument("--quick", action="store_true",
+                    help=QUICK_HELP)
     args = ap.parse_args()
+    if args.quick:
+        args.states = 3
     warnings.simplefilter("ignore", ShieldWarning)  # uncertified centralized solves are sampled
     table = to_markdown(study(args.states, args.seed, args.max_rounds, args.speed,
                               args.max_stiffness, args.only), args.max_rounds)

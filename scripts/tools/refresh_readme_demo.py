@@ -3,18 +3,19 @@
 The README's Paper reproduction table and the paper-literal counts quoted under it must be the
 demo's own output (``tests/ccbf_app/test_demo.py::test_readme_table_is_current`` checks the table).
 
-    python scripts/refresh_readme_demo.py
+    python scripts/tools/refresh_readme_demo.py
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import re
 from pathlib import Path
 
 from ccbf_app.demo import run_demo
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 FIGURES = ROOT / "docs" / "figures"
 
 
@@ -28,7 +29,13 @@ def table_lines(text: str) -> tuple[list[str], int, int]:
 
 
 def main() -> None:
-    run_demo(FIGURES, gif=True, progress=False)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true",
+                        help="no demo run and no write: check that README.md can be refreshed "
+                             "from the figures already in docs/figures (for the tests)")
+    args = parser.parse_args()
+    if not args.quick:
+        run_demo(FIGURES, gif=True, progress=False)
     summary = (FIGURES / "summary.md").read_text()
     literal = json.loads((FIGURES / "metrics.json").read_text())["runs"][
         "collaborative_paper_literal"]
@@ -45,6 +52,10 @@ def main() -> None:
         readme)
     if count != 1:
         raise SystemExit("README.md: the paper-literal sentence was not found; edit it by hand")
+    if args.quick:
+        print("README.md can be refreshed from docs/figures"
+              + ("" if readme == readme_path.read_text() else " (and would change)"))
+        return
     readme_path.write_text(readme)
     print("README.md and docs/figures updated from the demo run")
 

@@ -8,9 +8,9 @@ distance margin, violation steps, certified fraction, fallback and round-cap ste
 the share of messages lost. A lost request or adjustment makes the requester treat that
 neighbour as non-compliant (see ``ccbf_env.cbf.negotiation.negotiate``).
 
-    python scripts/message_loss_study.py --out docs/message_loss.md
-    python scripts/message_loss_study.py --shield distributed --scenarios tow_help,tow_limit \
-        --loss 0,0.2,0.5
+    python scripts/studies/message_loss_study.py --out docs/message_loss.md
+    python scripts/studies/message_loss_study.py --shield distributed \
+        --scenarios tow_help,tow_limit --loss 0,0.2,0.5
 """
 
 from __future__ import annotations
@@ -33,11 +33,14 @@ LOSS_RATES = (0.0, 0.1, 0.3, 0.5, 0.8)
 
 
 def study(loss_rates: tuple[float, ...], delay: int, seeds: int, shield: str = "collaborative",
-          scenarios: tuple[str, ...] = tuple(SCENARIOS)) -> list[dict]:
+          scenarios: tuple[str, ...] = tuple(SCENARIOS),
+          max_cycles: int | None = None) -> list[dict]:
     rows = []
     for label in scenarios:
         kwargs, preset = SCENARIOS[label]
         kwargs = {"scenario": label, **kwargs}
+        if max_cycles is not None:
+            kwargs["max_cycles"] = max_cycles
         for loss in loss_rates:
             base = ShieldConfig.paper_literal() if preset else ShieldConfig()
             metrics, lost, sent = [], 0, 0
@@ -77,6 +80,9 @@ def to_markdown(rows: list[dict], delay: int) -> str:
     return "\n".join(lines)
 
 
+QUICK_HELP = "a few seconds' run of every part, for the tests (not the documented numbers)"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=2)
@@ -86,10 +92,15 @@ def main() -> None:
                     help=f"comma-separated, among {', '.join(SCENARIOS)}")
     ap.add_argument("--loss", default=",".join(map(str, LOSS_RATES)), help="loss rates")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--quick", action="store_true",
+                    help=QUICK_HELP)
     args = ap.parse_args()
+    if args.quick:
+        args.seeds, args.scenarios, args.loss = 1, next(iter(SCENARIOS)), "0.5"
     warnings.simplefilter("ignore", ShieldWarning)  # uncertified steps are what is measured
     rates = tuple(float(x) for x in args.loss.split(","))
-    rows = study(rates, args.delay, args.seeds, args.shield, tuple(args.scenarios.split(",")))
+    rows = study(rates, args.delay, args.seeds, args.shield, tuple(args.scenarios.split(",")),
+                 20 if args.quick else None)
     table = to_markdown(rows, args.delay)
     print(table)
     if args.out:
