@@ -44,6 +44,8 @@ from ccbf_env.sim import FormationWorld
 FloatArray = NDArray[np.float64]
 
 INFO_FORMATS: tuple[str, ...] = ("nested", "flat")
+
+
 def make_core(n_formations: int, scenario: str | Scenario = "paper",
               shield: str = "collaborative", shield_config: ShieldConfig | str | None = None,
               max_cycles: int | None = None, n_obs_neighbors: int = 4, n_obs_obstacles: int = 4,
