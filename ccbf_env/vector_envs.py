@@ -30,7 +30,7 @@ Infos hold per-formation arrays with a leading K, each with its ``"_<key>"`` mas
 ``position``, ``velocity``, ``u_nominal``, ``u_applied`` (K, N, 2), ``contacts`` and ``cost``
 (K, N) and the
 certificate's fields as ``certificate_<field>`` (K, N) arrays (the keys of
-``info_format="flat"``; :class:`ccbf_env.shield.CertificateArrays`), plus ``contacts_total``
+``info_format="flat"``; :class:`ccbf_env.certificates.CertificateArrays`), plus ``contacts_total``
 (K,). No per-agent dict is built.
 
 >>> import gymnasium, ccbf_env

@@ -32,7 +32,7 @@ episode, not one per robot.
 **Per-formation arrays** of the last step are attributes instead of per-agent info entries:
 ``last_step`` (:class:`ccbf_env.batch.BatchStep`: ``rewards``, ``terminated``, ``truncated``
 (K,), and ``shield``, the :class:`ccbf_env.shield.BatchShieldOutput` with ``u_applied``,
-``corrections`` (K, N, 2) and ``certificates``, a :class:`ccbf_env.shield.CertificateArrays`
+``corrections`` (K, N, 2) and ``certificates``, a :class:`ccbf_env.certificates.CertificateArrays`
 of (K, N) arrays per certificate field), ``last_safety`` (:func:`training.safety.batch_safety`:
 one (K,) array per safety key) and ``last_positions``, ``last_velocities`` (K, N, 2): the
 states the step ended in, before any automatic reset. ``core`` is the batched core itself

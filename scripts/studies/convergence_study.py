@@ -69,8 +69,9 @@ def study(n_states: int, seed: int, max_rounds: int, speed: float = 3.0,
                 rounds.append(res.rounds)
         rows.append(dict(config=label, states=kept, sampled=sampled, converged=converged,
                          stalled=stalled,
-                         rate=converged / kept if kept else float("nan"), median_rounds=float(np.median(rounds)) if rounds
-                         else float("nan"), max_rounds=max(rounds) if rounds else 0,
+                         rate=converged / kept if kept else float("nan"),
+                         median_rounds=float(np.median(rounds)) if rounds else float("nan"),
+                         max_rounds=max(rounds) if rounds else 0,
                          wall_s=time.perf_counter() - t0))
     return rows
 
