@@ -135,8 +135,8 @@ def test_the_bad_input_table_in_the_docs_is_what_the_script_gets():
     stands: a message that changes (the unknown-shield error listing 4 modes, then 5) must be
     regenerated."""
     root = Path(__file__).resolve().parents[2]
-    spec = importlib.util.spec_from_file_location("bad_input_table",
-                                                  root / "scripts" / "bad_input_table.py")
+    path = root / "scripts" / "studies" / "bad_input_table.py"
+    spec = importlib.util.spec_from_file_location("bad_input_table", path)
     script = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(script)
     got = _table_rows(script.table())
